@@ -1,0 +1,42 @@
+"""Small input checks shared by every module; messages name the argument."""
+
+from __future__ import annotations
+
+import torch
+
+from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
+
+
+def check_tensor(value, name: str) -> torch.Tensor:
+    """Return ``value`` if it is a floating tensor, else raise naming ``name``."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"expected `{name}` to be a torch.Tensor, got {type(value).__name__}")
+    if not value.is_floating_point():
+        raise TypeError(f"expected `{name}` to be a floating tensor, got dtype {value.dtype}")
+    return value
+
+
+def check_last_dim(value: torch.Tensor, size: int, name: str) -> torch.Tensor:
+    """Check that ``value`` has shape ``(..., size)``."""
+    check_tensor(value, name)
+    if value.dim() < 1 or value.shape[-1] != size:
+        raise ShapeError(
+            f"expected `{name}` of shape (..., {size}), got {tuple(value.shape)}"
+        )
+    return value
+
+
+def check_finite(value: torch.Tensor, name: str) -> torch.Tensor:
+    """Raise :class:`NonFiniteError` if ``value`` holds NaN or inf."""
+    if not bool(torch.isfinite(value).all()):
+        bad = int((~torch.isfinite(value)).sum())
+        raise NonFiniteError(f"`{name}` holds {bad} NaN/inf entries; expected finite values")
+    return value
+
+
+def check_positive(value: float, name: str) -> float:
+    """Raise :class:`ConfigurationError` unless ``value`` is a finite number > 0."""
+    v = float(value)
+    if not (v > 0.0 and v < float("inf")):
+        raise ConfigurationError(f"expected `{name}` > 0 and finite, got {value}")
+    return v

@@ -1,0 +1,107 @@
+"""Control-affine systems ``x' = f(x) + g(x) u + D(x) δ(x)``.
+
+``f: (..., n)``, ``g: (..., n, s)``, ``D: (..., n, p)``. Subclasses implement
+``f`` and ``g`` (and ``D`` when the disturbance does not enter every state);
+the dimensions are read off a first call when not given.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from torchcbf._validation import check_finite, check_last_dim
+from torchcbf.errors import ShapeError
+
+
+class ControlAffineSystem(nn.Module):
+    """Base class of a control-affine system with a disturbance map.
+
+    Args:
+        state_dim: ``n``; inferred from the first validated call if ``None``.
+        input_dim: ``s``; inferred from ``g`` if ``None``.
+        disturbance_dim: ``p``; inferred from ``D`` if ``None`` (default ``D = I_n``).
+
+    Subclasses override :meth:`f`, :meth:`g` and optionally :meth:`D`.
+    """
+
+    def __init__(
+        self,
+        state_dim: int | None = None,
+        input_dim: int | None = None,
+        disturbance_dim: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.state_dim = state_dim
+        self.input_dim = input_dim
+        self.disturbance_dim = disturbance_dim
+        self._validated = False
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift ``f(x)``: `(..., n)` -> `(..., n)`."""
+        raise NotImplementedError
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input gain ``g(x)``: `(..., n)` -> `(..., n, s)`."""
+        raise NotImplementedError
+
+    def D(self, x: torch.Tensor) -> torch.Tensor:
+        """Disturbance map ``D(x)``: `(..., n)` -> `(..., n, p)`; default ``I_n``."""
+        n = x.shape[-1]
+        eye = torch.eye(n, dtype=x.dtype, device=x.device)
+        return eye.expand(*x.shape[:-1], n, n)
+
+    def dynamics(
+        self, x: torch.Tensor, u: torch.Tensor, delta: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``x' = f(x) + g(x) u (+ D(x) δ)``, batched; returns `(..., n)`."""
+        xdot = self.f(x) + (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
+        if delta is not None:
+            xdot = xdot + (self.D(x) @ delta.unsqueeze(-1)).squeeze(-1)
+        return xdot
+
+    def validate(self, x: torch.Tensor) -> None:
+        """Check ``f``, ``g``, ``D`` shapes on a test state ``x`` `(..., n)`.
+
+        Fills in dimensions left as ``None``. Raises :class:`ShapeError` naming
+        the function whose output has the wrong shape.
+        """
+        if self.state_dim is not None:
+            check_last_dim(x, self.state_dim, "x")
+        check_finite(x, "x")
+        n = x.shape[-1]
+        batch = tuple(x.shape[:-1])
+        with torch.no_grad():
+            fx, gx, Dx = self.f(x), self.g(x), self.D(x)
+        if tuple(fx.shape) != batch + (n,):
+            raise ShapeError(
+                f"{type(self).__name__}.f: expected output of shape {batch + (n,)}, "
+                f"got {tuple(fx.shape)}"
+            )
+        if gx.dim() != len(batch) + 2 or tuple(gx.shape[:-1]) != batch + (n,):
+            raise ShapeError(
+                f"{type(self).__name__}.g: expected output of shape {batch + (n, 's')}, "
+                f"got {tuple(gx.shape)}"
+            )
+        if Dx.dim() != len(batch) + 2 or tuple(Dx.shape[:-1]) != batch + (n,):
+            raise ShapeError(
+                f"{type(self).__name__}.D: expected output of shape {batch + (n, 'p')}, "
+                f"got {tuple(Dx.shape)}"
+            )
+        for name, dim, got in (
+            ("input_dim", self.input_dim, gx.shape[-1]),
+            ("disturbance_dim", self.disturbance_dim, Dx.shape[-1]),
+        ):
+            if dim is not None and dim != got:
+                raise ShapeError(
+                    f"{type(self).__name__}: declared {name}={dim} but the map returns {got}"
+                )
+        self.state_dim = n
+        self.input_dim = int(gx.shape[-1])
+        self.disturbance_dim = int(Dx.shape[-1])
+        self._validated = True
+
+    def ensure_validated(self, x: torch.Tensor) -> None:
+        """Run :meth:`validate` once, on the first state seen."""
+        if not self._validated:
+            self.validate(x)
