@@ -1,0 +1,32 @@
+# Two entry points a newcomer needs (see README):
+#   make reproduce   set up .venv and run the paper's Franka experiment -> results/
+#   make test        set up .venv and run lint + the test suite (what CI runs)
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= results
+REPRODUCE_ARGS ?=
+
+.PHONY: setup reproduce test lint benchmark
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+
+# torch first, pinned to the CPU build; the project's `torch>=2.4` is then satisfied.
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+setup: $(VENV)/.installed
+
+reproduce: setup
+	$(BIN)/torchcbf reproduce --out $(OUT) $(REPRODUCE_ARGS)
+
+lint: setup
+	$(BIN)/ruff check torchcbf tests scripts
+
+test: setup lint
+	$(BIN)/python -m pytest -q
+	TORCHCBF_SMOKE_TEST=1 $(BIN)/python -m pytest -q --nbmake notebooks -p no:cacheprovider -o addopts=""
