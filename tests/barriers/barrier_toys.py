@@ -1,0 +1,58 @@
+"""Toy systems and a stub GP for the barrier tests."""
+
+from __future__ import annotations
+
+import torch
+
+from torchcbf.systems import ControlAffineSystem
+
+
+class Integrator1D(ControlAffineSystem):
+    """Chain of ``order`` integrators ``x = [p, p', ...]``; u and δ enter the last
+    state. ``g`` and ``D`` are float32 on purpose (the chain casts them)."""
+
+    def __init__(self, order: int = 2) -> None:
+        super().__init__(order, 1, 1)
+        self.order = order
+
+    def f(self, x):
+        return torch.cat([x[..., 1:], torch.zeros_like(x[..., :1])], -1)
+
+    def _last(self, x):
+        e = torch.zeros(self.order, 1)
+        e[-1, 0] = 1.0
+        return e.expand(*x.shape[:-1], self.order, 1)
+
+    def g(self, x):
+        return self._last(x)
+
+    def D(self, x):
+        return self._last(x)
+
+
+class DoubleIntegrator2D(ControlAffineSystem):
+    """``x = [p (2), v (2)]``, ``u`` = acceleration, ``D = [0; I]``."""
+
+    def __init__(self) -> None:
+        super().__init__(4, 2, 2)
+
+    def f(self, x):
+        return torch.cat([x[..., 2:], torch.zeros_like(x[..., 2:])], -1)
+
+    def g(self, x):
+        gx = torch.zeros(4, 2, dtype=x.dtype, device=x.device)
+        gx[2:] = torch.eye(2, dtype=x.dtype)
+        return gx.expand(*x.shape[:-1], 4, 2)
+
+    D = g
+
+
+class StubGP:
+    """``μ(x) = 0.3 sin(x_0) + 0.2 x_1`` (p = 1), a known smooth mean."""
+
+    def mean(self, x):
+        return (0.3 * torch.sin(x[..., 0]) + 0.2 * x[..., 1]).unsqueeze(-1)
+
+
+def stub_mean(x):
+    return 0.3 * torch.sin(x[..., 0]) + 0.2 * x[..., 1]

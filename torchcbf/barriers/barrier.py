@@ -1,0 +1,78 @@
+"""Barrier functions ``h: (..., n) -> (...,)``; the safe set is ``{x : h(x) ≥ 0}``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from torchcbf._validation import check_tensor
+from torchcbf.errors import ConfigurationError, ShapeError
+
+__all__ = ["Barrier", "as_barrier"]
+
+
+class Barrier(nn.Module):
+    """A barrier ``h(x)`` from a batched torch function.
+
+    Args:
+        fn: ``h``, `(..., n)` -> `(...,)`, differentiable by autograd (an
+            ``nn.Module`` is registered, so its parameters are seen).
+        relative_degree: ``m`` if known; constraint methods check that their
+            ``alphas`` have this length.
+        name: label used in messages and diagnostics.
+
+    Raises:
+        ConfigurationError: ``relative_degree`` is not a positive integer.
+    """
+
+    def __init__(
+        self,
+        fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        *,
+        relative_degree: int | None = None,
+        name: str | None = None,
+    ) -> None:
+        super().__init__()
+        if relative_degree is not None and (
+            isinstance(relative_degree, bool)
+            or not isinstance(relative_degree, int)
+            or relative_degree < 1
+        ):
+            raise ConfigurationError(
+                f"expected `relative_degree` a positive int, got {relative_degree!r}"
+            )
+        self.fn = fn
+        self.relative_degree = relative_degree
+        self.name = name or getattr(fn, "__name__", None) or type(self).__name__
+
+    def barrier(self, x: torch.Tensor) -> torch.Tensor:
+        """``h(x)``; subclasses override this instead of passing ``fn``."""
+        if self.fn is None:
+            raise NotImplementedError(f"{type(self).__name__} defines no barrier")
+        return self.fn(x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``h(x)``: `(..., n)` -> `(...,)`; raises :class:`ShapeError` otherwise."""
+        check_tensor(x, "x")
+        h = self.barrier(x)
+        if not isinstance(h, torch.Tensor) or tuple(h.shape) != tuple(x.shape[:-1]):
+            got = tuple(h.shape) if isinstance(h, torch.Tensor) else type(h).__name__
+            raise ShapeError(
+                f"barrier `{self.name}`: expected h(x) of shape {tuple(x.shape[:-1])} "
+                f"for x of shape {tuple(x.shape)}, got {got}"
+            )
+        return h
+
+    def extra_repr(self) -> str:
+        return f"name={self.name!r}, relative_degree={self.relative_degree}"
+
+
+def as_barrier(h) -> Barrier:
+    """Wrap a plain callable in :class:`Barrier`; a :class:`Barrier` passes through."""
+    if isinstance(h, Barrier):
+        return h
+    if callable(h):
+        return Barrier(h)
+    raise TypeError(f"expected `h` to be a Barrier or a callable, got {type(h).__name__}")

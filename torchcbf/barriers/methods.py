@@ -1,0 +1,473 @@
+"""The five constraint methods: rows ``A u ≥ b`` of the safety-filter QP.
+
+With ``a = ∂φ/∂x`` of the top function ``φ`` (``ψ_{m-1}`` unless shrunk), drift
+``L_f φ``, ``a_D = a D`` and the GP mean ``μ``:
+
+- ``hocbf``:      ``a(f + g u) + α_m(φ) ≥ 0``
+- ``gp-hocbf``:   ``a(f + g u + Dμ) + α_m(φ) ≥ 0``
+- ``gp-rhocbf``:  ``a(f + g u + Dμ) - ‖a_D‖ η̄ + α_m(φ) ≥ 0``
+- ``issf-hocbf``: ``a(f + g u + Dμ) - ‖a_D‖²/ε + α_m(φ) ≥ 0``
+- ``gp-p-hocbf``: shrink ``ψ*_s = ψ_s - γ_{s+1}(ψ_s)``, ``γ_i = ε(ψ) η̄²/(4 k_i⋯k_m)``,
+  chain on, then ``a(f + g u + Dμ) - ‖a_D‖²/ε(ψ_s) + k_m φ ≥ 0`` on ``φ = ψ*_{m-1}``.
+
+Rows with ``ε`` are multiplied by a positive factor (``min(ε, 1)``, or ``e^{-|log ε|}``
+for ``s = m-1``) before normalising, so they stay finite where ``1/ε`` overflows;
+where ``ε`` underflows a row reads ``0·u ≥ b > 0``: infeasible, honestly.
+Every row is scaled to unit ``‖A‖`` (when ``‖A‖ > 0``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import torch
+from torch import nn
+
+from torchcbf._validation import check_finite, check_last_dim, check_tensor
+from torchcbf.barriers.barrier import as_barrier
+from torchcbf.barriers.chain import ChainShrink, hocbf_chain
+from torchcbf.barriers.epsilon import Epsilon, ExpEpsilon, as_epsilon
+from torchcbf.classk import ClassK, Linear, as_class_k
+from torchcbf.errors import ConfigurationError, ShapeError
+
+__all__ = [
+    "ConstraintMethod",
+    "HOCBF",
+    "GPHOCBF",
+    "GPRHOCBF",
+    "ISSfHOCBF",
+    "GPPHOCBF",
+    "METHOD_NAMES",
+    "method_from_name",
+    "normalise_rows",
+]
+
+
+def normalise_rows(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scale ``A u ≥ b`` to unit ``‖A‖`` where ``‖A‖ > 0``; always finite.
+
+    A row that could not be formed in floating point (non-finite entries) becomes
+    ``0·u ≥ 1`` (infeasible); ``|b|`` is capped at ``sqrt(finfo.max)`` so that the QP
+    can square it.
+
+    Args:
+        A: `(..., s)`; b: `(...,)`.
+
+    Returns:
+        ``(A, b)`` of the same shapes.
+    """
+    bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
+    A = torch.where(bad.unsqueeze(-1), torch.zeros_like(A), A)
+    b = torch.where(bad, torch.ones_like(b), b)
+    norm = torch.linalg.vector_norm(A, dim=-1)
+    safe = torch.where(norm > 0, norm, torch.ones_like(norm))
+    cap = math.sqrt(torch.finfo(b.dtype).max)
+    return A / safe.unsqueeze(-1), (b / safe).clamp(-cap, cap)
+
+
+def _check_eta_bar(eta_bar) -> torch.Tensor:
+    t = torch.as_tensor(eta_bar, dtype=torch.float64).detach().clone()
+    if t.numel() != 1:
+        raise ConfigurationError(
+            f"expected `eta_bar` a scalar (η̄, not squared), got shape {tuple(t.shape)}"
+        )
+    t = t.reshape(())
+    if not (bool(torch.isfinite(t)) and float(t) > 0.0):
+        raise ConfigurationError(f"expected `eta_bar` > 0 and finite, got {float(t)}")
+    return t
+
+
+class ConstraintMethod(nn.Module):
+    """Shared machinery of the methods: the chain, validation, normalisation.
+
+    Args:
+        h: a :class:`~torchcbf.barriers.Barrier` or a callable `(..., n)` -> `(...,)`.
+        system: a ``ControlAffineSystem``.
+        alphas: ``α_1..α_m`` (numbers become :class:`~torchcbf.classk.Linear`);
+            ``m = len(alphas)`` is the relative degree.
+        validate: check the relative degree on the first call (and ``∂γ/∂ψ < 1``
+            on every call for GP-P-HOCBF); ``False`` for hot loops.
+
+    Raises:
+        ConfigurationError: bad ``alphas`` or a length that contradicts
+            ``h.relative_degree``.
+    """
+
+    name: ClassVar[str] = ""
+    uses_gp: ClassVar[bool] = True
+
+    def __init__(self, h, system, alphas, *, validate: bool = True) -> None:
+        super().__init__()
+        self.h = as_barrier(h)
+        self.system = system
+        if isinstance(alphas, (int, float, ClassK)):
+            alphas = (alphas,)
+        alphas = list(alphas)
+        if not alphas:
+            raise ConfigurationError("expected at least one alpha (relative degree m >= 1)")
+        self.alphas = nn.ModuleList(
+            as_class_k(a, f"alphas[{i}]") for i, a in enumerate(alphas)
+        )
+        rd = self.h.relative_degree
+        if rd is not None and rd != len(self.alphas):
+            raise ConfigurationError(
+                f"barrier `{self.h.name}` has relative degree {rd}, but {len(self.alphas)} "
+                f"alphas were given (one per order, α_1..α_m)"
+            )
+        self.validate = bool(validate)
+        self._checked = False
+
+    @property
+    def relative_degree(self) -> int:
+        """``m``."""
+        return len(self.alphas)
+
+    def _needs_graph(self, x: torch.Tensor) -> bool:
+        if not torch.is_grad_enabled():
+            return False
+        return x.requires_grad or any(p.requires_grad for p in self.parameters())
+
+    def _chain(self, x, graph, check, shrink=None):
+        return hocbf_chain(
+            self.h,
+            self.system,
+            self.alphas,
+            x,
+            shrink=shrink,
+            disturbance=self.uses_gp,
+            create_graph=graph,
+            check=check,
+            name=self.h.name,
+        )
+
+    def _mean(self, x, graph, grad_D):
+        if graph:
+            mu = self.gp.mean(x)
+        else:
+            with torch.no_grad():
+                mu = self.gp.mean(x.detach())
+        if tuple(mu.shape) != tuple(grad_D.shape):
+            raise ShapeError(
+                f"expected `gp.mean(x)` of shape {tuple(grad_D.shape)} "
+                f"(..., p with p = D(x).shape[-1]), got {tuple(mu.shape)}"
+            )
+        return mu.to(grad_D.dtype)
+
+    def _drift(self, chain, x, graph):
+        mu = self._mean(x, graph, chain.grad_D)
+        return chain.lie_f + (chain.grad_D * mu).sum(-1)
+
+    def _rows(self, x, graph, check):
+        """Return unnormalised ``A`` `(..., s)`, ``b`` `(...,)`, ``psi``, ``psi_star``,
+        ``h_star``."""
+        raise NotImplementedError
+
+    def constraints(
+        self, x: torch.Tensor, *, validate: bool | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Rows ``A u ≥ b`` at the states ``x``.
+
+        Differentiable w.r.t. ``x`` and parameters when grad mode is on and either
+        requires grad; otherwise no graph is kept (call under ``torch.no_grad()``
+        for the cheapest path).
+
+        Args:
+            x: states `(..., n)`.
+            validate: force (``True``) or skip (``False``) the relative-degree check;
+                by default it runs on the first call when the method was built
+                with ``validate=True``.
+
+        Returns:
+            ``A`` `(..., 1, s)`, ``b`` `(..., 1)` (unit-norm rows, finite) and ``diag``
+            with detached ``"psi"`` `(..., m)`, ``"psi_star"`` `(..., m)`, ``"h"`` and
+            ``"h_star"`` `(...,)`.
+
+        Raises:
+            ShapeError: ``x`` is not `(..., n)`.
+            RelativeDegreeError: control or disturbance enters below order ``m``.
+            ConfigurationError: (GP-P-HOCBF) ``∂γ/∂ψ ≥ 1`` at some state.
+        """
+        check_tensor(x, "x")
+        if self.system.state_dim is not None:
+            check_last_dim(x, self.system.state_dim, "x")
+        check = (self.validate and not self._checked) if validate is None else validate
+        if check:
+            check_finite(x, "x")
+            self.system.ensure_validated(x)
+        graph = self._needs_graph(x)
+        A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
+        if check:
+            self._checked = True
+        A, b = normalise_rows(A, b)
+        diag = {
+            "psi": psi.detach(),
+            "psi_star": psi_star.detach(),
+            "h": psi[..., 0].detach(),
+            "h_star": h_star.detach(),
+        }
+        return A.unsqueeze(-2), b.unsqueeze(-1), diag
+
+    def forward(self, x: torch.Tensor):
+        """Same as :meth:`constraints`."""
+        return self.constraints(x)
+
+
+class HOCBF(ConstraintMethod):
+    """Nominal HOCBF, ignores the disturbance: ``a(f + g u) + α_m(φ) ≥ 0``.
+
+    Only ``L_g ψ_i = 0`` (``i < m-1``) is checked, not ``∂ψ_i/∂x D``.
+    """
+
+    name = "hocbf"
+    uses_gp = False
+
+    def __init__(self, h, system, alphas, *, validate: bool = True) -> None:
+        super().__init__(h, system, alphas, validate=validate)
+
+    def _rows(self, x, graph, check):
+        c = self._chain(x, graph, check)
+        b = -(c.lie_f + self.alphas[-1](c.phi))
+        return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
+
+
+class GPHOCBF(ConstraintMethod):
+    """GP mean only: ``a(f + g u + Dμ) + α_m(φ) ≥ 0``.
+
+    Args:
+        gp: any object with ``mean(x)`` `(..., n)` -> `(..., p)`.
+    """
+
+    name = "gp-hocbf"
+
+    def __init__(self, h, system, gp, alphas, *, validate: bool = True) -> None:
+        super().__init__(h, system, alphas, validate=validate)
+        self.gp = gp
+
+    def _rows(self, x, graph, check):
+        c = self._chain(x, graph, check)
+        b = -(self._drift(c, x, graph) + self.alphas[-1](c.phi))
+        return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
+
+
+class GPRHOCBF(ConstraintMethod):
+    """Robust, full compensation: ``a(f + g u + Dμ) - ‖a_D‖ η̄ + α_m(φ) ≥ 0``.
+
+    Args:
+        gp: any object with ``mean(x)`` `(..., p)`.
+        eta_bar: ``η̄ > 0`` (the bound itself, not squared).
+    """
+
+    name = "gp-rhocbf"
+
+    def __init__(self, h, system, gp, alphas, eta_bar, *, validate: bool = True):
+        super().__init__(h, system, alphas, validate=validate)
+        self.gp = gp
+        self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
+
+    def _rows(self, x, graph, check):
+        c = self._chain(x, graph, check)
+        robust = torch.linalg.vector_norm(c.grad_D, dim=-1) * self.eta_bar.to(x.dtype)
+        b = -(self._drift(c, x, graph) - robust + self.alphas[-1](c.phi))
+        return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
+
+
+class ISSfHOCBF(ConstraintMethod):
+    """Input-to-state safe HOCBF: ``a(f + g u + Dμ) - ‖a_D‖²/ε + α_m(φ) ≥ 0``.
+
+    No shrink: the guarantee is for a set enlarged by ``O(ε η̄²)``. ``ε`` is
+    evaluated at ``ψ_{m-1}`` (a number means :class:`ConstantEpsilon`).
+
+    Args:
+        gp: any object with ``mean(x)`` `(..., p)`.
+        eta_bar: ``η̄ > 0``, recorded for reporting (not used in the row).
+        epsilon: ``ε > 0`` or an :class:`~torchcbf.barriers.Epsilon`.
+    """
+
+    name = "issf-hocbf"
+
+    def __init__(
+        self, h, system, gp, alphas, eta_bar=None, epsilon=1.0, *, validate=True
+    ) -> None:
+        super().__init__(h, system, alphas, validate=validate)
+        self.gp = gp
+        if eta_bar is not None:
+            self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
+        else:
+            self.eta_bar = None
+        self.epsilon = as_epsilon(epsilon)
+
+    def _rows(self, x, graph, check):
+        c = self._chain(x, graph, check)
+        log_eps = self.epsilon.log_value(c.phi)
+        lo = torch.clamp(log_eps, max=0.0)  # the row is multiplied by min(ε, 1)
+        penalty = torch.exp(lo - log_eps) * c.grad_D.pow(2).sum(-1)
+        top = self._drift(c, x, graph) + self.alphas[-1](c.phi)
+        scale = torch.exp(lo)
+        b = -(scale * top - penalty)
+        return scale.unsqueeze(-1) * c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
+
+
+class GPPHOCBF(ConstraintMethod):
+    """GP-based parameterized HOCBF (the paper), shrink order ``s``.
+
+    ``ψ_j`` original for ``j < s``; ``ψ*_s = ψ_s - γ_{s+1}(ψ_s)``;
+    ``ψ*_j = L_f ψ*_{j-1} + k_j ψ*_{j-1}`` for ``j > s``; top row on ``φ = ψ*_{m-1}``:
+    ``a(f + g u + Dμ) - ‖a_D‖²/ε(ψ_s) + k_m φ ≥ 0``, with
+    ``γ_i(ψ) = ε(ψ) η̄²/(4 k_i⋯k_m)``. ``diag["h_star"] = h - γ_1(h)`` for every ``s``.
+
+    Args:
+        gp: any object with ``mean(x)`` `(..., p)`.
+        alphas: linear gains ``k_1..k_m`` (``α*_i = α_i``).
+        eta_bar: ``η̄ > 0`` (not squared).
+        epsilon: an :class:`~torchcbf.barriers.Epsilon` (default ``ε ≡ 1``).
+        shrink_order: ``s`` in ``0..m-1`` (default ``m-1``, the paper's QP).
+
+    Raises:
+        ConfigurationError: a non-linear alpha, ``s`` out of range, bad ``eta_bar``;
+            at call time, ``∂γ/∂ψ ≥ 1`` at some state (``epsilon`` grows too fast).
+    """
+
+    name = "gp-p-hocbf"
+
+    def __init__(
+        self,
+        h,
+        system,
+        gp,
+        alphas,
+        eta_bar,
+        epsilon: Epsilon | float | None = None,
+        shrink_order: int | None = None,
+        *,
+        validate: bool = True,
+    ) -> None:
+        super().__init__(h, system, alphas, validate=validate)
+        for i, a in enumerate(self.alphas):
+            if not isinstance(a, Linear):
+                raise ConfigurationError(
+                    f"GP-P-HOCBF needs linear alphas (α*_i(s) = k_i s); alphas[{i}] is "
+                    f"{type(a).__name__}"
+                )
+        m = self.relative_degree
+        s = m - 1 if shrink_order is None else shrink_order
+        if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= m - 1:
+            raise ConfigurationError(
+                f"expected `shrink_order` an int in 0..{m - 1}, got {shrink_order!r}"
+            )
+        self.shrink_order = s
+        self.gp = gp
+        self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
+        self.epsilon = ExpEpsilon(1.0, 0.0) if epsilon is None else as_epsilon(epsilon)
+
+    def shrink_gain(self, order: int, like: torch.Tensor) -> torch.Tensor:
+        """``η̄² / (4 k_{i+1}⋯k_m)``, so that ``γ_{i+1}(ψ) = ε(ψ)·shrink_gain(i)``."""
+        prod = torch.stack([a.k for a in self.alphas[order:]]).prod()
+        return (self.eta_bar**2 / (4.0 * prod)).to(dtype=like.dtype, device=like.device)
+
+    def _check_gamma(self, K, log_eps, dlog_eps) -> None:
+        # ∂γ/∂ψ = K ε r with r = d log ε/dψ; only r > 0 can reach 1
+        with torch.no_grad():
+            r = dlog_eps.detach()
+            pos = r > 0
+            lg = torch.log(torch.where(pos, K.detach() * r, torch.ones_like(r)))
+            bad = pos & (lg + log_eps.detach() >= 0)
+        if bool(bad.any()):
+            worst = float((lg + log_eps.detach())[bad].max().exp())
+            raise ConfigurationError(
+                f"`epsilon` makes the shrunk function decrease: ∂γ_{self.shrink_order + 1}"
+                f"/∂ψ_{self.shrink_order} = {worst:.3g} ≥ 1 at {int(bad.sum())} states; "
+                f"use an ε with dε/dψ ≤ 0 (or a smaller slope)"
+            )
+
+    def _h_star(self, psi0):
+        K0 = self.shrink_gain(0, psi0)
+        return psi0 - K0 * self.epsilon.value(psi0)
+
+    def _rows(self, x, graph, check):
+        m, s = self.relative_degree, self.shrink_order
+        km = self.alphas[-1].gain(x)
+        K = self.shrink_gain(s, x)
+        eps = self.epsilon
+        if s == m - 1:
+            c = self._chain(x, graph, check)
+            psi = c.phi
+            L, r = eps.log_value(psi), eps.log_derivative(psi)
+            if self.validate:
+                self._check_gamma(K, L, r)
+            absL = L.abs()
+            # the row times e^{-|log ε|}: every term stays O(1) as ε → 0 or ∞
+            p1 = torch.exp(-absL) - K * r * torch.exp(L - absL)
+            q = torch.exp(-0.5 * (absL + L)) - K * r * torch.exp(0.5 * (L - absL))
+            drift = self._drift(c, x, graph)
+            b = -(
+                p1 * drift
+                - q.pow(2) * c.grad_D.pow(2).sum(-1)
+                + km * (torch.exp(-absL) * psi - K * torch.exp(L - absL))
+            )
+            A = p1.unsqueeze(-1) * c.lie_g
+            top_star = psi - K * torch.exp(L)
+            psi_star = torch.cat([c.psi[..., :-1], top_star.unsqueeze(-1)], -1)
+            return A, b, c.psi, psi_star, self._h_star(c.psi[..., 0])
+        shrink = ChainShrink(
+            s,
+            lambda p: K * eps.value(p),
+            lambda p: K * eps.derivative(p),
+        )
+        c = self._chain(x, graph, check, shrink)
+        psi_s = c.psi[..., s]
+        L = eps.log_value(psi_s)
+        if self.validate:
+            self._check_gamma(K, L, eps.log_derivative(psi_s))
+        lo = torch.clamp(L, max=0.0)  # the row times min(ε, 1)
+        penalty = torch.exp(lo - L) * c.grad_D.pow(2).sum(-1)
+        scale = torch.exp(lo)
+        b = -(scale * (self._drift(c, x, graph) + km * c.phi) - penalty)
+        A = scale.unsqueeze(-1) * c.lie_g
+        return A, b, c.psi, c.psi_star, self._h_star(c.psi[..., 0])
+
+
+METHOD_NAMES = ("hocbf", "gp-hocbf", "gp-rhocbf", "issf-hocbf", "gp-p-hocbf")
+
+
+def method_from_name(
+    name: str,
+    h,
+    system,
+    gp=None,
+    *,
+    alphas,
+    eta_bar=None,
+    epsilon=None,
+    shrink_order: int | None = None,
+    validate: bool = True,
+) -> ConstraintMethod:
+    """Build a constraint method from its name (one of :data:`METHOD_NAMES`).
+
+    Options a method does not use are ignored; ``gp`` (and ``eta_bar`` where the
+    method needs it) must be given for the GP methods.
+
+    Raises:
+        ConfigurationError: unknown name, or a missing ``gp`` / ``eta_bar``.
+    """
+    key = str(name).lower().replace("_", "-")
+    if key not in METHOD_NAMES:
+        raise ConfigurationError(
+            f"unknown constraint method {name!r}; expected one of {', '.join(METHOD_NAMES)}"
+        )
+    if key == "hocbf":
+        return HOCBF(h, system, alphas, validate=validate)
+    if gp is None:
+        raise ConfigurationError(f"method {key!r} needs `gp` (an object with mean(x))")
+    if key == "gp-hocbf":
+        return GPHOCBF(h, system, gp, alphas, validate=validate)
+    if key == "issf-hocbf":
+        eps = 1.0 if epsilon is None else epsilon
+        return ISSfHOCBF(h, system, gp, alphas, eta_bar, eps, validate=validate)
+    if eta_bar is None:
+        raise ConfigurationError(f"method {key!r} needs `eta_bar` (η̄ > 0)")
+    if key == "gp-rhocbf":
+        return GPRHOCBF(h, system, gp, alphas, eta_bar, validate=validate)
+    return GPPHOCBF(
+        h, system, gp, alphas, eta_bar, epsilon, shrink_order, validate=validate
+    )

@@ -1,0 +1,81 @@
+"""Barriers for robots with configuration ``q`` and state ``x = [q, q']``.
+
+- :class:`SphereBarrier`: ``h(x) = ‖p_ee(q) - p_0‖² - r²`` (keep the end effector
+  outside a sphere), relative degree 2 for a second-order robot.
+- :class:`JointLimitBarrier`: ``h(x) = q_max,i - q_i`` or ``q_i - q_min,i``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchcbf._validation import check_finite, check_positive
+from torchcbf.barriers.barrier import Barrier
+from torchcbf.errors import ConfigurationError, ShapeError
+
+__all__ = ["SphereBarrier", "JointLimitBarrier", "joint_limit_barriers"]
+
+
+class SphereBarrier(Barrier):
+    """``h(x) = ‖p_ee(q) - p_0‖² - r²`` with ``q = x[..., :robot.nq]``.
+
+    Args:
+        robot: exposes ``nq`` and ``ee_position(q)`` `(..., nq)` -> `(..., 3)`.
+        center: ``p_0``, 3 numbers or a `(3,)` tensor (stored as a buffer).
+        radius: ``r > 0`` (a buffer).
+        relative_degree: 2 for ``x = [q, q']`` with torque input.
+
+    Raises:
+        ShapeError: ``center`` is not 3 numbers.
+        ConfigurationError: ``radius`` is not > 0.
+    """
+
+    def __init__(self, robot, center, radius: float, *, relative_degree: int = 2):
+        super().__init__(relative_degree=relative_degree, name="sphere")
+        self.robot = robot
+        c = torch.as_tensor(center, dtype=torch.float64).detach().clone()
+        if tuple(c.shape) != (3,):
+            raise ShapeError(f"expected `center` of shape (3,), got {tuple(c.shape)}")
+        check_finite(c, "center")
+        self.register_buffer("center", c)
+        self.register_buffer(
+            "radius", torch.tensor(check_positive(float(radius), "radius"), dtype=torch.float64)
+        )
+
+    def barrier(self, x: torch.Tensor) -> torch.Tensor:
+        q = x[..., : self.robot.nq]
+        d = self.robot.ee_position(q) - self.center.to(dtype=x.dtype, device=x.device)
+        return (d * d).sum(-1) - self.radius.to(dtype=x.dtype, device=x.device) ** 2
+
+
+class JointLimitBarrier(Barrier):
+    """``h(x) = limit - q_i`` (``upper=True``) or ``q_i - limit``; relative degree 2.
+
+    Args:
+        joint: index ``i`` into ``q = x[..., :nq]``.
+        limit: the joint limit.
+        upper: whether ``limit`` is an upper bound.
+    """
+
+    def __init__(self, joint: int, limit: float, *, upper: bool = True):
+        side = "max" if upper else "min"
+        super().__init__(relative_degree=2, name=f"q{joint}_{side}")
+        if isinstance(joint, bool) or not isinstance(joint, int) or joint < 0:
+            raise ConfigurationError(f"expected `joint` a non-negative int, got {joint!r}")
+        self.joint, self.upper = joint, bool(upper)
+        self.register_buffer("limit", torch.tensor(float(limit), dtype=torch.float64))
+
+    def barrier(self, x: torch.Tensor) -> torch.Tensor:
+        qi = x[..., self.joint]
+        lim = self.limit.to(dtype=x.dtype, device=x.device)
+        return lim - qi if self.upper else qi - lim
+
+
+def joint_limit_barriers(robot, *, margin: float = 0.0) -> list[JointLimitBarrier]:
+    """Both limits of every joint of ``robot`` (``q_min``, ``q_max`` tensors), shrunk
+    by ``margin``; give each to a constraint method and the list to the filter."""
+    out = []
+    for i in range(int(robot.nq)):
+        out.append(JointLimitBarrier(i, float(robot.q_max[i]) - margin, upper=True))
+        out.append(JointLimitBarrier(i, float(robot.q_min[i]) + margin, upper=False))
+    return out

@@ -1,0 +1,94 @@
+"""Command line: ``torchcbf reproduce``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from torchcbf.errors import TorchCBFError
+
+
+def _writable_dir(value: str) -> Path:
+    path = Path(value)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".torchcbf_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"cannot write to output directory {value!r}: {e}")
+    return path
+
+
+def _positive_float(value: str) -> float:
+    v = float(value)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a value > 0, got {value}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="torchcbf",
+        description="torchcbf: GP-P-HOCBF safety filters. Reproduce the paper's Franka "
+        "experiment, evaluate, benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    rep = sub.add_parser(
+        "reproduce",
+        help="run the paper's Franka experiment (GP data, GP fit, every method in MuJoCo)",
+        description="Collect GP data in MuJoCo, fit the GP, compute eta_bar^2, run every "
+        "method of the scenario as one batch of environments with the disturbance on, and "
+        "write metrics.json plus fig1_trajectory.png, fig1_h.png, fig2_h_hstar.png and "
+        "fig3_u2.png to --out.",
+    )
+    rep.add_argument("--out", type=_writable_dir, required=True,
+                     help="output directory (created if missing)")
+    rep.add_argument("--quick", action="store_true",
+                     help="short run: 7 methods, 3 s horizon, 6 GP collection rollouts")
+    rep.add_argument("--seed", type=int, default=0,
+                     help="seed of the GP data (reference perturbations, noise); default 0")
+    rep.add_argument("--torque-scale", type=_positive_float, default=1.0,
+                     help="scale the Panda's torque limits (e.g. 0.3 for tighter bounds)")
+    rep.add_argument("--horizon", type=_positive_float, default=None,
+                     help="simulated seconds per method (default 4, or 3 with --quick)")
+    rep.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return parser
+
+
+def _reproduce(args) -> int:
+    from torchcbf.experiments.config import FrankaScenario
+    from torchcbf.experiments.reproduce import run_reproduction
+
+    config = FrankaScenario(seed=args.seed, torque_scale=args.torque_scale)
+    if args.quick:
+        config = config.quick()
+    if args.horizon is not None:
+        config = dataclasses.replace(config, horizon=args.horizon)
+    result = run_reproduction(config, args.out, progress=not args.no_progress)
+    print(f"eta_bar^2 = {result['eta_bar_sq']:.4g}")
+    for name, claim in result["claims"].items():
+        print(f"claim {name}: {'holds' if claim['holds'] else 'DOES NOT HOLD'} - {claim['detail']}")
+    print(f"wrote {args.out / 'metrics.json'} and figures")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "reproduce":
+            return _reproduce(args)
+    except TorchCBFError as e:
+        print(f"torchcbf: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("torchcbf: interrupted", file=sys.stderr)
+        return 130
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,323 @@
+"""Batched, differentiable rigid-body dynamics of a serial hinge chain.
+
+``M(q) q'' + C(q, q') q' + G(q) = τ``. Every quantity is formed in world
+coordinates with spatial (Plücker) vectors at the world origin, so the
+composite-rigid-body algorithm (``M``) and the recursive Newton-Euler
+algorithm with ``q'' = 0`` (``C q' + G``) reduce to prefix and suffix sums over
+the links; only the forward kinematics loops over the links. The numbers come
+from a compiled ``mujoco.MjModel`` and match ``mj_fullM`` (armature included)
+and ``qfrc_bias``.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+from torch import nn
+
+from torchcbf.errors import ModelError
+
+_JOINT_TYPE_NAMES = {
+    int(mujoco.mjtJoint.mjJNT_FREE): "free",
+    int(mujoco.mjtJoint.mjJNT_BALL): "ball",
+    int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
+    int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
+}
+
+
+def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
+    return mat.reshape(3, 3)
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def _body_name(model: mujoco.MjModel, body: int) -> str:
+    return model.body(body).name or f"<body {body}>"
+
+
+def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
+    """Read the serial hinge chain of ``model`` and lump jointless bodies.
+
+    Returns numpy arrays (float64) describing each link ``k`` (the body of
+    hinge ``k`` plus every jointless body welded to it): its fixed pose in the
+    parent link at ``q_k = 0`` (``R0``, ``p0``), joint axis and anchor in the
+    link frame, mass, COM and inertia about the COM in link axes, armature,
+    the pose of the fixed base in the world and the gravity vector.
+    """
+    if model.nq != model.nv:
+        raise ModelError(
+            f"expected a chain of hinge joints (nq == nv), got nq={model.nq}, "
+            f"nv={model.nv}"
+        )
+    hinge = int(mujoco.mjtJoint.mjJNT_HINGE)
+    for j in range(model.njnt):
+        jtype = int(model.jnt_type[j])
+        if jtype != hinge:
+            raise ModelError(
+                f"joint {model.joint(j).name or j!r} is a "
+                f"{_JOINT_TYPE_NAMES.get(jtype, jtype)} joint; only hinge joints "
+                "are supported"
+            )
+    nv = model.nv
+    if nv == 0:
+        raise ModelError("the model has no joints")
+    if not np.array_equal(model.jnt_dofadr, np.arange(nv)):
+        raise ModelError("expected joint k to own degree of freedom k")
+
+    # link[b]: index of the link body b is welded to (-1: the world);
+    # pose[b]: pose of body b's frame in that link's frame (at q = 0 for the
+    # jointed body itself, i.e. before its own joint rotation).
+    link = np.full(model.nbody, -1, dtype=int)
+    pose_R = [np.eye(3)] * model.nbody
+    pose_p = [np.zeros(3)] * model.nbody
+    joint_body = np.full(nv, -1, dtype=int)
+    fixed_R = np.zeros((nv, 3, 3))
+    fixed_p = np.zeros((nv, 3))
+    for b in range(1, model.nbody):
+        parent = int(model.body_parentid[b])
+        local_R = _quat_to_mat(model.body_quat[b])
+        local_p = np.asarray(model.body_pos[b], dtype=np.float64)
+        R = pose_R[parent] @ local_R
+        p = pose_R[parent] @ local_p + pose_p[parent]
+        njnt = int(model.body_jntnum[b])
+        if njnt > 1:
+            raise ModelError(
+                f"body {_body_name(model, b)!r} has {njnt} joints; expected at most one"
+            )
+        if njnt == 0:
+            link[b], pose_R[b], pose_p[b] = link[parent], R, p
+            continue
+        k = int(model.body_jntadr[b])
+        if link[parent] != k - 1:
+            raise ModelError(
+                f"joint {model.joint(k).name or k!r} does not continue a serial chain "
+                f"(its parent link is {link[parent]}, expected {k - 1})"
+            )
+        joint_body[k] = b
+        fixed_R[k], fixed_p[k] = R, p
+        link[b], pose_R[b], pose_p[b] = k, np.eye(3), np.zeros(3)
+
+    # Lump every body's inertia into its link (bodies welded to the world are
+    # part of the fixed base and never enter the joint-space dynamics).
+    mass = np.zeros(nv)
+    first_moment = np.zeros((nv, 3))
+    inertia_origin = np.zeros((nv, 3, 3))  # about the link origin, link axes
+    for b in range(1, model.nbody):
+        k = link[b]
+        if k < 0:
+            continue
+        m = float(model.body_mass[b])
+        R = pose_R[b] @ _quat_to_mat(model.body_iquat[b])
+        c = pose_R[b] @ model.body_ipos[b] + pose_p[b]
+        Ic = R @ np.diag(model.body_inertia[b]) @ R.T
+        mass[k] += m
+        first_moment[k] += m * c
+        inertia_origin[k] += Ic + m * (_skew(c) @ _skew(c).T)
+    com = np.where(mass[:, None] > 0, first_moment / np.maximum(mass, 1e-300)[:, None], 0)
+    inertia_com = np.stack(
+        [inertia_origin[k] - mass[k] * (_skew(com[k]) @ _skew(com[k]).T) for k in range(nv)]
+    )
+
+    # Pose of the chain's base (the parent of joint 0's body) in the world.
+    base = int(model.body_parentid[joint_body[0]])
+    base_R, base_p = np.eye(3), np.zeros(3)
+    chain = []
+    while base != 0:
+        chain.append(base)
+        base = int(model.body_parentid[base])
+    for b in reversed(chain):
+        base_p = base_R @ model.body_pos[b] + base_p
+        base_R = base_R @ _quat_to_mat(model.body_quat[b])
+
+    gravity = np.asarray(model.opt.gravity, dtype=np.float64).copy()
+    if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_GRAVITY):
+        gravity[:] = 0.0
+    axis = np.asarray(model.jnt_axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    return {
+        "fixed_R": fixed_R,
+        "fixed_p": fixed_p,
+        "axis": axis,
+        "anchor": np.asarray(model.jnt_pos, dtype=np.float64),
+        "mass": mass,
+        "com": com,
+        "inertia_com": inertia_com,
+        "armature": np.asarray(model.dof_armature, dtype=np.float64),
+        "base_R": base_R,
+        "base_p": base_p,
+        "gravity": gravity,
+        "joint_body": joint_body,
+    }
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.linalg.cross(a, b, dim=-1)
+
+
+def _suffix_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
+    return x.flip(dim).cumsum(dim).flip(dim)
+
+
+def _matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
+class RigidBodyDynamics(nn.Module):
+    """Joint-space dynamics ``M(q)``, ``C(q, q') q' + G(q)`` of a serial hinge chain.
+
+    Built from a compiled ``mujoco.MjModel``: every jointed body is one link,
+    jointless bodies are merged rigidly into the link they hang from, bodies
+    welded to the world form the fixed base. All constants are float64
+    buffers (move with ``.to()``); inputs of another dtype or device use
+    converted copies.
+
+    Args:
+        model: a compiled MuJoCo model whose joints are all hinges forming one
+            serial chain (joint ``k`` the only joint below joint ``k-1``).
+
+    Raises:
+        ModelError: for other joint types, several joints on one body or a
+            branching chain.
+    """
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        super().__init__()
+        data = _chain_from_model(model)
+        self.nv = int(model.nv)
+        self.joint_bodies = tuple(int(b) for b in data["joint_body"])
+        f64 = torch.float64
+
+        def buf(name: str, value) -> None:
+            self.register_buffer(name, torch.as_tensor(value, dtype=f64).clone())
+
+        axis, anchor, R0 = data["axis"], data["anchor"], data["fixed_R"]
+        K = np.stack([_skew(a) for a in axis])
+        # Local rotation R0 Rot(axis, q) = R0 + sin q (R0 K) + (1 - cos q) (R0 K^2);
+        # the anchor offset R0 (r - Rot r) = -sin q (R0 K r) - (1 - cos q) (R0 K^2 r).
+        RK, RKK = R0 @ K, R0 @ K @ K
+        buf("_R0", R0)
+        buf("_RK", RK)
+        buf("_RKK", RKK)
+        buf("_p0", data["fixed_p"])
+        buf("_pK", np.einsum("kij,kj->ki", RK, anchor))
+        buf("_pKK", np.einsum("kij,kj->ki", RKK, anchor))
+        buf("_axis", axis)
+        buf("_anchor", anchor)
+        buf("_mass", data["mass"])
+        buf("_com", data["com"])
+        buf("_inertia_com", data["inertia_com"])
+        buf("_armature", np.diag(data["armature"]))
+        buf("_base_R", data["base_R"])
+        buf("_base_p", data["base_p"])
+        buf("_base_acc", -data["gravity"])
+        upper = np.triu(np.ones((self.nv, self.nv), dtype=bool))
+        self.register_buffer("_upper", torch.as_tensor(upper))
+
+    def _consts(self, ref: torch.Tensor) -> dict[str, torch.Tensor]:
+        names = (
+            "_R0 _RK _RKK _p0 _pK _pKK _axis _anchor _mass _com _inertia_com "
+            "_armature _base_R _base_p _base_acc"
+        ).split()
+        if ref.dtype == self._R0.dtype and ref.device == self._R0.device:
+            return {n: getattr(self, n) for n in names}
+        return {n: getattr(self, n).to(dtype=ref.dtype, device=ref.device) for n in names}
+
+    def forward_kinematics(
+        self, q: torch.Tensor, *, _consts: dict | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """World pose of every link frame.
+
+        Args:
+            q: `(..., nv)` joint angles.
+
+        Returns:
+            ``(R, p)``: rotations `(..., nv, 3, 3)` and origins `(..., nv, 3)`
+            of the link frames (link ``k`` is the body of joint ``k``).
+        """
+        c = self._consts(q) if _consts is None else _consts
+        s, co = torch.sin(q), 1.0 - torch.cos(q)
+        s4, co4 = s[..., None, None], co[..., None, None]
+        R_loc = c["_R0"] + s4 * c["_RK"] + co4 * c["_RKK"]  # (..., nv, 3, 3)
+        p_loc = c["_p0"] - s[..., None] * c["_pK"] - co[..., None] * c["_pKK"]
+        R_par, p_par = c["_base_R"], c["_base_p"]
+        Rs, ps = [], []
+        for k in range(self.nv):
+            p_par = p_par + _matvec(R_par, p_loc[..., k, :])
+            R_par = R_par @ R_loc[..., k, :, :]
+            Rs.append(R_par)
+            ps.append(p_par)
+        batch = q.shape[:-1]
+        R = torch.stack([r.expand(*batch, 3, 3) for r in Rs], dim=-3)
+        p = torch.stack([x.expand(*batch, 3) for x in ps], dim=-2)
+        return R, p
+
+    def _spatial(self, q: torch.Tensor, c: dict) -> tuple[torch.Tensor, ...]:
+        """Joint motion subspaces and link inertias, world coordinates at the origin."""
+        R, p = self.forward_kinematics(q, _consts=c)
+        z = _matvec(R, c["_axis"])  # joint axes (..., nv, 3)
+        o = p + _matvec(R, c["_anchor"])  # points on the axes
+        v = _cross(o, z)  # linear part of the unit joint twist at the origin
+        com = p + _matvec(R, c["_com"])
+        m = c["_mass"]
+        h = m[:, None] * com  # first moments
+        Ic = R @ c["_inertia_com"] @ R.transpose(-1, -2)
+        cc = (com * com).sum(-1)[..., None, None]
+        eye = torch.eye(3, dtype=q.dtype, device=q.device)
+        I_O = Ic + m[:, None, None] * (cc * eye - com.unsqueeze(-1) * com.unsqueeze(-2))
+        return z, v, m, h, I_O
+
+    def _mass_matrix(self, z, v, m, h, I_O, c) -> torch.Tensor:
+        mC = _suffix_sum(m, 0)
+        hC = _suffix_sum(h, -2)
+        IC = _suffix_sum(I_O, -3)
+        n = _matvec(IC, z) + _cross(hC, v)  # composite-body force of joint i's twist
+        f = mC[:, None] * v - _cross(hC, z)
+        P = z @ n.transpose(-1, -2) + v @ f.transpose(-1, -2)  # P[j, i] = S_j . F_i
+        return torch.where(self._upper, P, P.transpose(-1, -2)) + c["_armature"]
+
+    def _bias(self, z, v, m, h, I_O, qd, c) -> torch.Tensor:
+        w_j, v_j = z * qd[..., None], v * qd[..., None]
+        w = w_j.cumsum(-2)  # link angular velocities
+        vo = v_j.cumsum(-2)  # link linear velocities at the origin
+        # Spatial accelerations with q'' = 0: the base accelerates against gravity
+        # and each joint twist moves with its link (d/dt S_j = V_j x S_j).
+        alpha = _cross(w, w_j).cumsum(-2)
+        acc = (_cross(w, v_j) + _cross(vo, w_j)).cumsum(-2) + c["_base_acc"]
+        mm = m[:, None]
+        n_mom = _matvec(I_O, w) + _cross(h, vo)
+        f_mom = mm * vo - _cross(h, w)
+        n = _matvec(I_O, alpha) + _cross(h, acc) + _cross(w, n_mom) + _cross(vo, f_mom)
+        f = mm * acc - _cross(h, alpha) + _cross(w, f_mom)
+        N, F = _suffix_sum(n, -2), _suffix_sum(f, -2)
+        return (z * N).sum(-1) + (v * F).sum(-1)
+
+    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
+        """Joint-space inertia ``M(q)`` with armature: `(..., nv)` -> `(..., nv, nv)`."""
+        c = self._consts(q)
+        z, v, m, h, I_O = self._spatial(q, c)
+        return self._mass_matrix(z, v, m, h, I_O, c)
+
+    def bias(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """``C(q, q') q' + G(q)`` (MuJoCo's ``qfrc_bias``): `(..., nv)` -> `(..., nv)`."""
+        q, qd = torch.broadcast_tensors(q, qd)
+        c = self._consts(q)
+        z, v, m, h, I_O = self._spatial(q, c)
+        return self._bias(z, v, m, h, I_O, qd, c)
+
+    def mass_matrix_and_bias(
+        self, q: torch.Tensor, qd: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(M(q), C(q, q') q' + G(q))`` sharing one kinematics pass.
+
+        Returns:
+            `(..., nv, nv)` and `(..., nv)`.
+        """
+        q, qd = torch.broadcast_tensors(q, qd)
+        c = self._consts(q)
+        z, v, m, h, I_O = self._spatial(q, c)
+        return self._mass_matrix(z, v, m, h, I_O, c), self._bias(z, v, m, h, I_O, qd, c)

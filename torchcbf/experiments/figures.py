@@ -1,0 +1,128 @@
+"""Figures of the Franka reproduction (the paper's Figs. 1–3), written as PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg", force=False)
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _style(label: str) -> dict:
+    if label == "nominal":
+        return {"color": "0.5", "ls": ":", "lw": 1.2}
+    if label == "hocbf":
+        return {"color": "tab:red", "lw": 1.5}
+    if label == "gp-rhocbf":
+        return {"color": "tab:purple", "lw": 1.5}
+    if label == "gp-hocbf":
+        return {"color": "tab:orange", "lw": 1.2}
+    if label == "issf-hocbf":
+        return {"color": "tab:brown", "lw": 1.2}
+    if "bounded" in label:
+        return {"color": "tab:green", "lw": 1.8}
+    if label == "gp-p-hocbf lam=0":
+        return {"color": "tab:blue", "lw": 1.8}
+    if "as printed" in label:
+        return {"color": "k", "lw": 1.2, "ls": "--"}
+    return {"lw": 0.9, "alpha": 0.7}
+
+
+def _main_labels(labels: list[str]) -> list[str]:
+    """Methods shown in the overview figures (the sweeps go to their own panel)."""
+    return [lab for lab in labels if " s=" not in lab]
+
+
+def trajectory_figure(t, ee, labels, center, radius, path: Path) -> None:
+    """End-effector paths in the x–z and x–y planes with the obstacle."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    for ax, (i, j, names) in zip(axes, ((0, 2, "xz"), (0, 1, "xy"))):
+        for k, lab in enumerate(labels):
+            if lab not in _main_labels(labels):
+                continue
+            ax.plot(ee[:, k, i], ee[:, k, j], label=lab, **_style(lab))
+        ax.add_patch(plt.Circle((center[i], center[j]), radius, color="tab:red", alpha=0.35))
+        ax.plot(center[i], center[j], "x", color="tab:red")
+        ax.set_xlabel(f"{names[0]} (m)")
+        ax.set_ylabel(f"{names[1]} (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0].set_title("TCP path, x–z plane")
+    axes[1].set_title("TCP path, x–y plane (obstacle r = 2 cm)")
+    axes[1].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def h_figure(t, h, labels, path: Path) -> None:
+    """``h(q(t))`` per method, with ``h = 0``; sweeps in a second panel."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
+    main = _main_labels(labels)
+    for k, lab in enumerate(labels):
+        ax = axes[0] if lab in main else axes[1]
+        ax.plot(t, h[:, k], label=lab, **(_style(lab) if lab in main else {"lw": 1.0}))
+    for ax, title in zip(axes, ("methods", "λ sweeps (shrink order s)")):
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("h(q) (m²)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    # Zoom so that the crossing of h = 0 is visible.
+    lo = min(float(np.nanmin(h)), -0.002)
+    for ax in axes:
+        ax.set_ylim(lo * 1.3, float(np.nanmax(h)) * 1.05)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def h_hstar_figure(t, h, h_star, labels, chosen, path: Path) -> None:
+    """``h`` and ``h*`` of the chosen methods (the paper's Fig. 2)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.4))
+    for lab in chosen:
+        k = labels.index(lab)
+        style = _style(lab)
+        ax.plot(t, h[:, k], label=f"h, {lab}", **style)
+        ax.plot(t, h_star[:, k], label=f"h*, {lab}", **{**style, "ls": "--"})
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("m²")
+    ax.set_title("original h and shrunk h* = h − γ₁(h, η̄²)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def torque_figure(t, u, u_unboxed, labels, limit, infeasible, path: Path, joint: int = 1) -> None:
+    """Joint-``joint+1`` torque per method with its bound; dots mark infeasible steps."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4), sharey=False)
+    main = _main_labels(labels)
+    for k, lab in enumerate(labels):
+        if lab not in main:
+            continue
+        style = _style(lab)
+        axes[0].plot(t, u[:, k, joint], label=lab, **style)
+        req = np.where(np.abs(u_unboxed[:, k, joint]) < 1e4, u_unboxed[:, k, joint], np.nan)
+        axes[1].plot(t, req, label=lab, **style)
+        bad = infeasible[:, k]
+        if bad.any():
+            axes[0].plot(t[bad], u[bad, k, joint], ".", ms=2, color=style.get("color", "k"))
+    for ax in axes:
+        ax.axhline(limit, color="k", ls="--", lw=0.8)
+        ax.axhline(-limit, color="k", ls="--", lw=0.8)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"u{joint + 1} (Nm)")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"joint {joint + 1} torque from the QP (box enforced; dots: infeasible)")
+    axes[1].set_title("same QP without the torque box (what the row asks for)")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -1,0 +1,308 @@
+"""The paper's Franka experiment, end to end.
+
+Pipeline: collect disturbance data in MuJoCo with perturbed references →
+fit the GP (fixed ``l``, ``σ_v``; RKHS bound estimated from data) → ``η̄_D``
+over the visited region → run every method as one batch of environments with
+the disturbance on → metrics, figures. Each step is a function so the
+notebook can walk through them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from tqdm.auto import tqdm
+
+from torchcbf.barriers import (
+    GPHOCBF,
+    GPPHOCBF,
+    GPRHOCBF,
+    HOCBF,
+    BoundedExpEpsilon,
+    ConstantEpsilon,
+    ExpEpsilon,
+    ISSfHOCBF,
+    SphereBarrier,
+)
+from torchcbf.experiments.config import FrankaScenario, MethodSpec
+from torchcbf.filter import SafetyFilter
+from torchcbf.gp import DisturbanceDataset, DisturbanceGP, estimate_rkhs_bound, subsample
+from torchcbf.gp.data import disturbance_targets
+from torchcbf.qp import solve_cbf_qp
+from torchcbf.robots import Panda
+from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference, SimLog
+
+# States between region samples when forming η̄_D and checking the bound.
+_REGION_STRIDE = 5
+
+
+def reference(config: FrankaScenario, q_target: torch.Tensor | None = None) -> QuinticReference:
+    """The scenario's quintic reference (optionally with perturbed targets `(N, 7)`)."""
+    q0 = torch.tensor(config.q0, dtype=torch.float64)
+    q_mid = torch.tensor(config.q_mid, dtype=torch.float64)
+    return QuinticReference(
+        q0,
+        q_mid if q_target is None else q_target,
+        config.duration,
+        overshoot=config.overshoot,
+    )
+
+
+def true_disturbance(panda: Panda, x: torch.Tensor, scale: float) -> torch.Tensor:
+    """The acceleration-level disturbance ``δ = −M⁻¹ · scale · (C q' + G)`` `(..., 7)`."""
+    q, qd = panda.split_state(x)
+    M = panda.mass_matrix(q)
+    tau_d = scale * panda.bias(q, qd)
+    return -torch.linalg.solve(M, tau_d.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class GPData:
+    """Disturbance data and the visited region they came from."""
+
+    dataset: DisturbanceDataset
+    region: torch.Tensor  # (K, 14) states visited by the collection rollouts
+    n_transitions: int
+
+
+def collect_gp_data(
+    config: FrankaScenario, panda: Panda, *, progress: bool = True
+) -> GPData:
+    """Roll out the uncompensated nominal with perturbed references, disturbance on.
+
+    Environment 0 follows the scenario reference; the others aim at
+    ``q_mid + N(0, collection_target_std²)`` with overshoots drawn uniformly from
+    ``collection_overshoot_range`` so the data cover the region around the task
+    path, including where a safety filter makes the arm back off. Targets are
+    ``y = (q'_{k+1} − q'_k)/dt − [f + g u]`` on the D-rows plus uniform noise in
+    ``[−σ_v, σ_v]``; ``M`` points are chosen by farthest-point sampling.
+    """
+    gen = torch.Generator().manual_seed(config.seed)
+    n = config.collection_envs
+    q0 = torch.tensor(config.q0, dtype=torch.float64)
+    q_mid = torch.tensor(config.q_mid, dtype=torch.float64)
+    noise = config.collection_target_std * torch.randn(n, 7, generator=gen, dtype=torch.float64)
+    noise[0] = 0.0
+    lo, hi = config.collection_overshoot_range
+    overshoot = lo + (hi - lo) * torch.rand(n, 1, generator=gen, dtype=torch.float64)
+    overshoot[0] = config.overshoot
+    # Fold each overshoot into its target: q0 + a s (q_t − q0) with a = 1.
+    q_target = q0 + overshoot * (q_mid + noise - q0)
+    ref = QuinticReference(q0, q_target, config.duration, overshoot=1.0)
+    nominal = ComputedTorquePD(panda, ref, kp=config.kp, kd=config.kd)
+    loop = MujocoLoop(panda, n, disturbance_scale=config.disturbance_scale)
+    log = loop.run(nominal, config.duration, progress=progress)
+    x, u, x_next = log.transitions()
+    data = disturbance_targets(
+        x, u, x_next, log.dt, panda, noise_bound=config.noise_bound, seed=config.seed
+    )
+    xs, ys = subsample(data.x, data.y, config.gp_points, method="farthest", seed=config.seed)
+    dataset = DisturbanceDataset(x=xs, y=ys, noise_bound=config.noise_bound)
+    region = log.states()[::_REGION_STRIDE][log.valid()[::_REGION_STRIDE]]
+    return GPData(dataset=dataset, region=region, n_transitions=int(x.shape[0]))
+
+
+def fit_gp(config: FrankaScenario, dataset: DisturbanceDataset) -> DisturbanceGP:
+    """The GP with fixed ``l``, ``σ_v``; ``B`` given or estimated from the data."""
+    if config.rkhs_bound is not None:
+        B = config.rkhs_bound
+    else:
+        B = estimate_rkhs_bound(
+            dataset.x,
+            dataset.y,
+            lengthscale=config.lengthscale,
+            noise_bound=config.noise_bound,
+            safety_factor=config.rkhs_safety_factor,
+            seed=config.seed,
+        )
+    return DisturbanceGP(
+        dataset.x,
+        dataset.y,
+        lengthscale=config.lengthscale,
+        noise_bound=config.noise_bound,
+        rkhs_bound=B,
+    )
+
+
+def build_filter(
+    spec: MethodSpec,
+    config: FrankaScenario,
+    panda: Panda,
+    gp: DisturbanceGP,
+    eta_bar: float,
+) -> SafetyFilter | None:
+    """The safety filter of one method (``None`` for the unfiltered nominal)."""
+    if spec.kind == "nominal":
+        return None
+    h = SphereBarrier(panda, config.obstacle_center, config.obstacle_radius)
+    alphas = config.alphas
+    if spec.kind == "hocbf":
+        cbf = HOCBF(h, panda, alphas=alphas)
+    elif spec.kind == "gp-hocbf":
+        cbf = GPHOCBF(h, panda, gp, alphas=alphas)
+    elif spec.kind == "gp-rhocbf":
+        cbf = GPRHOCBF(h, panda, gp, alphas=alphas, eta_bar=eta_bar)
+    elif spec.kind == "issf-hocbf":
+        cbf = ISSfHOCBF(
+            h, panda, gp, alphas=alphas, eta_bar=eta_bar, epsilon=ConstantEpsilon(config.eps0)
+        )
+    else:
+        if spec.epsilon == "bounded-exp":
+            eps = BoundedExpEpsilon(config.eps0, spec.lam, spec.eps_min)
+        else:
+            eps = ExpEpsilon(config.eps0, spec.lam)
+        cbf = GPPHOCBF(
+            h,
+            panda,
+            gp,
+            alphas=alphas,
+            eta_bar=eta_bar,
+            epsilon=eps,
+            shrink_order=1 if spec.shrink_order is None else spec.shrink_order,
+        )
+    limits = panda.torque_limits * config.torque_scale
+    return SafetyFilter([cbf], u_min=-limits, u_max=limits)
+
+
+class BatchedMethods:
+    """Controller ``(t, x) -> (u, extras)`` running one method per environment.
+
+    All environments share the nominal (computed-torque PD with the GP mean);
+    environment ``i`` is filtered by ``filters[i]`` (``None``: unfiltered).
+    Extras per step: ``h``, ``h_star``, ``feasible``, ``slack`` and
+    ``u_unboxed``, the input the same QP asks for without the torque box (the
+    torque a method needs, which the box then hides).
+    """
+
+    def __init__(self, panda: Panda, nominal, filters: list, h: SphereBarrier) -> None:
+        self.panda = panda
+        self.nominal = nominal
+        self.filters = filters
+        self.h = h
+        self.filter_seconds = [0.0] * len(filters)
+        self.calls = 0
+
+    def __call__(self, t: float, x: torch.Tensor):
+        u_nom = self.nominal(t, x)
+        n = x.shape[0]
+        u = u_nom.clone()
+        h = self.h(x)
+        extras = {
+            "h_star": h.clone(),
+            "feasible": torch.ones(n, dtype=torch.float64),
+            "slack": torch.zeros(n, dtype=torch.float64),
+            "u_unboxed": u_nom.clone(),
+            "u_nom": u_nom.clone(),
+        }
+        for i, filt in enumerate(self.filters):
+            if filt is None:
+                continue
+            start = time.perf_counter()
+            ui, info = filt(x[i : i + 1], u_nom[i : i + 1])
+            self.filter_seconds[i] += time.perf_counter() - start
+            u[i] = ui[0]
+            extras["feasible"][i] = float(info.feasible[0])
+            extras["slack"][i] = info.slack[0]
+            extras["h_star"][i] = info.diag[0]["h_star"][0]
+            free = solve_cbf_qp(u_nom[i : i + 1], info.A, info.b, -1e12, 1e12)
+            extras["u_unboxed"][i] = free.u[0]
+        extras["h"] = h
+        self.calls += 1
+        return u.detach(), {k: v.detach() for k, v in extras.items()}
+
+
+def run_methods(
+    config: FrankaScenario,
+    panda: Panda,
+    gp: DisturbanceGP,
+    eta_bar: float,
+    *,
+    progress: bool = True,
+) -> tuple[SimLog, BatchedMethods]:
+    """Run every method of ``config.methods`` as one batch of environments."""
+    filters = [build_filter(m, config, panda, gp, eta_bar) for m in config.methods]
+    nominal = ComputedTorquePD(
+        panda, reference(config), kp=config.kp, kd=config.kd, disturbance_model=gp
+    )
+    h = SphereBarrier(panda, config.obstacle_center, config.obstacle_radius)
+    controller = BatchedMethods(panda, nominal, filters, h)
+    loop = MujocoLoop(panda, len(filters), disturbance_scale=config.disturbance_scale)
+    q0 = torch.tensor(config.q0, dtype=torch.float64)
+    with torch.no_grad():
+        log = loop.run(controller, config.horizon, q0=q0, progress=progress)
+    return log, controller
+
+
+def gp_bound_check(
+    panda: Panda, gp: DisturbanceGP, x: torch.Tensor, scale: float, eta_bar: float
+) -> dict:
+    """Where along states ``x`` `(K, 14)` the GP error exceeds η(x) and η̄."""
+    with torch.no_grad():
+        err = (gp.mean(x) - true_disturbance(panda, x, scale)).norm(dim=-1)
+        eta = gp.error_bound(x)
+    return {
+        "states_checked": int(x.shape[0]),
+        "bound_violation_fraction": float((err > eta).double().mean()),
+        "eta_bar_violation_fraction": float((err > eta_bar).double().mean()),
+        "outside_region_fraction": float((eta > eta_bar).double().mean()),
+        "max_error": float(err.max()),
+        "max_error_over_eta": float((err / eta).max()),
+    }
+
+
+def method_metrics(
+    config: FrankaScenario,
+    panda: Panda,
+    log: SimLog,
+    controller: BatchedMethods,
+) -> dict:
+    """Per-method metrics from a :func:`run_methods` log."""
+    center = torch.tensor(config.obstacle_center, dtype=torch.float64)
+    limits = panda.torque_limits * config.torque_scale
+    ref = reference(config)
+    q_d, _, _ = ref(log.t)
+    h = log.extras["h"]
+    out = {}
+    for i, spec in enumerate(config.methods):
+        feasible = log.extras["feasible"][:, i] > 0.5
+        infeasible_steps = int((~feasible).sum())
+        u_req = log.extras["u_unboxed"][:, i]
+        u_box = log.u_cmd[:, i]
+        first_infeasible = int(torch.nonzero(~feasible)[0, 0]) if infeasible_steps else None
+        err = log.q[:, i] - q_d
+        out[spec.label] = {
+            "kind": spec.kind,
+            "lam": spec.lam,
+            "shrink_order": spec.shrink_order,
+            "epsilon": spec.epsilon if spec.kind in ("gp-p-hocbf",) else None,
+            "min_h": float(h[:, i].min()),
+            "min_h_star": float(log.extras["h_star"][:, i].min()),
+            "min_distance": float((log.ee[:, i] - center).norm(dim=-1).min()),
+            "violation_steps": int((h[:, i] < 0).sum()),
+            "infeasible_steps": infeasible_steps,
+            "first_infeasible_step": first_infeasible,
+            "max_slack": float(log.extras["slack"][:, i].max()),
+            "max_abs_torque": [float(v) for v in u_box.abs().max(dim=0).values],
+            "max_torque_ratio": float((u_box.abs() / limits).max()),
+            "max_abs_torque_unboxed": [
+                _finite_or_none(float(v)) for v in u_req.abs().max(dim=0).values
+            ],
+            "max_torque_ratio_unboxed": _finite_or_none(float((u_req.abs() / limits).max())),
+            "clipped_steps": int(log.clipped[:, i].any(dim=-1).sum()),
+            "tracking_rmse": float(err.pow(2).mean().sqrt()),
+            "diverged": bool(log.diverged[i]),
+            "filter_ms_per_step": 1e3 * controller.filter_seconds[i] / max(controller.calls, 1),
+        }
+    return out
+
+
+def _finite_or_none(v: float):
+    return v if math.isfinite(v) and abs(v) < 1e9 else None
+
+
+def progress_bar(iterable, enabled: bool, **kwargs):
+    """tqdm when ``enabled``, else the iterable."""
+    return tqdm(iterable, **kwargs) if enabled else iterable

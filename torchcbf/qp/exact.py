@@ -1,0 +1,168 @@
+"""Exact dual solver for CBF-QPs with a few rows and a box.
+
+For one row, ``u(ν) = clip(u_nom + ν a, lb, ub)`` and ``φ(ν) = aᵀu(ν) − b`` is
+piecewise linear and nondecreasing on ``ν ≥ 0``: sorting its ``2s`` breakpoints
+gives the root exactly. For ``r`` rows, dual coordinate ascent (each step the
+one-row root) finds the active set, a primal-dual active-set step and a KKT
+certificate make it exact. The answer is then recomputed by the closed form on
+that active set, so autograd gives the exact gradients.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchcbf.qp import _common as C
+
+_SWEEPS_PER_ROUND = 5
+_MAX_ROUNDS = 16
+_PDAS_STEPS = 3
+
+
+@torch.no_grad()
+def row_root(c, a, b, lb, ub) -> torch.Tensor:
+    """Smallest ``ν ≥ 0`` with ``aᵀ clip(c + ν a, lb, ub) ≥ b``, `N`.
+
+    ``c, a, lb, ub`` `N x s`, ``b`` `N`. Where no such ``ν`` exists (the row
+    cannot be met in the box) the last breakpoint is returned.
+    """
+    nz = a != 0
+    a_safe = torch.where(nz, a, torch.ones_like(a))
+    bp = torch.cat([(lb - c) / a_safe, (ub - c) / a_safe], -1)
+    bp = torch.where(torch.cat([nz, nz], -1), bp, torch.zeros_like(bp)).clamp(min=0.0)
+    bp = torch.cat([bp.new_zeros(bp.shape[0], 1), bp], -1).sort(-1).values
+    w = c.unsqueeze(-2) + bp.unsqueeze(-1) * a.unsqueeze(-2)
+    phi = (a.unsqueeze(-2) * C.clip(w, lb.unsqueeze(-2), ub.unsqueeze(-2))).sum(-1)
+    phi = phi - b.unsqueeze(-1)
+    K = bp.shape[-1]
+    k = (phi < 0).sum(-1)
+    hi = k.clamp(max=K - 1).unsqueeze(-1)
+    lo = (k - 1).clamp(min=0).unsqueeze(-1)
+    nu_lo, nu_hi = bp.gather(-1, lo).squeeze(-1), bp.gather(-1, hi).squeeze(-1)
+    phi_lo, phi_hi = phi.gather(-1, lo).squeeze(-1), phi.gather(-1, hi).squeeze(-1)
+    denom = phi_hi - phi_lo
+    t = torch.where(denom > 0, -phi_lo / torch.where(denom > 0, denom, 1.0), 0.0)
+    nu = nu_lo + t.clamp(0.0, 1.0) * (nu_hi - nu_lo)
+    return torch.where(k == 0, torch.zeros_like(nu), nu)
+
+
+@torch.no_grad()
+def _coordinate_sweeps(z_nom, A, b, lb, ub, nu, sweeps):
+    """Dual coordinate ascent: each row's multiplier set to its one-row root."""
+    nu = nu.clone()
+    for _ in range(sweeps):
+        for i in range(A.shape[1]):
+            a = A[:, i]
+            c = z_nom + C.rmatvec(A, nu) - a * nu[:, i : i + 1]
+            nu[:, i] = row_root(c, a, b[:, i], lb, ub)
+    return nu
+
+
+@torch.no_grad()
+def find_active_set(z_nom, A, b, lb, ub, tol):
+    """Active set ``(rows, free, at_upper, ν)`` and a certified mask, `N`.
+
+    One row: the breakpoint root. Several rows: rounds of coordinate sweeps,
+    each followed by primal-dual active-set steps, until every element is
+    certified or the rounds run out.
+    """
+    N, r, _ = A.shape
+    if r == 1:
+        nu = row_root(z_nom, A[:, 0], b[:, 0], lb, ub).unsqueeze(-1)
+        rows, free, at_upper = C.sets_from_dual(z_nom, A, b, lb, ub, nu)
+        z, nu_cf, ok = C.closed_form(z_nom, A, b, lb, ub, rows, free, at_upper, nu)
+        good = C.certify(z, nu_cf, ok, z_nom, A, b, lb, ub, tol)
+        return (rows, free, at_upper, nu), good
+    nu = A.new_zeros(N, r)
+    best = C.sets_from_dual(z_nom, A, b, lb, ub, nu) + (nu,)
+    good = torch.zeros(N, dtype=torch.bool, device=A.device)
+    for _ in range(_MAX_ROUNDS):
+        nu = _coordinate_sweeps(z_nom, A, b, lb, ub, nu, _SWEEPS_PER_ROUND)
+        cand = nu
+        for _ in range(_PDAS_STEPS):
+            rows, free, at_upper = C.sets_from_dual(z_nom, A, b, lb, ub, cand)
+            z, nu_cf, ok = C.closed_form(
+                z_nom, A, b, lb, ub, rows, free, at_upper, cand
+            )
+            new = C.certify(z, nu_cf, ok, z_nom, A, b, lb, ub, tol) & ~good
+            if bool(new.any()):
+                best = tuple(
+                    torch.where(new.view(-1, *([1] * (x.dim() - 1))), y, x)
+                    for x, y in zip(best, (rows, free, at_upper, cand), strict=True)
+                )
+                good = good | new
+            cand = torch.where(ok.unsqueeze(-1), nu_cf, cand)
+        if bool(good.all()):
+            break
+    return best, good
+
+
+def solve_plain(z_nom, A, b, lb, ub, tol):
+    """Exact solution of feasible problems, differentiable; ``(z, certified)``."""
+    (rows, free, at_upper, nu), good = find_active_set(
+        z_nom.detach(), A.detach(), b.detach(), lb.detach(), ub.detach(), tol
+    )
+    z, _, _ = C.closed_form(z_nom, A, b, lb, ub, rows, free, at_upper, nu)
+    return z, good
+
+
+def solve_exact(u_nom, A, b, lb, ub, *, rho: float) -> C.FlatResult:
+    """Exact backend on a flat batch of active problems (any ``r ≥ 1``).
+
+    Feasibility: one row in closed form (``max_box aᵀu ≥ b``); several rows
+    from the hard solve's certificate, else a Farkas certificate read off the
+    relaxed solution. Infeasible elements get the relaxed solution. Elements
+    the dual method cannot certify go to qpth (checked there).
+    """
+    N, r, s = A.shape
+    tol = C.KKT_TOL * C.problem_scale(u_nom, A, b, lb, ub)
+    u = u_nom.new_zeros(N, s)
+    feasible = torch.ones(N, dtype=torch.bool, device=A.device)
+    reliable = torch.ones(N, dtype=torch.bool, device=A.device)
+    stats = {"n": N, "n_infeasible": 0, "n_uncertified": 0, "n_to_qpth": 0}
+    with torch.no_grad():
+        margin_rows = b - C.box_max(A, lb, ub)
+        feas_tol = (C.FEAS_TOL / C.KKT_TOL) * tol
+        row_infeasible = (margin_rows > feas_tol.unsqueeze(-1)).any(-1)
+    hard = torch.nonzero(~row_infeasible).squeeze(-1)
+    todo_relaxed = row_infeasible.clone()
+    if hard.numel():
+        idx = (hard,)
+        z, good = solve_plain(u_nom[idx], A[idx], b[idx], lb[idx], ub[idx], tol[idx])
+        u = u.index_put(idx, z)
+        bad = hard[~good]
+        if bad.numel():
+            # jointly infeasible, or not certified: decide on the relaxed problem
+            todo_relaxed[bad] = True
+    rel = torch.nonzero(todo_relaxed).squeeze(-1)
+    if rel.numel():
+        idx = (rel,)
+        aug = C.augment(u_nom[idx], A[idx], b[idx], lb[idx], ub[idx], rho)
+        z, good = solve_plain(*aug, C.KKT_TOL * C.problem_scale(*aug))
+        with torch.no_grad():
+            sigma = z[:, s:] * rho**-0.5
+            infeasible = C.farkas_margin(sigma, A[idx], b[idx], lb[idx], ub[idx]) > (
+                C.FEAS_TOL * tol[idx] / C.KKT_TOL
+            )
+            infeasible = infeasible | row_infeasible[rel]
+        use = rel[infeasible]
+        if use.numel():
+            u = u.index_put((use,), z[infeasible, :s])
+            feasible[use] = False
+            reliable[use] = good[infeasible]
+        stats["n_infeasible"] = int(use.numel())
+        stuck = rel[~infeasible]
+        stats["n_uncertified"] = int(stuck.numel())
+        if stuck.numel():
+            from torchcbf.qp.qpth_backend import solve_qpth
+
+            i = (stuck,)
+            sub = solve_qpth(
+                u_nom[i], A[i], b[i], lb[i], ub[i], rho=rho, fallback_exact=False
+            )
+            u = u.index_put(i, sub.u)
+            feasible[stuck] = sub.feasible
+            reliable[stuck] = sub.reliable
+            stats["n_to_qpth"] = int(stuck.numel())
+    stats["n_unreliable"] = int((~reliable).sum())
+    return C.FlatResult(u, feasible, reliable, stats)

@@ -1,0 +1,125 @@
+"""General differentiable backend: qpth's batched interior point, checked.
+
+qpth solves ``min ½zᵀQz + pᵀz  s.t.  Gz ≤ h`` for the whole batch at once and
+reports no status (see ``facts/qp.md``), so this module: solves in float64 with
+every tensor expanded to the batch; decides feasibility first and solves
+feasible and infeasible (relaxed) members in separate calls; then certifies
+each answer (active set read off ``z``, closed form, KKT test, agreement with
+``z``) and re-solves the elements that fail, alone, then with the exact solver.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+
+from torchcbf.errors import NumericalWarning
+from torchcbf.qp import _common as C
+
+ID_TOL = 1e-7  # active-set identification from a qpth point (× problem scale)
+AGREE_TOL = 1e-7  # qpth point vs its certified polish (× problem scale)
+
+
+def _qpth(z_nom, A, b, lb, ub) -> torch.Tensor:
+    """One qpth call on `N` problems ``min ½‖z − z_nom‖², A z ≥ b, box``."""
+    from qpth.qp import QPFunction
+
+    N, _, n = A.shape
+    eye = torch.eye(n, dtype=A.dtype, device=A.device).expand(N, n, n)
+    G = torch.cat([-A, eye, -eye], 1)
+    h = torch.cat([-b, ub, -lb], 1)
+    empty = torch.empty(0, dtype=A.dtype, device=A.device)
+    fn = QPFunction(verbose=-1)
+    return fn(eye.contiguous(), -z_nom, G, h, empty, empty)
+
+
+@torch.no_grad()
+def _check(z, z_nom, A, b, lb, ub):
+    """Elements whose qpth answer is certified optimal within tolerance, `N`."""
+    scale = C.problem_scale(z_nom, A, b, lb, ub)
+    rows, free, at_upper = C.sets_from_primal(z, A, b, lb, ub, ID_TOL * scale)
+    zp, nu, ok = C.closed_form(z_nom, A, b, lb, ub, rows, free, at_upper)
+    good = C.certify(zp, nu, ok, z_nom, A, b, lb, ub, C.KKT_TOL * scale)
+    return good & ((z - zp).abs().amax(-1) <= AGREE_TOL * scale)
+
+
+def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool):
+    """qpth on a batch, then the check; returns ``(z, reliable)``."""
+    z = _qpth(z_nom, A, b, lb, ub)
+    good = _check(z.detach(), z_nom.detach(), A.detach(), b.detach(), lb, ub)
+    bad = torch.nonzero(~good).squeeze(-1)
+    stats["n_qpth"] += z.shape[0]
+    stats["n_check_failed"] += int(bad.numel())
+    reliable = good.clone()
+    for j in bad.tolist():  # rare: a Python loop over the failures only
+        i = slice(j, j + 1)
+        zj = _qpth(z_nom[i], A[i], b[i], lb[i], ub[i])
+        if bool(_check(zj.detach(), z_nom[i], A[i], b[i], lb[i], ub[i])):
+            stats["n_fixed_by_retry"] += 1
+        elif fallback_exact:
+            from torchcbf.qp.exact import solve_plain
+
+            scale = C.problem_scale(z_nom[i], A[i], b[i], lb[i], ub[i])
+            ze, ok = solve_plain(z_nom[i], A[i], b[i], lb[i], ub[i], C.KKT_TOL * scale)
+            if not bool(ok):
+                continue
+            zj = ze
+            stats["n_fixed_by_exact"] += 1
+        else:
+            continue
+        z = z.index_put((torch.tensor([j], device=z.device),), zj)
+        reliable[j] = True
+    return z, reliable
+
+
+def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
+    """qpth backend on a flat batch of active problems.
+
+    Feasibility: one row in closed form; several rows by a Farkas certificate
+    read off a first, relaxed qpth solve (always feasible, so it cannot spoil
+    the batch). Feasible members are then solved hard, in their own call.
+    """
+    N, r, s = A.shape
+    stats = {"n_qpth": 0, "n_check_failed": 0, "n_fixed_by_retry": 0}
+    stats["n_fixed_by_exact"] = 0
+    scale = C.problem_scale(u_nom, A, b, lb, ub)
+    feas_tol = C.FEAS_TOL * scale
+    with torch.no_grad():
+        infeasible = ((b - C.box_max(A, lb, ub)) > feas_tol.unsqueeze(-1)).any(-1)
+    u = u_nom.new_zeros(N, s)
+    reliable = torch.ones(N, dtype=torch.bool, device=A.device)
+    relaxed = None
+    if r > 1:
+        aug = C.augment(u_nom, A, b, lb, ub, rho)
+        z, rel_ok = _solve_checked(*aug, stats, fallback_exact)
+        with torch.no_grad():
+            sigma = z.detach()[:, s:] * rho**-0.5
+            infeasible |= C.farkas_margin(sigma, A, b, lb, ub) > feas_tol
+        relaxed = (z[:, :s], rel_ok)
+    hard = torch.nonzero(~infeasible).squeeze(-1)
+    if hard.numel():
+        i = (hard,)
+        z, ok = _solve_checked(u_nom[i], A[i], b[i], lb[i], ub[i], stats, fallback_exact)
+        u = u.index_put(i, z)
+        reliable[hard] = ok
+    soft = torch.nonzero(infeasible).squeeze(-1)
+    if soft.numel():
+        i = (soft,)
+        if relaxed is not None:
+            u = u.index_put(i, relaxed[0][i])
+            reliable[soft] = relaxed[1][i]
+        else:
+            aug = C.augment(u_nom[i], A[i], b[i], lb[i], ub[i], rho)
+            z, ok = _solve_checked(*aug, stats, fallback_exact)
+            u = u.index_put(i, z[:, :s])
+            reliable[soft] = ok
+    stats["n_unreliable"] = int((~reliable).sum())
+    if stats["n_unreliable"]:
+        warnings.warn(
+            f"qpth returned {stats['n_unreliable']} of {N} QP solutions that fail the "
+            "KKT check even after re-solving; they are returned as they are",
+            NumericalWarning,
+            stacklevel=3,
+        )
+    return C.FlatResult(u, ~infeasible, reliable, stats)

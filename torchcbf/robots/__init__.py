@@ -1,0 +1,5 @@
+"""Robot models."""
+
+from torchcbf.robots.panda import Panda
+
+__all__ = ["Panda"]

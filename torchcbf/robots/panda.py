@@ -1,0 +1,272 @@
+"""The Franka Emika Panda as a control-affine system.
+
+State ``x = (q, q')`` in R^14, input the joint torques ``τ`` in R^7:
+
+    q'' = M(q)^{-1} (τ − C(q, q') q' − G(q)) + δ,
+
+so ``f = [q'; −M^{-1}(C q' + G)]``, ``g = [0; M^{-1}]`` and ``D = [0; I_7]``
+(``δ = −M^{-1} τ_d`` is the acceleration-level disturbance). ``M`` includes
+MuJoCo's armature. Dynamics come from :class:`~torchcbf.dynamics.RigidBodyDynamics`
+on the compiled MJCF, the end-effector position from a pytorch-kinematics
+chain built from the same file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytorch_kinematics as pk
+import pytorch_kinematics.transforms as pk_tf
+import torch
+
+from torchcbf._validation import check_finite, check_last_dim
+from torchcbf.dynamics.rigid_body import RigidBodyDynamics
+from torchcbf.errors import ModelError, ShapeError
+from torchcbf.systems.control_affine import ControlAffineSystem
+
+DEFAULT_MJCF = Path(__file__).with_name("panda.xml")
+
+
+def _build_kinematic_chain(path: Path, model: mujoco.MjModel) -> pk.Chain:
+    """A float64 pytorch-kinematics chain of the MJCF at ``path``.
+
+    ``build_chain_from_mjcf`` stores the frame offsets in float32 (an error of
+    ~1e-8 m); they are replaced by the float64 numbers of the compiled model
+    before the chain is rebuilt in float64.
+    """
+    try:
+        chain = pk.build_chain_from_mjcf(path.read_text())
+    except Exception as e:
+        raise ModelError(
+            f"pytorch_kinematics could not build a chain from `mjcf_path` {path} "
+            f"(mujoco {mujoco.__version__}; pytorch-kinematics 0.10 needs "
+            f"mujoco < 3.12): {type(e).__name__}: {e}"
+        ) from e
+    f64 = torch.float64
+    bodies = {model.body(b).name: b for b in range(model.nbody)}
+    sites = {model.site(s).name: s for s in range(model.nsite)}
+
+    def offset(pos, quat) -> pk_tf.Transform3d:
+        return pk_tf.Transform3d(
+            pos=torch.as_tensor(np.array(pos), dtype=f64),
+            rot=torch.as_tensor(np.array(quat), dtype=f64),
+            dtype=f64,
+        )
+
+    def visit(frame) -> None:
+        if frame.name in bodies:
+            b = bodies[frame.name]
+            frame.link.offset = offset(model.body_pos[b], model.body_quat[b])
+            if frame.joint.joint_type != "fixed":
+                j = int(model.body_jntadr[b])
+                axis = torch.as_tensor(np.array(model.jnt_axis[j]), dtype=f64)
+                frame.joint.axis = axis / axis.norm()
+                frame.joint.offset = pk_tf.Transform3d(
+                    pos=torch.as_tensor(np.array(model.jnt_pos[j]), dtype=f64),
+                    dtype=f64,
+                )
+        elif frame.name in sites:
+            s = sites[frame.name]
+            frame.link.offset = offset(model.site_pos[s], model.site_quat[s])
+        for child in frame.children:
+            visit(child)
+
+    root = chain.find_frame(model.body(0).name)
+    visit(root)
+    return pk.Chain(root, dtype=f64)
+
+
+class Panda(ControlAffineSystem):
+    """Franka Emika Panda: `n = 14` states, `s = 7` torques, `p = 7` disturbances.
+
+    Args:
+        mjcf_path: MJCF file; default the in-repo ``panda.xml``. Any 7-joint
+            serial hinge chain with torque actuators works.
+        ee_site: name of the MJCF site used as the end effector.
+        validate_inputs: check shapes and finiteness of every tensor argument
+            (turn off in hot loops once the inputs are known to be sound).
+
+    Attributes:
+        model: the compiled ``mujoco.MjModel``.
+        mjcf_path: resolved :class:`~pathlib.Path` of the MJCF.
+        ee_site: the end-effector site name.
+        rigid_body: the :class:`~torchcbf.dynamics.RigidBodyDynamics` module.
+        torque_limits, q_min, q_max: `(7,)` float64 buffers (``inf`` where the
+            MJCF sets no limit).
+
+    Raises:
+        ModelError: the file is missing or does not compile, the model is not
+            a 7-joint hinge chain, or ``ee_site`` is not one of its sites.
+    """
+
+    nq = 7
+
+    def __init__(
+        self,
+        mjcf_path: str | Path | None = None,
+        ee_site: str = "tcp",
+        *,
+        validate_inputs: bool = True,
+    ) -> None:
+        super().__init__(14, 7, 7)
+        path = DEFAULT_MJCF if mjcf_path is None else Path(mjcf_path)
+        if not path.is_file():
+            raise ModelError(f"`mjcf_path` {str(path)!r} does not exist or is not a file")
+        try:
+            model = mujoco.MjModel.from_xml_path(str(path))
+        except Exception as e:
+            raise ModelError(f"could not compile `mjcf_path` {str(path)!r}: {e}") from e
+        if model.nv != self.nq:
+            raise ModelError(
+                f"expected a model with {self.nq} joints at `mjcf_path` {str(path)!r}, "
+                f"got nv={model.nv}"
+            )
+        site_names = [model.site(s).name for s in range(model.nsite)]
+        if ee_site not in site_names:
+            raise ModelError(
+                f"`ee_site` {ee_site!r} is not a site of {path.name}; available sites: "
+                f"{site_names}"
+            )
+        self.model = model
+        self.mjcf_path = path.resolve()
+        self.ee_site = ee_site
+        self.validate_inputs = validate_inputs
+        self.rigid_body = RigidBodyDynamics(model)
+        self._chain = _build_kinematic_chain(self.mjcf_path, model)
+        self._ee_index = int(self._chain.frame_to_idx[ee_site])
+
+        f64 = torch.float64
+        limited = np.asarray(model.jnt_limited, dtype=bool)
+        rng = np.asarray(model.jnt_range, dtype=np.float64)
+        self.register_buffer(
+            "q_min", torch.as_tensor(np.where(limited, rng[:, 0], -np.inf), dtype=f64)
+        )
+        self.register_buffer(
+            "q_max", torch.as_tensor(np.where(limited, rng[:, 1], np.inf), dtype=f64)
+        )
+        self.register_buffer("torque_limits", torch.as_tensor(_torque_limits(model)))
+        D = torch.zeros(14, 7, dtype=f64)
+        D[7:] = torch.eye(7, dtype=f64)
+        self.register_buffer("_D", D)
+
+    # ----------------------------------------------------------------- checks
+    def _check(self, value: torch.Tensor, size: int, name: str) -> torch.Tensor:
+        if self.validate_inputs:
+            check_last_dim(value, size, name)
+            check_finite(value, name)
+        return value
+
+    # ------------------------------------------------------------------ state
+    def state(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """Stack ``x = [q; q']``: `(..., 7)`, `(..., 7)` -> `(..., 14)` (broadcast)."""
+        self._check(q, 7, "q")
+        self._check(qd, 7, "qd")
+        try:
+            q, qd = torch.broadcast_tensors(q, qd)
+        except RuntimeError as e:
+            raise ShapeError(
+                f"`q` {tuple(q.shape)} and `qd` {tuple(qd.shape)} do not broadcast"
+            ) from e
+        return torch.cat([q, qd], dim=-1)
+
+    def split_state(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(q, q')`` from ``x``: `(..., 14)` -> `(..., 7)`, `(..., 7)`."""
+        self._check(x, 14, "x")
+        return x[..., :7], x[..., 7:]
+
+    # --------------------------------------------------------------- dynamics
+    def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
+        """``M(q)`` including armature: `(..., 7)` -> `(..., 7, 7)`."""
+        return self.rigid_body.mass_matrix(self._check(q, 7, "q"))
+
+    def bias(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """``C(q, q') q' + G(q)`` (MuJoCo's ``qfrc_bias``): -> `(..., 7)`."""
+        return self.rigid_body.bias(self._check(q, 7, "q"), self._check(qd, 7, "qd"))
+
+    def dynamics_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(f(x), g(x))`` from one Cholesky factorisation of ``M``.
+
+        Returns:
+            `(..., 14)` and `(..., 14, 7)`.
+        """
+        q, qd = self.split_state(x)
+        M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
+        eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
+        sol = torch.cholesky_solve(torch.cat([-b.unsqueeze(-1), eye], dim=-1), torch.linalg.cholesky(M))
+        f = torch.cat([qd, sol[..., 0]], dim=-1)
+        g = torch.cat([torch.zeros_like(M), sol[..., 1:]], dim=-2)
+        return f, g
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift ``[q'; −M^{-1}(C q' + G)]``: `(..., 14)` -> `(..., 14)`."""
+        q, qd = self.split_state(x)
+        M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
+        qdd = -torch.cholesky_solve(b.unsqueeze(-1), torch.linalg.cholesky(M)).squeeze(-1)
+        return torch.cat([qd, qdd], dim=-1)
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input gain ``[0; M^{-1}]``: `(..., 14)` -> `(..., 14, 7)`."""
+        q, _ = self.split_state(x)
+        M = self.rigid_body.mass_matrix(q)
+        eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
+        return torch.cat([torch.zeros_like(M), torch.cholesky_solve(eye, torch.linalg.cholesky(M))], -2)
+
+    def D(self, x: torch.Tensor) -> torch.Tensor:
+        """Disturbance map ``[0; I_7]``: `(..., 14)` -> `(..., 14, 7)`."""
+        self._check(x, 14, "x")
+        D = self._D.to(dtype=x.dtype, device=x.device)
+        return D.expand(*x.shape[:-1], 14, 7)
+
+    def forward_dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Joint accelerations ``q'' = M^{-1}(u − C q' − G)``: -> `(..., 7)`.
+
+        Args:
+            x: `(..., 14)` state.
+            u: `(..., 7)` joint torques (broadcast against ``x``).
+        """
+        q, qd = self.split_state(x)
+        self._check(u, 7, "u")
+        M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
+        rhs = (u - b).unsqueeze(-1)
+        return torch.cholesky_solve(rhs, torch.linalg.cholesky(M.expand(*rhs.shape[:-2], 7, 7)))[..., 0]
+
+    def dynamics(
+        self, x: torch.Tensor, u: torch.Tensor, delta: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``x' = f(x) + g(x) u + D δ`` with one solve: -> `(..., 14)`."""
+        qdd = self.forward_dynamics(x, u)
+        if delta is not None:
+            qdd = qdd + self._check(delta, 7, "delta")
+        qd = x[..., 7:].expand(*qdd.shape[:-1], 7)
+        return torch.cat([qd, qdd], dim=-1)
+
+    # ------------------------------------------------------------- kinematics
+    def ee_position(self, q: torch.Tensor) -> torch.Tensor:
+        """World position of the ``ee_site``: `(..., 7)` -> `(..., 3)`.
+
+        Differentiable to any order (pytorch-kinematics' analytical backward,
+        which is first-order only, is not used).
+        """
+        self._check(q, 7, "q")
+        chain = self._chain
+        if chain.device != q.device:
+            self._chain = chain = chain.to(device=q.device)
+        th = q.reshape(-1, 7).to(chain.dtype)
+        T = chain.forward_kinematics_tensor(th, analytical_grad=False)
+        return T[self._ee_index, :, :3, 3].to(q.dtype).reshape(*q.shape[:-1], 3)
+
+
+def _torque_limits(model: mujoco.MjModel) -> np.ndarray:
+    """Per-joint torque bound from the joint actuators' control ranges and gears."""
+    limits = np.full(model.nv, np.inf)
+    joint_trn = int(mujoco.mjtTrn.mjTRN_JOINT)
+    for a in range(model.nu):
+        if int(model.actuator_trntype[a]) != joint_trn or not model.actuator_ctrllimited[a]:
+            continue
+        j = int(model.actuator_trnid[a, 0])
+        lo, hi = model.actuator_ctrlrange[a]
+        bound = min(abs(lo), abs(hi)) * abs(model.actuator_gear[a, 0])
+        limits[int(model.jnt_dofadr[j])] = min(limits[int(model.jnt_dofadr[j])], bound)
+    return limits

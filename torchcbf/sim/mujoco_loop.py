@@ -1,0 +1,474 @@
+"""Batched closed-loop MuJoCo simulation with a state-dependent disturbance.
+
+Each of ``N`` environments owns one ``MjData``; per step ``k`` the loop reads
+``x_k = (q_k, q'_k)`` of all environments as one `(N, 2 nq)` tensor, asks the
+controller for ``u_k``, applies ``ctrl = u_k`` (MuJoCo clips to ``ctrlrange``)
+and the disturbance ``qfrc_applied = -scale · qfrc_bias(x_k)``, i.e.
+``τ_d = scale · (C(q, q') q' + G(q))`` evaluated at the current state, and
+advances one timestep.
+
+The step is split as ``mj_step2`` / ``mj_step1``: ``mj_step1`` runs the
+position and velocity stages at ``x_k`` (kinematics, ``site_xpos``,
+``qfrc_bias``), the loop then sets ``ctrl`` and ``qfrc_applied`` and
+``mj_step2`` finishes the step. For the Euler and implicit integrators this is
+exactly ``mj_forward`` + set + ``mj_step`` at half the cost; RK4 (which
+``mj_step2`` does not support) falls back to ``mj_step`` + ``mj_forward``.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+
+from torchcbf._validation import check_positive
+from torchcbf.errors import (
+    ConfigurationError,
+    ModelError,
+    NonFiniteError,
+    NumericalWarning,
+    ShapeError,
+)
+
+__all__ = ["MujocoLoop", "SimLog"]
+
+# MuJoCo's "the simulation is unstable" warnings (it resets the data, or zeroes
+# ctrl, when a value is NaN, inf or above mjMAXVAL = 1e10).
+_BAD_WARNINGS = [
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+    int(mujoco.mjtWarning.mjWARN_BADCTRL),
+]
+# Update the progress bar in chunks: a tqdm call per step costs more than a step.
+_PROGRESS_CHUNK = 100
+
+Controller = Callable[[float, torch.Tensor], object]
+
+
+@dataclass
+class SimLog:
+    """Record of a batched closed-loop run of ``T`` steps over ``N`` environments.
+
+    Row ``k`` holds the state at time ``t[k]`` and the input applied from it;
+    ``final_q`` / ``final_qd`` hold the state after the last step. Once an
+    environment diverges at step ``k = diverged_step[i]`` (non-finite or unstable
+    state, or a non-finite controller output) it is no longer stepped: its
+    logged state stays frozen at ``x_k``, and ``u_applied`` is zero from step
+    ``k`` on (nothing was applied). Transitions ``j >= diverged_step[i]`` are
+    not physical and are left out of :meth:`transitions`.
+
+    Attributes:
+        t: `(T,)` times.
+        q, qd: `(T, N, nq)` joint positions and velocities.
+        u_cmd: `(T, N, nu)` controller outputs as returned (may hold NaN).
+        u_applied: `(T, N, nu)` inputs after MuJoCo's ``ctrlrange`` clipping.
+        clipped: `(T, N, nu)` bool, ``u_applied != u_cmd`` because of clipping.
+        ee: `(T, N, 3)` position of the robot's end-effector site.
+        extras: dict of `(T, N, ...)` tensors returned by the controller.
+        diverged: `(N,)` bool.
+        diverged_step: `(N,)` int64, ``-1`` where the environment never diverged.
+        final_q, final_qd: `(N, nq)` state after the last step.
+        dt: the timestep.
+        disturbance_scale: `(N,)` scale of ``τ_d`` per environment (0 when off).
+    """
+
+    t: torch.Tensor
+    q: torch.Tensor
+    qd: torch.Tensor
+    u_cmd: torch.Tensor
+    u_applied: torch.Tensor
+    clipped: torch.Tensor
+    ee: torch.Tensor
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+    diverged: torch.Tensor | None = None
+    diverged_step: torch.Tensor | None = None
+    final_q: torch.Tensor | None = None
+    final_qd: torch.Tensor | None = None
+    dt: float = 1e-3
+    disturbance_scale: torch.Tensor | None = None
+
+    @property
+    def n_steps(self) -> int:
+        """``T``."""
+        return int(self.t.shape[0])
+
+    @property
+    def n_envs(self) -> int:
+        """``N``."""
+        return int(self.q.shape[1])
+
+    def states(self) -> torch.Tensor:
+        """States ``x_k = (q_k, q'_k)``: `(T, N, 2 nq)`."""
+        return torch.cat([self.q, self.qd], dim=-1)
+
+    def final_state(self) -> torch.Tensor:
+        """State after the last step: `(N, 2 nq)`."""
+        return torch.cat([self.final_q, self.final_qd], dim=-1)
+
+    def next_states(self) -> torch.Tensor:
+        """``x_{k+1}`` for every row: `(T, N, 2 nq)`."""
+        x = self.states()
+        return torch.cat([x[1:], self.final_state().unsqueeze(0)], dim=0)
+
+    def valid(self) -> torch.Tensor:
+        """`(T, N)` bool: transition ``k`` of environment ``i`` is physical."""
+        steps = torch.arange(self.n_steps).unsqueeze(1)
+        limit = torch.where(
+            self.diverged_step >= 0,
+            self.diverged_step,
+            torch.full_like(self.diverged_step, self.n_steps),
+        )
+        return steps < limit.unsqueeze(0)
+
+    def transitions(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """GP data triples ``(x_k, u_applied_k, x_{k+1})`` of all valid transitions.
+
+        Returns:
+            ``x`` `(K, 2 nq)`, ``u`` `(K, nu)`, ``x_next`` `(K, 2 nq)`, flattened
+            step-major over ``(k, i)``, without the steps of diverged environments.
+        """
+        mask = self.valid()
+        return self.states()[mask], self.u_applied[mask], self.next_states()[mask]
+
+
+class MujocoLoop:
+    """Run ``N`` MuJoCo environments of one robot in closed loop with a controller.
+
+    Args:
+        robot: an object with ``model`` (``mujoco.MjModel``, ``nq == nv`` hinge or
+            slide joints, torque actuators) and ``ee_site`` (site name, or
+            ``None`` to log no end-effector), e.g. :class:`torchcbf.robots.Panda`.
+        n_envs: number of environments ``N`` (> 0).
+        disturbance_scale: ``c`` in ``τ_d = c (C q' + G)``; a float or an `(N,)`
+            tensor (one scale per environment).
+        disturbance: inject ``qfrc_applied = -τ_d`` (``False``: no disturbance).
+        dt: timestep; ``None`` keeps the model's (1 ms for the Panda). A different
+            value is set on a copy of the model; ``robot.model`` is never changed.
+        validate: check the controller's first output (shape, extras) and raise
+            clear errors; ``False`` skips these checks.
+
+    Raises:
+        ConfigurationError: ``n_envs <= 0``, ``dt <= 0`` or a non-finite scale.
+        ShapeError: ``disturbance_scale`` of the wrong shape.
+        ModelError: the model has ``nq != nv``, no actuators, or lacks ``ee_site``.
+    """
+
+    def __init__(
+        self,
+        robot,
+        n_envs: int = 1,
+        *,
+        disturbance_scale: float | torch.Tensor = 0.2,
+        disturbance: bool = True,
+        dt: float | None = None,
+        validate: bool = True,
+    ) -> None:
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)):
+            raise ConfigurationError(
+                f"expected `n_envs` to be a positive int, got {n_envs!r}"
+            )
+        if n_envs <= 0:
+            raise ConfigurationError(f"expected `n_envs` > 0, got {n_envs}")
+        model = getattr(robot, "model", None)
+        if not isinstance(model, mujoco.MjModel):
+            raise ModelError(
+                "expected `robot.model` to be a mujoco.MjModel, "
+                f"got {type(model).__name__}"
+            )
+        if model.nq != model.nv:
+            raise ModelError(
+                f"MujocoLoop needs nq == nv (hinge/slide joints), got nq={model.nq}, "
+                f"nv={model.nv}"
+            )
+        if model.nu == 0:
+            raise ModelError("the robot model has no actuators (nu == 0)")
+        if dt is not None:
+            dt = check_positive(dt, "dt")
+            if dt != model.opt.timestep:
+                model = copy.deepcopy(model)
+                model.opt.timestep = dt
+        self.robot = robot
+        self.model = model
+        self.n_envs = int(n_envs)
+        self.dt = float(model.opt.timestep)
+        self.nq = int(model.nq)
+        self.nu = int(model.nu)
+        self.validate = bool(validate)
+
+        scale = torch.as_tensor(disturbance_scale, dtype=torch.float64)
+        if scale.dim() == 0:
+            scale = scale.expand(self.n_envs)
+        if tuple(scale.shape) != (self.n_envs,):
+            raise ShapeError(
+                f"expected `disturbance_scale` to be a float or of shape "
+                f"({self.n_envs},), got {tuple(scale.shape)}"
+            )
+        if not bool(torch.isfinite(scale).all()):
+            raise ConfigurationError("`disturbance_scale` holds NaN/inf")
+        if not disturbance:
+            scale = torch.zeros(self.n_envs, dtype=torch.float64)
+        self.disturbance = bool(disturbance)
+        self.disturbance_scale = scale.clone()
+
+        ee_site = getattr(robot, "ee_site", None)
+        self.ee_site = ee_site
+        self._site_id = -1
+        if ee_site is not None:
+            self._site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, ee_site)
+            if self._site_id < 0:
+                raise ModelError(f"the robot model has no site named {ee_site!r}")
+
+        # MuJoCo clamps ctrl to ctrlrange for ctrl-limited actuators.
+        limited = model.actuator_ctrllimited.astype(bool)
+        lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
+        hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
+        self._ctrl_lo, self._ctrl_hi = lo, hi
+        self._split = model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+        self.data = [mujoco.MjData(model) for _ in range(self.n_envs)]
+
+    # ------------------------------------------------------------------ helpers
+    def _initial(self, value, name: str, default: np.ndarray) -> np.ndarray:
+        if value is None:
+            return np.broadcast_to(default, (self.n_envs, self.nq)).copy()
+        if isinstance(value, torch.Tensor):
+            value = value.detach().cpu().to(torch.float64).numpy()
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.shape == (self.nq,):
+            arr = np.broadcast_to(arr, (self.n_envs, self.nq))
+        if arr.shape != (self.n_envs, self.nq):
+            raise ShapeError(
+                f"expected `{name}` of shape ({self.nq},) or ({self.n_envs}, "
+                f"{self.nq}), got {tuple(arr.shape)}"
+            )
+        if not np.isfinite(arr).all():
+            raise NonFiniteError(f"`{name}` holds NaN/inf entries")
+        return arr.copy()
+
+    def _default_q0(self) -> np.ndarray:
+        """A keyframe named "home", else keyframe 0, else the model's ``qpos0``."""
+        m = self.model
+        if m.nkey > 0:
+            key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home")
+            return m.key_qpos[max(key, 0)].copy()
+        return m.qpos0.copy()
+
+    def _split_output(self, out):
+        if isinstance(out, tuple):
+            if len(out) != 2 or not isinstance(out[1], dict):
+                raise TypeError(
+                    "expected the controller to return `u` or `(u, extras: dict)`, "
+                    f"got a tuple of length {len(out)}"
+                )
+            return out
+        return out, None
+
+    def _check_u(self, u) -> None:
+        if not isinstance(u, torch.Tensor):
+            raise TypeError(
+                f"expected the controller's `u` to be a torch.Tensor, got "
+                f"{type(u).__name__}"
+            )
+        if tuple(u.shape) != (self.n_envs, self.nu):
+            raise ShapeError(
+                f"expected the controller's `u` of shape ({self.n_envs}, {self.nu}), "
+                f"got {tuple(u.shape)}"
+            )
+
+    def _alloc_extras(self, extras: dict, n_steps: int) -> dict[str, np.ndarray]:
+        logs = {}
+        for key, val in extras.items():
+            if not isinstance(val, torch.Tensor):
+                raise TypeError(
+                    f"expected controller extras[{key!r}] to be a torch.Tensor, "
+                    f"got {type(val).__name__}"
+                )
+            if val.dim() == 0 or val.shape[0] != self.n_envs:
+                raise ShapeError(
+                    f"expected controller extras[{key!r}] of shape ({self.n_envs}, "
+                    f"...), got {tuple(val.shape)}"
+                )
+            arr = val.detach().cpu().numpy()
+            logs[key] = np.zeros((n_steps,) + arr.shape, dtype=arr.dtype)
+        return logs
+
+    # --------------------------------------------------------------------- run
+    def run(
+        self,
+        controller: Controller,
+        horizon: float,
+        *,
+        q0: torch.Tensor | None = None,
+        qd0: torch.Tensor | None = None,
+        progress: bool = True,
+    ) -> SimLog:
+        """Simulate ``round(horizon / dt)`` steps in closed loop.
+
+        Args:
+            controller: ``controller(t: float, x: (N, 2 nq) tensor)`` returning
+                ``u`` `(N, nu)` or ``(u, extras)`` with ``extras`` a dict of
+                `(N, ...)` tensors logged per step.
+            horizon: simulated time in seconds (> 0).
+            q0: initial joint positions `(nq,)` or `(N, nq)`; default the model's
+                keyframe "home" (or keyframe 0, or ``qpos0``).
+            qd0: initial joint velocities `(nq,)` or `(N, nq)`; default zero.
+            progress: show a tqdm progress bar.
+
+        Returns:
+            :class:`SimLog` with ``T = round(horizon / dt)`` rows.
+
+        Raises:
+            ShapeError: ``q0``/``qd0`` or the controller's ``u`` or extras of the
+                wrong shape.
+            NonFiniteError: non-finite ``q0``/``qd0``.
+
+        Warns:
+            NumericalWarning: some environments diverged (see ``SimLog.diverged``).
+        """
+        from tqdm.auto import tqdm
+
+        horizon = check_positive(horizon, "horizon")
+        n_steps = max(int(round(horizon / self.dt)), 1)
+        N, nq, nu = self.n_envs, self.nq, self.nu
+        q_init = self._initial(q0, "q0", self._default_q0())
+        qd_init = self._initial(qd0, "qd0", np.zeros(nq))
+
+        m = self.model
+        data = self.data
+        split = self._split
+        site = self._site_id
+        scale = self.disturbance_scale.numpy()
+        disturb = bool(np.any(scale != 0.0))
+
+        X = np.zeros((n_steps + 1, N, 2 * nq))
+        EE = np.zeros((n_steps + 1, N, 3))
+        U_cmd = np.zeros((n_steps, N, nu))
+        U_app = np.zeros((n_steps, N, nu))
+        bias = np.zeros((N, nq))
+        extras_log: dict[str, np.ndarray] | None = None
+        diverged = np.zeros(N, dtype=bool)
+        diverged_step = np.full(N, -1, dtype=np.int64)
+        warn_count = np.zeros(N, dtype=np.int64)
+
+        for i, d in enumerate(data):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = q_init[i]
+            d.qvel[:] = qd_init[i]
+            mujoco.mj_step1(m, d) if split else mujoco.mj_forward(m, d)
+            X[0, i, :nq] = d.qpos
+            X[0, i, nq:] = d.qvel
+            bias[i] = d.qfrc_bias
+            if site >= 0:
+                EE[0, i] = d.site_xpos[site]
+            warn_count[i] = self._bad_warnings(d)
+        alive = list(range(N))
+
+        bar = tqdm(total=n_steps, disable=not progress, desc="sim", leave=False)
+        try:
+            for k in range(n_steps):
+                t = k * self.dt
+                out = controller(t, torch.from_numpy(X[k].copy()))
+                u, extras = self._split_output(out)
+                if k == 0 or self.validate:
+                    self._check_u(u)
+                u_np = u.detach().cpu().numpy().astype(np.float64, copy=False)
+                U_cmd[k] = u_np
+                if extras:
+                    if extras_log is None:
+                        extras_log = self._alloc_extras(extras, n_steps)
+                    for key, val in extras.items():
+                        dst = extras_log.get(key)
+                        if dst is None or tuple(val.shape) != dst.shape[1:]:
+                            raise ShapeError(
+                                f"controller extras[{key!r}] changed shape or keys at "
+                                f"step {k}: got {tuple(val.shape)}"
+                            )
+                        dst[k] = val.detach().cpu().numpy()
+
+                bad_u = ~np.isfinite(u_np).all(axis=1)
+                if bad_u.any():
+                    for i in np.flatnonzero(bad_u):
+                        if not diverged[i]:
+                            diverged[i] = True
+                            diverged_step[i] = k
+                    alive = [i for i in alive if not diverged[i]]
+                U_app[k, alive] = np.clip(u_np[alive], self._ctrl_lo, self._ctrl_hi)
+                qfrc = -scale[:, None] * bias if disturb else None
+
+                newly_bad = []
+                for i in alive:
+                    d = data[i]
+                    d.ctrl[:] = u_np[i]
+                    if disturb:
+                        d.qfrc_applied[:] = qfrc[i]
+                    if split:
+                        mujoco.mj_step2(m, d)
+                        mujoco.mj_step1(m, d)
+                    else:
+                        mujoco.mj_step(m, d)
+                        mujoco.mj_forward(m, d)
+                    X[k + 1, i, :nq] = d.qpos
+                    X[k + 1, i, nq:] = d.qvel
+                    bias[i] = d.qfrc_bias
+                    if site >= 0:
+                        EE[k + 1, i] = d.site_xpos[site]
+                    # MuJoCo resets the data (and counts a warning) on a bad state.
+                    count = self._bad_warnings(d)
+                    if count != warn_count[i]:
+                        warn_count[i] = count
+                        newly_bad.append(i)
+                nonfinite = ~np.isfinite(X[k + 1]).all(axis=1)
+                nonfinite[diverged] = False
+                for i in set(newly_bad) | set(np.flatnonzero(nonfinite).tolist()):
+                    diverged[i] = True
+                    diverged_step[i] = k
+                    U_app[k, i] = 0.0
+                if diverged.any():
+                    alive = [i for i in alive if not diverged[i]]
+                    X[k + 1, diverged] = X[k, diverged]
+                    EE[k + 1, diverged] = EE[k, diverged]
+                    bias[diverged] = 0.0
+                if (k + 1) % _PROGRESS_CHUNK == 0:
+                    bar.update(_PROGRESS_CHUNK)
+            bar.update(n_steps - bar.n)
+        finally:
+            bar.close()
+
+        if diverged.any():
+            warnings.warn(
+                f"{int(diverged.sum())} of {N} environments diverged (steps "
+                f"{diverged_step[diverged].tolist()}); they were frozen, see "
+                "SimLog.diverged",
+                NumericalWarning,
+                stacklevel=2,
+            )
+        # Frozen rows (k >= diverged_step) applied nothing: not "clipped".
+        steps = np.arange(n_steps)[:, None]
+        frozen = (diverged_step[None, :] >= 0) & (steps >= diverged_step[None, :])
+        clipped = (U_app != U_cmd) & np.isfinite(U_cmd) & ~frozen[:, :, None]
+        X_t = torch.from_numpy(X)
+        return SimLog(
+            t=torch.arange(n_steps, dtype=torch.float64) * self.dt,
+            q=X_t[:-1, :, :nq],
+            qd=X_t[:-1, :, nq:],
+            u_cmd=torch.from_numpy(U_cmd),
+            u_applied=torch.from_numpy(U_app),
+            clipped=torch.from_numpy(clipped),
+            ee=torch.from_numpy(EE[:-1]),
+            extras={key: torch.from_numpy(v) for key, v in (extras_log or {}).items()},
+            diverged=torch.from_numpy(diverged),
+            diverged_step=torch.from_numpy(diverged_step),
+            final_q=X_t[-1, :, :nq].clone(),
+            final_qd=X_t[-1, :, nq:].clone(),
+            dt=self.dt,
+            disturbance_scale=self.disturbance_scale.clone(),
+        )
+
+    @staticmethod
+    def _bad_warnings(d: mujoco.MjData) -> int:
+        return int(d.warning.number[_BAD_WARNINGS].sum())
