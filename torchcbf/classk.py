@@ -64,7 +64,8 @@ class ClassK(nn.Module):
                 back = self.inverse(a)
             except Exception as e:  # re-raised with the argument named
                 raise ConfigurationError(
-                    f"`{name}`: evaluating the class-K function on a test grid failed: {e}"
+                    f"`{name}`: evaluating the class-K function on a test grid "
+                    f"failed: {e}"
                 ) from e
         if tuple(a.shape) != tuple(s.shape):
             raise ConfigurationError(
@@ -75,7 +76,8 @@ class ClassK(nn.Module):
             raise ConfigurationError(f"`{name}` is not finite on [{lo}, {hi}]")
         if abs(float(a0.reshape(-1)[0])) > 1e-10:
             raise ConfigurationError(
-                f"`{name}` is not class-K: expected alpha(0) = 0, got {float(a0[0]):.3e}"
+                f"`{name}` is not class-K: expected alpha(0) = 0, "
+                f"got {float(a0.reshape(-1)[0]):.3e}"
             )
         if not bool((a[1:] > a[:-1]).all()):
             raise ConfigurationError(
@@ -84,7 +86,8 @@ class ClassK(nn.Module):
         err = float((back - s).abs().max())
         if not err <= 1e-8 * (1.0 + hi):
             raise ConfigurationError(
-                f"`{name}`: inverse(alpha(s)) differs from s by {err:.3e} on the test grid"
+                f"`{name}`: inverse(alpha(s)) differs from s by {err:.3e} "
+                f"on the test grid"
             )
 
     @staticmethod

@@ -46,7 +46,9 @@ class Arm2:
 
     nq = 2
 
-    def __init__(self, model: mujoco.MjModel | None = None, ee_site: str | None = "tip"):
+    def __init__(
+        self, model: mujoco.MjModel | None = None, ee_site: str | None = "tip"
+    ):
         self.model = arm2_model() if model is None else model
         self.ee_site = ee_site
         self._data = mujoco.MjData(self.model)
@@ -55,13 +57,13 @@ class Arm2:
         qf = q.detach().reshape(-1, self.nq).numpy()
         qdf = qd.detach().reshape(-1, self.nq).numpy()
         out = []
-        for qi, qdi in zip(qf, qdf):
+        for qi, qdi in zip(qf, qdf, strict=True):
             d = self._data
             d.qpos[:], d.qvel[:] = qi, qdi
             mujoco.mj_forward(self.model, d)
             if what == "M":
                 M = np.zeros((self.nq, self.nq))
-                mujoco.mj_fullM(self.model, M, d.qM)
+                mujoco.mj_fullM(self.model, d, M)
                 out.append(M)
             else:
                 out.append(d.qfrc_bias.copy())

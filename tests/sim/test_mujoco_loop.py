@@ -243,5 +243,7 @@ def test_bad_inputs():
         loop.run(lambda t, x: np.zeros((3, 2)), 0.01, progress=False)
     with pytest.raises(ShapeError, match="extras"):
         loop.run(
-            lambda t, x: (torch.zeros(3, 2), {"h": torch.zeros(2)}), 0.01, progress=False
+            lambda t, x: (torch.zeros(3, 2), {"h": torch.zeros(2)}),
+            0.01,
+            progress=False,
         )

@@ -20,7 +20,11 @@ from torchcbf.barriers.methods import (
     method_from_name,
     normalise_rows,
 )
-from torchcbf.barriers.sphere import JointLimitBarrier, SphereBarrier, joint_limit_barriers
+from torchcbf.barriers.sphere import (
+    JointLimitBarrier,
+    SphereBarrier,
+    joint_limit_barriers,
+)
 
 __all__ = [
     "Barrier",

@@ -75,4 +75,6 @@ def as_barrier(h) -> Barrier:
         return h
     if callable(h):
         return Barrier(h)
-    raise TypeError(f"expected `h` to be a Barrier or a callable, got {type(h).__name__}")
+    raise TypeError(
+        f"expected `h` to be a Barrier or a callable, got {type(h).__name__}"
+    )

@@ -122,7 +122,9 @@ def hocbf_chain(
     m = len(alphas)
     s = None if shrink is None else shrink.order
     with torch.enable_grad():
-        xg = x if (create_graph and x.requires_grad) else x.detach().requires_grad_(True)
+        xg = (
+            x if (create_graph and x.requires_grad) else x.detach().requires_grad_(True)
+        )
         fx = system.f(xg).to(xg.dtype)
         psi_j = h(xg)
         star_j = psi_j

@@ -22,7 +22,13 @@ from torch import nn
 from torchcbf._validation import check_positive
 from torchcbf.errors import ConfigurationError
 
-__all__ = ["Epsilon", "ConstantEpsilon", "ExpEpsilon", "BoundedExpEpsilon", "as_epsilon"]
+__all__ = [
+    "Epsilon",
+    "ConstantEpsilon",
+    "ExpEpsilon",
+    "BoundedExpEpsilon",
+    "as_epsilon",
+]
 
 
 def _store(module: nn.Module, name: str, value: float, learnable: bool) -> None:
@@ -41,7 +47,7 @@ class Epsilon(nn.Module):
         raise NotImplementedError
 
     def value(self, psi: torch.Tensor) -> torch.Tensor:
-        """``ε(ψ)`` (may overflow to inf or underflow to 0; prefer :meth:`log_value`)."""
+        """``ε(ψ)``; may overflow or underflow, prefer :meth:`log_value`."""
         return self.log_value(psi).exp()
 
     def log_derivative(self, psi: torch.Tensor) -> torch.Tensor:
@@ -125,7 +131,12 @@ class BoundedExpEpsilon(Epsilon):
     """
 
     def __init__(
-        self, eps0: float = 1.0, lam: float = 0.0, eps_min: float = 0.1, *, learnable=False
+        self,
+        eps0: float = 1.0,
+        lam: float = 0.0,
+        eps_min: float = 0.1,
+        *,
+        learnable=False,
     ) -> None:
         super().__init__()
         eps0 = check_positive(eps0, "eps0")

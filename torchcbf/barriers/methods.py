@@ -44,7 +44,9 @@ __all__ = [
 ]
 
 
-def normalise_rows(A: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def normalise_rows(
+    A: torch.Tensor, b: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale ``A u ≥ b`` to unit ``‖A‖`` where ``‖A‖ > 0``; always finite.
 
     A row that could not be formed in floating point (non-finite entries) becomes
@@ -105,15 +107,17 @@ class ConstraintMethod(nn.Module):
             alphas = (alphas,)
         alphas = list(alphas)
         if not alphas:
-            raise ConfigurationError("expected at least one alpha (relative degree m >= 1)")
+            raise ConfigurationError(
+                "expected at least one alpha (relative degree m >= 1)"
+            )
         self.alphas = nn.ModuleList(
             as_class_k(a, f"alphas[{i}]") for i, a in enumerate(alphas)
         )
         rd = self.h.relative_degree
         if rd is not None and rd != len(self.alphas):
             raise ConfigurationError(
-                f"barrier `{self.h.name}` has relative degree {rd}, but {len(self.alphas)} "
-                f"alphas were given (one per order, α_1..α_m)"
+                f"barrier `{self.h.name}` has relative degree {rd}, but "
+                f"{len(self.alphas)} alphas were given (one per order, α_1..α_m)"
             )
         self.validate = bool(validate)
         self._checked = False
@@ -374,9 +378,10 @@ class GPPHOCBF(ConstraintMethod):
             bad = pos & (lg + log_eps.detach() >= 0)
         if bool(bad.any()):
             worst = float((lg + log_eps.detach())[bad].max().exp())
+            s = self.shrink_order
             raise ConfigurationError(
-                f"`epsilon` makes the shrunk function decrease: ∂γ_{self.shrink_order + 1}"
-                f"/∂ψ_{self.shrink_order} = {worst:.3g} ≥ 1 at {int(bad.sum())} states; "
+                f"`epsilon` makes the shrunk function decrease: ∂γ_{s + 1}/∂ψ_{s} = "
+                f"{worst:.3g} ≥ 1 at {int(bad.sum())} states; "
                 f"use an ε with dε/dψ ≤ 0 (or a smaller slope)"
             )
 
@@ -453,7 +458,8 @@ def method_from_name(
     key = str(name).lower().replace("_", "-")
     if key not in METHOD_NAMES:
         raise ConfigurationError(
-            f"unknown constraint method {name!r}; expected one of {', '.join(METHOD_NAMES)}"
+            f"unknown constraint method {name!r}; expected one of "
+            f"{', '.join(METHOD_NAMES)}"
         )
     if key == "hocbf":
         return HOCBF(h, system, alphas, validate=validate)

@@ -39,7 +39,8 @@ class SphereBarrier(Barrier):
         check_finite(c, "center")
         self.register_buffer("center", c)
         self.register_buffer(
-            "radius", torch.tensor(check_positive(float(radius), "radius"), dtype=torch.float64)
+            "radius",
+            torch.tensor(check_positive(float(radius), "radius"), dtype=torch.float64),
         )
 
     def barrier(self, x: torch.Tensor) -> torch.Tensor:
@@ -61,7 +62,9 @@ class JointLimitBarrier(Barrier):
         side = "max" if upper else "min"
         super().__init__(relative_degree=2, name=f"q{joint}_{side}")
         if isinstance(joint, bool) or not isinstance(joint, int) or joint < 0:
-            raise ConfigurationError(f"expected `joint` a non-negative int, got {joint!r}")
+            raise ConfigurationError(
+                f"expected `joint` a non-negative int, got {joint!r}"
+            )
         self.joint, self.upper = joint, bool(upper)
         self.register_buffer("limit", torch.tensor(float(limit), dtype=torch.float64))
 

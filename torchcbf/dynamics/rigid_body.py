@@ -46,8 +46,9 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     Returns numpy arrays (float64) describing each link ``k`` (the body of
     hinge ``k`` plus every jointless body welded to it): its fixed pose in the
     parent link at ``q_k = 0`` (``R0``, ``p0``), joint axis and anchor in the
-    link frame, mass, COM and inertia about the COM in link axes, armature,
-    the pose of the fixed base in the world and the gravity vector.
+    link frame, mass, COM and inertia about the COM in link axes, armature
+    and gravity. Link 0's "parent link" is the world: its fixed pose passes
+    through any bodies welded to the world.
     """
     if model.nq != model.nv:
         raise ModelError(
@@ -118,21 +119,15 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
         mass[k] += m
         first_moment[k] += m * c
         inertia_origin[k] += Ic + m * (_skew(c) @ _skew(c).T)
-    com = np.where(mass[:, None] > 0, first_moment / np.maximum(mass, 1e-300)[:, None], 0)
-    inertia_com = np.stack(
-        [inertia_origin[k] - mass[k] * (_skew(com[k]) @ _skew(com[k]).T) for k in range(nv)]
+    com = np.where(
+        mass[:, None] > 0, first_moment / np.maximum(mass, 1e-300)[:, None], 0
     )
-
-    # Pose of the chain's base (the parent of joint 0's body) in the world.
-    base = int(model.body_parentid[joint_body[0]])
-    base_R, base_p = np.eye(3), np.zeros(3)
-    chain = []
-    while base != 0:
-        chain.append(base)
-        base = int(model.body_parentid[base])
-    for b in reversed(chain):
-        base_p = base_R @ model.body_pos[b] + base_p
-        base_R = base_R @ _quat_to_mat(model.body_quat[b])
+    inertia_com = np.stack(
+        [
+            inertia_origin[k] - mass[k] * (_skew(com[k]) @ _skew(com[k]).T)
+            for k in range(nv)
+        ]
+    )
 
     gravity = np.asarray(model.opt.gravity, dtype=np.float64).copy()
     if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_GRAVITY):
@@ -148,8 +143,6 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
         "com": com,
         "inertia_com": inertia_com,
         "armature": np.asarray(model.dof_armature, dtype=np.float64),
-        "base_R": base_R,
-        "base_p": base_p,
         "gravity": gravity,
         "joint_body": joint_body,
     }
@@ -212,8 +205,6 @@ class RigidBodyDynamics(nn.Module):
         buf("_com", data["com"])
         buf("_inertia_com", data["inertia_com"])
         buf("_armature", np.diag(data["armature"]))
-        buf("_base_R", data["base_R"])
-        buf("_base_p", data["base_p"])
         buf("_base_acc", -data["gravity"])
         upper = np.triu(np.ones((self.nv, self.nv), dtype=bool))
         self.register_buffer("_upper", torch.as_tensor(upper))
@@ -221,11 +212,13 @@ class RigidBodyDynamics(nn.Module):
     def _consts(self, ref: torch.Tensor) -> dict[str, torch.Tensor]:
         names = (
             "_R0 _RK _RKK _p0 _pK _pKK _axis _anchor _mass _com _inertia_com "
-            "_armature _base_R _base_p _base_acc"
+            "_armature _base_acc"
         ).split()
         if ref.dtype == self._R0.dtype and ref.device == self._R0.device:
             return {n: getattr(self, n) for n in names}
-        return {n: getattr(self, n).to(dtype=ref.dtype, device=ref.device) for n in names}
+        return {
+            n: getattr(self, n).to(dtype=ref.dtype, device=ref.device) for n in names
+        }
 
     def forward_kinematics(
         self, q: torch.Tensor, *, _consts: dict | None = None
@@ -244,9 +237,10 @@ class RigidBodyDynamics(nn.Module):
         s4, co4 = s[..., None, None], co[..., None, None]
         R_loc = c["_R0"] + s4 * c["_RK"] + co4 * c["_RKK"]  # (..., nv, 3, 3)
         p_loc = c["_p0"] - s[..., None] * c["_pK"] - co[..., None] * c["_pKK"]
-        R_par, p_par = c["_base_R"], c["_base_p"]
-        Rs, ps = [], []
-        for k in range(self.nv):
+        # Link 0's fixed pose already holds the pose of the welded base.
+        R_par, p_par = R_loc[..., 0, :, :], p_loc[..., 0, :]
+        Rs, ps = [R_par], [p_par]
+        for k in range(1, self.nv):
             p_par = p_par + _matvec(R_par, p_loc[..., k, :])
             R_par = R_par @ R_loc[..., k, :, :]
             Rs.append(R_par)
@@ -297,13 +291,27 @@ class RigidBodyDynamics(nn.Module):
         return (z * N).sum(-1) + (v * F).sum(-1)
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
-        """Joint-space inertia ``M(q)`` with armature: `(..., nv)` -> `(..., nv, nv)`."""
+        """Joint-space inertia ``M(q)``, armature included.
+
+        Args:
+            q: `(..., nv)` joint angles.
+
+        Returns:
+            `(..., nv, nv)`.
+        """
         c = self._consts(q)
         z, v, m, h, I_O = self._spatial(q, c)
         return self._mass_matrix(z, v, m, h, I_O, c)
 
     def bias(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
-        """``C(q, q') q' + G(q)`` (MuJoCo's ``qfrc_bias``): `(..., nv)` -> `(..., nv)`."""
+        """``C(q, q') q' + G(q)``, MuJoCo's ``qfrc_bias``.
+
+        Args:
+            q, qd: `(..., nv)` joint angles and velocities (broadcast).
+
+        Returns:
+            `(..., nv)`.
+        """
         q, qd = torch.broadcast_tensors(q, qd)
         c = self._consts(q)
         z, v, m, h, I_O = self._spatial(q, c)

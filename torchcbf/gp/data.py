@@ -67,7 +67,9 @@ class DisturbanceDataset:
         check_finite(self.y, "y")
         nb = float(self.noise_bound)
         if not (nb >= 0.0 and np.isfinite(nb)):
-            raise ConfigurationError(f"expected `noise_bound` >= 0, got {self.noise_bound}")
+            raise ConfigurationError(
+                f"expected `noise_bound` >= 0, got {self.noise_bound}"
+            )
         object.__setattr__(self, "noise_bound", nb)
         try:
             json.dumps(self.metadata)
@@ -82,11 +84,13 @@ class DisturbanceDataset:
     ) -> DisturbanceDataset:
         """A dataset of ``M`` rows chosen by :func:`subsample`."""
         idx = _indices(self.x, M, method, seed)
-        meta = dict(self.metadata, subsample={"M": int(M), "method": method, "seed": seed})
+        meta = dict(
+            self.metadata, subsample={"M": int(M), "method": method, "seed": seed}
+        )
         return DisturbanceDataset(self.x[idx], self.y[idx], self.noise_bound, meta)
 
     def save(self, path: str | Path) -> None:
-        """Write to ``.npz`` (numpy) or any other suffix (``torch.save``, e.g. ``.pt``)."""
+        """Write to ``.npz`` (numpy), else with ``torch.save`` (e.g. ``.pt``)."""
         path = Path(path)
         meta = json.dumps(self.metadata)
         if path.suffix == ".npz":

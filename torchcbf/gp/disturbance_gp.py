@@ -113,16 +113,22 @@ def _check_data(train_x, train_y) -> tuple[torch.Tensor, torch.Tensor]:
     check_tensor(train_x, "train_x")
     check_tensor(train_y, "train_y")
     if train_x.dim() != 2:
-        raise ShapeError(f"expected `train_x` of shape (M, d), got {tuple(train_x.shape)}")
+        raise ShapeError(
+            f"expected `train_x` of shape (M, d), got {tuple(train_x.shape)}"
+        )
     if train_y.dim() != 2:
-        raise ShapeError(f"expected `train_y` of shape (M, p), got {tuple(train_y.shape)}")
+        raise ShapeError(
+            f"expected `train_y` of shape (M, p), got {tuple(train_y.shape)}"
+        )
     if train_x.shape[0] != train_y.shape[0]:
         raise ShapeError(
             f"expected `train_x` (M, d) and `train_y` (M, p) with the same M, got "
             f"{tuple(train_x.shape)} and {tuple(train_y.shape)}"
         )
     if train_x.shape[0] == 0:
-        raise ShapeError("`train_x` is empty: expected at least one data point (M >= 1)")
+        raise ShapeError(
+            "`train_x` is empty: expected at least one data point (M >= 1)"
+        )
     if train_x.shape[1] == 0 or train_y.shape[1] == 0:
         raise ShapeError(
             f"expected d >= 1 and p >= 1, got `train_x` {tuple(train_x.shape)}, "
@@ -257,7 +263,9 @@ class DisturbanceGP(nn.Module):
 
         self.register_buffer("train_x", train_x)
         self.register_buffer("train_y", train_y)
-        self.register_buffer("rkhs_bound", self._check_rkhs_bound(rkhs_bound, p, train_x))
+        self.register_buffer(
+            "rkhs_bound", self._check_rkhs_bound(rkhs_bound, p, train_x)
+        )
 
         # FixedGaussianNoise would round σ_v² up to gpytorch's min_fixed_noise.
         with gpytorch.settings.min_fixed_noise(0.0, 0.0, 0.0):
@@ -270,8 +278,11 @@ class DisturbanceGP(nn.Module):
         self.gpytorch_model = _BatchExactGP(train_x, train_y, self.likelihood).to(
             dtype=dtype, device=train_x.device
         )
-        # Set after the cast: a float32 softplus inverse would perturb l by 1e-9.
-        self.gpytorch_model.covar_module.lengthscale = self._lengthscale
+        # As a tensor of the model's dtype: gpytorch would round a Python float
+        # through float32 (l off by ~1e-8).
+        self.gpytorch_model.covar_module.lengthscale = torch.tensor(
+            self._lengthscale, dtype=dtype, device=train_x.device
+        )
         self.gpytorch_model.eval()
         self.likelihood.eval()
 
@@ -286,7 +297,9 @@ class DisturbanceGP(nn.Module):
     # -- construction helpers --------------------------------------------------
 
     @staticmethod
-    def _check_rkhs_bound(rkhs_bound, p: int, like: torch.Tensor) -> torch.Tensor | None:
+    def _check_rkhs_bound(
+        rkhs_bound, p: int, like: torch.Tensor
+    ) -> torch.Tensor | None:
         if rkhs_bound is None:
             return None
         B = torch.as_tensor(rkhs_bound, dtype=like.dtype, device=like.device)
@@ -523,7 +536,9 @@ class DisturbanceGP(nn.Module):
         )
         for name, b in (("lower", lower), ("upper", upper)):
             if tuple(b.shape) != (d,):
-                raise ShapeError(f"expected box `{name}` of shape ({d},), got {tuple(b.shape)}")
+                raise ShapeError(
+                    f"expected box `{name}` of shape ({d},), got {tuple(b.shape)}"
+                )
             check_finite(b, name)
         if bool((lower > upper).any()):
             raise ConfigurationError("box `lower` must be <= `upper` elementwise")
@@ -602,7 +617,9 @@ class DisturbanceGP(nn.Module):
                     opt.step()
         model.eval()
         lik.eval()
-        self._lengthscale = float(model.covar_module.lengthscale.detach().reshape(-1)[0])
+        self._lengthscale = float(
+            model.covar_module.lengthscale.detach().reshape(-1)[0]
+        )
         self._refresh()
         return self._lengthscale
 
@@ -635,8 +652,11 @@ def estimate_rkhs_bound(
     out; the larger of the two, times ``safety_factor``, is returned. The norm
     of the true ``δ_i`` can exceed any such value (structure the data do not
     show); the safety factor is a stated margin, and the bound of
-    :class:`DisturbanceGP` is only as valid as this input.
-    With ``safety_factor >= 1`` every ``β_i`` is positive.
+    :class:`DisturbanceGP` is only as valid as this input. The noise inflates
+    the value (under the assumptions ``y_iᵀ(K + σ_v² I)⁻¹y_i ≤ ‖δ_i‖_k² + M``,
+    and bounded noise can contribute up to ``M`` to it), so on noisy data the
+    estimate errs large for the smooth part. With ``safety_factor >= 1``
+    every ``β_i`` is positive.
 
     Args:
         train_x: `M x d` states.

@@ -157,7 +157,9 @@ def kkt_residual(z, nu, z_nom, A, b, lb, ub) -> torch.Tensor:
     parts = [
         (-g).clamp(min=0.0).amax(-1) if g.shape[-1] else g.new_zeros(g.shape[0]),
         (-nu).clamp(min=0.0).amax(-1) if g.shape[-1] else g.new_zeros(g.shape[0]),
-        (nu.clamp(min=0.0) * g.abs()).amax(-1) if g.shape[-1] else g.new_zeros(g.shape[0]),
+        torch.minimum(nu.clamp(min=0.0), g.abs()).amax(-1)
+        if g.shape[-1]
+        else g.new_zeros(g.shape[0]),
         (z - clip(z_nom + rmatvec(A, nu), lb, ub)).abs().amax(-1),
         torch.maximum(lb - z, z - ub).clamp(min=0.0).amax(-1),
     ]
@@ -166,6 +168,13 @@ def kkt_residual(z, nu, z_nom, A, b, lb, ub) -> torch.Tensor:
 
 def certify(z, nu, ok, z_nom, A, b, lb, ub, tol) -> torch.Tensor:
     """Elements whose ``(z, ν)`` satisfy the KKT conditions within ``tol``, `N`."""
-    res = kkt_residual(z.detach(), nu.detach(), z_nom.detach(), A.detach(), b.detach(),
-                       lb.detach(), ub.detach())
+    res = kkt_residual(
+        z.detach(),
+        nu.detach(),
+        z_nom.detach(),
+        A.detach(),
+        b.detach(),
+        lb.detach(),
+        ub.detach(),
+    )
     return ok & torch.isfinite(res) & (res <= tol)

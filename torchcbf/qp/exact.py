@@ -74,27 +74,29 @@ def find_active_set(z_nom, A, b, lb, ub, tol):
         good = C.certify(z, nu_cf, ok, z_nom, A, b, lb, ub, tol)
         return (rows, free, at_upper, nu), good
     nu = A.new_zeros(N, r)
-    best = C.sets_from_dual(z_nom, A, b, lb, ub, nu) + (nu,)
+    best = list(C.sets_from_dual(z_nom, A, b, lb, ub, nu) + (nu,))
     good = torch.zeros(N, dtype=torch.bool, device=A.device)
+    pend = torch.arange(N, device=A.device)  # uncertified elements still iterated
     for _ in range(_MAX_ROUNDS):
-        nu = _coordinate_sweeps(z_nom, A, b, lb, ub, nu, _SWEEPS_PER_ROUND)
-        cand = nu
+        p = (z_nom[pend], A[pend], b[pend], lb[pend], ub[pend])
+        nu_p = _coordinate_sweeps(*p, nu[pend], _SWEEPS_PER_ROUND)
+        nu[pend] = nu_p
+        cand = nu_p
+        done = torch.zeros(pend.numel(), dtype=torch.bool, device=A.device)
         for _ in range(_PDAS_STEPS):
-            rows, free, at_upper = C.sets_from_dual(z_nom, A, b, lb, ub, cand)
-            z, nu_cf, ok = C.closed_form(
-                z_nom, A, b, lb, ub, rows, free, at_upper, cand
-            )
-            new = C.certify(z, nu_cf, ok, z_nom, A, b, lb, ub, tol) & ~good
+            sets = C.sets_from_dual(*p, cand)
+            z, nu_cf, ok = C.closed_form(*p, *sets, cand)
+            new = C.certify(z, nu_cf, ok, *p, tol[pend]) & ~done
             if bool(new.any()):
-                best = tuple(
-                    torch.where(new.view(-1, *([1] * (x.dim() - 1))), y, x)
-                    for x, y in zip(best, (rows, free, at_upper, cand), strict=True)
-                )
-                good = good | new
+                for k, v in enumerate((*sets, cand)):
+                    best[k][pend[new]] = v[new]
+                done |= new
             cand = torch.where(ok.unsqueeze(-1), nu_cf, cand)
-        if bool(good.all()):
+        good[pend[done]] = True
+        pend = pend[~done]
+        if not pend.numel():
             break
-    return best, good
+    return tuple(best), good
 
 
 def solve_plain(z_nom, A, b, lb, ub, tol):
@@ -121,48 +123,50 @@ def solve_exact(u_nom, A, b, lb, ub, *, rho: float) -> C.FlatResult:
     reliable = torch.ones(N, dtype=torch.bool, device=A.device)
     stats = {"n": N, "n_infeasible": 0, "n_uncertified": 0, "n_to_qpth": 0}
     with torch.no_grad():
-        margin_rows = b - C.box_max(A, lb, ub)
         feas_tol = (C.FEAS_TOL / C.KKT_TOL) * tol
+        margin_rows = b - C.box_max(A, lb, ub)
         row_infeasible = (margin_rows > feas_tol.unsqueeze(-1)).any(-1)
-    hard = torch.nonzero(~row_infeasible).squeeze(-1)
-    todo_relaxed = row_infeasible.clone()
-    if hard.numel():
-        idx = (hard,)
-        z, good = solve_plain(u_nom[idx], A[idx], b[idx], lb[idx], ub[idx], tol[idx])
-        u = u.index_put(idx, z)
-        bad = hard[~good]
-        if bad.numel():
-            # jointly infeasible, or not certified: decide on the relaxed problem
-            todo_relaxed[bad] = True
-    rel = torch.nonzero(todo_relaxed).squeeze(-1)
-    if rel.numel():
-        idx = (rel,)
-        aug = C.augment(u_nom[idx], A[idx], b[idx], lb[idx], ub[idx], rho)
-        z, good = solve_plain(*aug, C.KKT_TOL * C.problem_scale(*aug))
-        with torch.no_grad():
-            sigma = z[:, s:] * rho**-0.5
-            infeasible = C.farkas_margin(sigma, A[idx], b[idx], lb[idx], ub[idx]) > (
-                C.FEAS_TOL * tol[idx] / C.KKT_TOL
-            )
-            infeasible = infeasible | row_infeasible[rel]
-        use = rel[infeasible]
-        if use.numel():
-            u = u.index_put((use,), z[infeasible, :s])
-            feasible[use] = False
-            reliable[use] = good[infeasible]
-        stats["n_infeasible"] = int(use.numel())
-        stuck = rel[~infeasible]
-        stats["n_uncertified"] = int(stuck.numel())
-        if stuck.numel():
+    if r == 1:
+        # one row: feasibility in closed form, both problems solved exactly
+        for mask, relaxed in ((~row_infeasible, False), (row_infeasible, True)):
+            idx = torch.nonzero(mask).squeeze(-1)
+            if not idx.numel():
+                continue
+            i = (idx,)
+            prob = (u_nom[i], A[i], b[i], lb[i], ub[i])
+            if relaxed:
+                z, good = solve_plain(*C.augment(*prob, rho), tol[i])
+                z = z[:, :s]
+            else:
+                z, good = solve_plain(*prob, tol[i])
+            u = u.index_put(i, z)
+            reliable[idx] = good
+        feasible = ~row_infeasible
+        stats["n_infeasible"] = int(row_infeasible.sum())
+    else:
+        # several rows: a certified hard solve proves feasibility; the rest
+        # (infeasible or uncertified) are decided and solved by checked qpth
+        hard = torch.nonzero(~row_infeasible).squeeze(-1)
+        rest = row_infeasible.clone()
+        if hard.numel():
+            i = (hard,)
+            z, good = solve_plain(u_nom[i], A[i], b[i], lb[i], ub[i], tol[i])
+            u = u.index_put(i, z)
+            rest[hard[~good]] = True
+            stats["n_uncertified"] = int((~good).sum())
+        idx = torch.nonzero(rest).squeeze(-1)
+        if idx.numel():
             from torchcbf.qp.qpth_backend import solve_qpth
 
-            i = (stuck,)
+            i = (idx,)
             sub = solve_qpth(
                 u_nom[i], A[i], b[i], lb[i], ub[i], rho=rho, fallback_exact=False
             )
             u = u.index_put(i, sub.u)
-            feasible[stuck] = sub.feasible
-            reliable[stuck] = sub.reliable
-            stats["n_to_qpth"] = int(stuck.numel())
+            feasible[idx] = sub.feasible
+            reliable[idx] = sub.reliable
+            stats["n_to_qpth"] = int(idx.numel())
+            stats["qpth"] = sub.stats
+        stats["n_infeasible"] = int((~feasible).sum())
     stats["n_unreliable"] = int((~reliable).sum())
     return C.FlatResult(u, feasible, reliable, stats)

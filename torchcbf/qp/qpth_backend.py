@@ -19,6 +19,9 @@ from torchcbf.qp import _common as C
 
 ID_TOL = 1e-7  # active-set identification from a qpth point (× problem scale)
 AGREE_TOL = 1e-7  # qpth point vs its certified polish (× problem scale)
+# qpth is less accurate on the relaxed problem (slack coordinates of size √ρ σ):
+# measured up to 4e-6 × scale against a certified polish.
+AGREE_TOL_RELAXED = 1e-5
 
 
 def _qpth(z_nom, A, b, lb, ub) -> torch.Tensor:
@@ -35,19 +38,33 @@ def _qpth(z_nom, A, b, lb, ub) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _check(z, z_nom, A, b, lb, ub):
-    """Elements whose qpth answer is certified optimal within tolerance, `N`."""
-    scale = C.problem_scale(z_nom, A, b, lb, ub)
+def _check(z, z_nom, A, b, lb, ub, scale, weight, agree=AGREE_TOL):
+    """Elements whose qpth answer is certified optimal within tolerance, `N`.
+
+    ``scale`` `N` is the original problem's scale; ``weight`` `n` converts
+    coordinates to its units (``1/√ρ`` on the slack coordinates ``t``).
+    """
     rows, free, at_upper = C.sets_from_primal(z, A, b, lb, ub, ID_TOL * scale)
     zp, nu, ok = C.closed_form(z_nom, A, b, lb, ub, rows, free, at_upper)
     good = C.certify(zp, nu, ok, z_nom, A, b, lb, ub, C.KKT_TOL * scale)
-    return good & ((z - zp).abs().amax(-1) <= AGREE_TOL * scale)
+    return good & (((z - zp).abs() * weight).amax(-1) <= agree * scale)
 
 
-def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool):
-    """qpth on a batch, then the check; returns ``(z, reliable)``."""
+def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
+    """qpth on a batch, then the check; returns ``(z, reliable)``.
+
+    With ``rho`` the problem is an augmented (relaxed) one, ``z = (u, t)``.
+    """
+    N, r, n = A.shape
+    s = n - r if rho is not None else n
+    weight = z_nom.new_ones(n)
+    weight[s:] = rho**-0.5 if rho is not None else 1.0
+    with torch.no_grad():
+        scale = C.problem_scale(z_nom[:, :s], A[..., :s], b, lb[:, :s], ub[:, :s])
     z = _qpth(z_nom, A, b, lb, ub)
-    good = _check(z.detach(), z_nom.detach(), A.detach(), b.detach(), lb, ub)
+    args = (z_nom.detach(), A.detach(), b.detach(), lb.detach(), ub.detach())
+    agree = AGREE_TOL if rho is None else AGREE_TOL_RELAXED
+    good = _check(z.detach(), *args, scale, weight, agree)
     bad = torch.nonzero(~good).squeeze(-1)
     stats["n_qpth"] += z.shape[0]
     stats["n_check_failed"] += int(bad.numel())
@@ -55,16 +72,15 @@ def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool):
     for j in bad.tolist():  # rare: a Python loop over the failures only
         i = slice(j, j + 1)
         zj = _qpth(z_nom[i], A[i], b[i], lb[i], ub[i])
-        if bool(_check(zj.detach(), z_nom[i], A[i], b[i], lb[i], ub[i])):
+        if bool(_check(zj.detach(), *(x[i] for x in args), scale[i], weight, agree)):
             stats["n_fixed_by_retry"] += 1
         elif fallback_exact:
             from torchcbf.qp.exact import solve_plain
 
-            scale = C.problem_scale(z_nom[i], A[i], b[i], lb[i], ub[i])
-            ze, ok = solve_plain(z_nom[i], A[i], b[i], lb[i], ub[i], C.KKT_TOL * scale)
+            tol = C.KKT_TOL * scale[i]
+            zj, ok = solve_plain(z_nom[i], A[i], b[i], lb[i], ub[i], tol)
             if not bool(ok):
                 continue
-            zj = ze
             stats["n_fixed_by_exact"] += 1
         else:
             continue
@@ -92,7 +108,7 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
     relaxed = None
     if r > 1:
         aug = C.augment(u_nom, A, b, lb, ub, rho)
-        z, rel_ok = _solve_checked(*aug, stats, fallback_exact)
+        z, rel_ok = _solve_checked(*aug, stats, fallback_exact, rho)
         with torch.no_grad():
             sigma = z.detach()[:, s:] * rho**-0.5
             infeasible |= C.farkas_margin(sigma, A, b, lb, ub) > feas_tol
@@ -100,7 +116,9 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
     hard = torch.nonzero(~infeasible).squeeze(-1)
     if hard.numel():
         i = (hard,)
-        z, ok = _solve_checked(u_nom[i], A[i], b[i], lb[i], ub[i], stats, fallback_exact)
+        z, ok = _solve_checked(
+            u_nom[i], A[i], b[i], lb[i], ub[i], stats, fallback_exact
+        )
         u = u.index_put(i, z)
         reliable[hard] = ok
     soft = torch.nonzero(infeasible).squeeze(-1)
@@ -111,9 +129,12 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
             reliable[soft] = relaxed[1][i]
         else:
             aug = C.augment(u_nom[i], A[i], b[i], lb[i], ub[i], rho)
-            z, ok = _solve_checked(*aug, stats, fallback_exact)
+            z, ok = _solve_checked(*aug, stats, fallback_exact, rho)
             u = u.index_put(i, z[:, :s])
             reliable[soft] = ok
+    # an interior point lands a hair outside the box: put it back (`where`, not
+    # `clamp`, so that a point on the bound keeps its full gradient)
+    u = torch.where(u > ub, ub, torch.where(u < lb, lb, u))
     stats["n_unreliable"] = int((~reliable).sum())
     if stats["n_unreliable"]:
         warnings.warn(

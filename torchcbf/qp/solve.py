@@ -60,18 +60,24 @@ def _bound(value, name: str, s: int, ref: torch.Tensor) -> torch.Tensor:
     if value.dim() == 0:
         value = value.expand(s)
     if value.shape[-1] != s:
-        raise ShapeError(f"expected `{name}` of shape (..., {s}), got {tuple(value.shape)}")
+        raise ShapeError(
+            f"expected `{name}` of shape (..., {s}), got {tuple(value.shape)}"
+        )
     check_finite(value, name)
     return value
 
 
 def _validate(u_nom, A, b, u_min, u_max, backend, slack_penalty):
     if backend not in BACKENDS:
-        raise ConfigurationError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+        raise ConfigurationError(
+            f"unknown backend {backend!r}; choose one of {BACKENDS}"
+        )
     check_positive(slack_penalty, "slack_penalty")
     check_tensor(u_nom, "u_nom")
     if u_nom.dim() < 1:
-        raise ShapeError(f"expected `u_nom` of shape (..., s), got {tuple(u_nom.shape)}")
+        raise ShapeError(
+            f"expected `u_nom` of shape (..., s), got {tuple(u_nom.shape)}"
+        )
     s = u_nom.shape[-1]
     check_tensor(A, "A")
     if A.dim() < 2 or A.shape[-1] != s:
@@ -156,7 +162,9 @@ def solve_cbf_qp_with_report(
     bn = b.to(f64).expand(*batch, r).reshape(N, r)
     lbn = lb.to(f64).expand(*batch, s).reshape(N, s)
     ubn = ub.to(f64).expand(*batch, s).reshape(N, s)
-    used = backend if backend != "auto" else ("exact" if r <= EXACT_MAX_ROWS else "qpth")
+    used = (
+        backend if backend != "auto" else ("exact" if r <= EXACT_MAX_ROWS else "qpth")
+    )
 
     u = C.clip(un, lbn, ubn)
     feasible = torch.ones(N, dtype=torch.bool, device=un.device)

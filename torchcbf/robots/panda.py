@@ -113,7 +113,9 @@ class Panda(ControlAffineSystem):
         super().__init__(14, 7, 7)
         path = DEFAULT_MJCF if mjcf_path is None else Path(mjcf_path)
         if not path.is_file():
-            raise ModelError(f"`mjcf_path` {str(path)!r} does not exist or is not a file")
+            raise ModelError(
+                f"`mjcf_path` {str(path)!r} does not exist or is not a file"
+            )
         try:
             model = mujoco.MjModel.from_xml_path(str(path))
         except Exception as e:
@@ -158,6 +160,17 @@ class Panda(ControlAffineSystem):
             check_finite(value, name)
         return value
 
+    def _cholesky(self, M: torch.Tensor) -> torch.Tensor:
+        # cholesky_ex does not raise: with checks off a non-finite state yields
+        # NaN in its own batch element instead of failing the whole batch.
+        L, info = torch.linalg.cholesky_ex(M)
+        if self.validate_inputs and bool((info != 0).any()):
+            raise ModelError(
+                f"the mass matrix is not positive definite at {int((info != 0).sum())} "
+                "state(s); check the model's inertias and armature"
+            )
+        return L
+
     # ------------------------------------------------------------------ state
     def state(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """Stack ``x = [q; q']``: `(..., 7)`, `(..., 7)` -> `(..., 14)` (broadcast)."""
@@ -194,7 +207,9 @@ class Panda(ControlAffineSystem):
         q, qd = self.split_state(x)
         M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
         eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
-        sol = torch.cholesky_solve(torch.cat([-b.unsqueeze(-1), eye], dim=-1), torch.linalg.cholesky(M))
+        sol = torch.cholesky_solve(
+            torch.cat([-b.unsqueeze(-1), eye], dim=-1), self._cholesky(M)
+        )
         f = torch.cat([qd, sol[..., 0]], dim=-1)
         g = torch.cat([torch.zeros_like(M), sol[..., 1:]], dim=-2)
         return f, g
@@ -203,7 +218,7 @@ class Panda(ControlAffineSystem):
         """Drift ``[q'; −M^{-1}(C q' + G)]``: `(..., 14)` -> `(..., 14)`."""
         q, qd = self.split_state(x)
         M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
-        qdd = -torch.cholesky_solve(b.unsqueeze(-1), torch.linalg.cholesky(M)).squeeze(-1)
+        qdd = -torch.cholesky_solve(b.unsqueeze(-1), self._cholesky(M)).squeeze(-1)
         return torch.cat([qd, qdd], dim=-1)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
@@ -211,7 +226,9 @@ class Panda(ControlAffineSystem):
         q, _ = self.split_state(x)
         M = self.rigid_body.mass_matrix(q)
         eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
-        return torch.cat([torch.zeros_like(M), torch.cholesky_solve(eye, torch.linalg.cholesky(M))], -2)
+        return torch.cat(
+            [torch.zeros_like(M), torch.cholesky_solve(eye, self._cholesky(M))], -2
+        )
 
     def D(self, x: torch.Tensor) -> torch.Tensor:
         """Disturbance map ``[0; I_7]``: `(..., 14)` -> `(..., 14, 7)`."""
@@ -230,7 +247,9 @@ class Panda(ControlAffineSystem):
         self._check(u, 7, "u")
         M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
         rhs = (u - b).unsqueeze(-1)
-        return torch.cholesky_solve(rhs, torch.linalg.cholesky(M.expand(*rhs.shape[:-2], 7, 7)))[..., 0]
+        return torch.cholesky_solve(
+            rhs, self._cholesky(M.expand(*rhs.shape[:-2], 7, 7))
+        )[..., 0]
 
     def dynamics(
         self, x: torch.Tensor, u: torch.Tensor, delta: torch.Tensor | None = None
@@ -263,7 +282,10 @@ def _torque_limits(model: mujoco.MjModel) -> np.ndarray:
     limits = np.full(model.nv, np.inf)
     joint_trn = int(mujoco.mjtTrn.mjTRN_JOINT)
     for a in range(model.nu):
-        if int(model.actuator_trntype[a]) != joint_trn or not model.actuator_ctrllimited[a]:
+        if (
+            int(model.actuator_trntype[a]) != joint_trn
+            or not model.actuator_ctrllimited[a]
+        ):
             continue
         j = int(model.actuator_trnid[a, 0])
         lo, hi = model.actuator_ctrlrange[a]

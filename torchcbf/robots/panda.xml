@@ -106,4 +106,8 @@
     <motor name="joint6" joint="joint6" ctrlrange="-12 12"/>
     <motor name="joint7" joint="joint7" ctrlrange="-12 12"/>
   </actuator>
+  <!-- The paper's initial configuration q(0) = [0, -pi/4, 0, -3pi/4, 0, 3pi/4, pi/4]. -->
+  <keyframe>
+    <key name="home" qpos="0 -0.785398163397 0 -2.35619449019 0 2.35619449019 0.785398163397"/>
+  </keyframe>
 </mujoco>

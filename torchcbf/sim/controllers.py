@@ -81,6 +81,15 @@ class ComputedTorquePD:
                 f"callable, got {type(disturbance_model).__name__}"
             )
         self.disturbance_model = disturbance_model
+        # One pass for M and C q' + G where the robot offers it (Panda.rigid_body).
+        self._fused = getattr(robot, "mass_matrix_and_bias", None) or getattr(
+            getattr(robot, "rigid_body", None), "mass_matrix_and_bias", None
+        )
+
+    def _mass_matrix_and_bias(self, q, qd) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._fused is not None:
+            return self._fused(q, qd)
+        return self.robot.mass_matrix(q), self.robot.bias(q, qd)
 
     def acceleration(self, t, x: torch.Tensor) -> torch.Tensor:
         """Commanded acceleration ``q''_d - K_p e - K_d e' - δ̂(x)``: `(..., nq)`."""
@@ -111,5 +120,5 @@ class ComputedTorquePD:
         """
         a = self.acceleration(t, x)
         q, qd = x[..., : self.nq], x[..., self.nq :]
-        M = self.robot.mass_matrix(q).to(x)
-        return (M @ a.unsqueeze(-1)).squeeze(-1) + self.robot.bias(q, qd).to(x)
+        M, bias = self._mass_matrix_and_bias(q, qd)
+        return (M.to(x) @ a.unsqueeze(-1)).squeeze(-1) + bias.to(x)

@@ -18,6 +18,7 @@ exactly ``mj_forward`` + set + ``mj_step`` at half the cost; RK4 (which
 from __future__ import annotations
 
 import copy
+import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from torchcbf._validation import check_positive
 from torchcbf.errors import (
@@ -45,6 +47,9 @@ _BAD_WARNINGS = [
     int(mujoco.mjtWarning.mjWARN_BADQACC),
     int(mujoco.mjtWarning.mjWARN_BADCTRL),
 ]
+if _BAD_WARNINGS == list(range(_BAD_WARNINGS[0], _BAD_WARNINGS[-1] + 1)):
+    _BAD_WARNINGS = slice(_BAD_WARNINGS[0], _BAD_WARNINGS[-1] + 1)  # a cheap view
+_STATE_SPEC = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
 # Update the progress bar in chunks: a tqdm call per step costs more than a step.
 _PROGRESS_CHUNK = 100
 
@@ -69,13 +74,14 @@ class SimLog:
         u_cmd: `(T, N, nu)` controller outputs as returned (may hold NaN).
         u_applied: `(T, N, nu)` inputs after MuJoCo's ``ctrlrange`` clipping.
         clipped: `(T, N, nu)` bool, ``u_applied != u_cmd`` because of clipping.
-        ee: `(T, N, 3)` position of the robot's end-effector site.
-        extras: dict of `(T, N, ...)` tensors returned by the controller.
+        ee: `(T, N, 3)` position of the robot's end-effector site (zeros when
+            the robot names no ``ee_site``).
         diverged: `(N,)` bool.
         diverged_step: `(N,)` int64, ``-1`` where the environment never diverged.
         final_q, final_qd: `(N, nq)` state after the last step.
         dt: the timestep.
         disturbance_scale: `(N,)` scale of ``τ_d`` per environment (0 when off).
+        extras: dict of `(T, N, ...)` tensors returned by the controller.
     """
 
     t: torch.Tensor
@@ -85,13 +91,13 @@ class SimLog:
     u_applied: torch.Tensor
     clipped: torch.Tensor
     ee: torch.Tensor
+    diverged: torch.Tensor
+    diverged_step: torch.Tensor
+    final_q: torch.Tensor
+    final_qd: torch.Tensor
+    dt: float
+    disturbance_scale: torch.Tensor
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
-    diverged: torch.Tensor | None = None
-    diverged_step: torch.Tensor | None = None
-    final_q: torch.Tensor | None = None
-    final_qd: torch.Tensor | None = None
-    dt: float = 1e-3
-    disturbance_scale: torch.Tensor | None = None
 
     @property
     def n_steps(self) -> int:
@@ -150,8 +156,8 @@ class MujocoLoop:
         disturbance: inject ``qfrc_applied = -τ_d`` (``False``: no disturbance).
         dt: timestep; ``None`` keeps the model's (1 ms for the Panda). A different
             value is set on a copy of the model; ``robot.model`` is never changed.
-        validate: check the controller's first output (shape, extras) and raise
-            clear errors; ``False`` skips these checks.
+        validate: check the shape of the controller's ``u`` on every step;
+            ``False`` checks the first step only (extras are always checked).
 
     Raises:
         ConfigurationError: ``n_envs <= 0``, ``dt <= 0`` or a non-finite scale.
@@ -224,8 +230,11 @@ class MujocoLoop:
             if self._site_id < 0:
                 raise ModelError(f"the robot model has no site named {ee_site!r}")
 
-        # MuJoCo clamps ctrl to ctrlrange for ctrl-limited actuators.
+        # MuJoCo clamps ctrl to ctrlrange for ctrl-limited actuators (unless the
+        # clampctrl flag is disabled).
         limited = model.actuator_ctrllimited.astype(bool)
+        if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL):
+            limited[:] = False
         lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
         hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._ctrl_lo, self._ctrl_hi = lo, hi
@@ -297,6 +306,21 @@ class MujocoLoop:
             logs[key] = np.zeros((n_steps,) + arr.shape, dtype=arr.dtype)
         return logs
 
+    def _log_extras(self, logs: dict[str, np.ndarray], extras: dict, k: int) -> None:
+        if extras.keys() != logs.keys():
+            raise ShapeError(
+                f"controller extras changed keys at step {k}: expected "
+                f"{sorted(logs)}, got {sorted(extras)}"
+            )
+        for key, val in extras.items():
+            dst = logs[key]
+            if tuple(val.shape) != dst.shape[1:]:
+                raise ShapeError(
+                    f"controller extras[{key!r}] changed shape at step {k}: expected "
+                    f"{dst.shape[1:]}, got {tuple(val.shape)}"
+                )
+            dst[k] = val.detach().cpu().numpy()
+
     # --------------------------------------------------------------------- run
     def run(
         self,
@@ -330,109 +354,95 @@ class MujocoLoop:
         Warns:
             NumericalWarning: some environments diverged (see ``SimLog.diverged``).
         """
-        from tqdm.auto import tqdm
-
         horizon = check_positive(horizon, "horizon")
         n_steps = max(int(round(horizon / self.dt)), 1)
         N, nq, nu = self.n_envs, self.nq, self.nu
         q_init = self._initial(q0, "q0", self._default_q0())
         qd_init = self._initial(qd0, "qd0", np.zeros(nq))
 
-        m = self.model
-        data = self.data
-        split = self._split
-        site = self._site_id
-        scale = self.disturbance_scale.numpy()
-        disturb = bool(np.any(scale != 0.0))
+        m, data = self.model, self.data
+        split, site = self._split, self._site_id
+        neg_scale = (-self.disturbance_scale).numpy().copy()
+        disturb = bool(np.any(neg_scale != 0.0))
+        lo, hi = self._ctrl_lo, self._ctrl_hi
 
-        X = np.zeros((n_steps + 1, N, 2 * nq))
+        X = np.zeros((n_steps + 1, N, 2 * nq))  # row k: x_k; row T: final state
         EE = np.zeros((n_steps + 1, N, 3))
         U_cmd = np.zeros((n_steps, N, nu))
         U_app = np.zeros((n_steps, N, nu))
-        bias = np.zeros((N, nq))
+        W = np.zeros((N, int(mujoco.mjtWarning.mjNWARNING)), dtype=np.int64)
         extras_log: dict[str, np.ndarray] | None = None
         diverged = np.zeros(N, dtype=bool)
         diverged_step = np.full(N, -1, dtype=np.int64)
-        warn_count = np.zeros(N, dtype=np.int64)
 
         for i, d in enumerate(data):
             mujoco.mj_resetData(m, d)
             d.qpos[:] = q_init[i]
             d.qvel[:] = qd_init[i]
+            # Position/velocity stages at x_0: site_xpos and qfrc_bias of x_0.
             mujoco.mj_step1(m, d) if split else mujoco.mj_forward(m, d)
-            X[0, i, :nq] = d.qpos
-            X[0, i, nq:] = d.qvel
-            bias[i] = d.qfrc_bias
+            mujoco.mj_getState(m, d, X[0, i], _STATE_SPEC)
             if site >= 0:
                 EE[0, i] = d.site_xpos[site]
-            warn_count[i] = self._bad_warnings(d)
+            W[i] = d.warning.number
+        W_seen = W[:, _BAD_WARNINGS].copy()
         alive = list(range(N))
+
+        def freeze(envs, k: int) -> None:
+            nonlocal alive
+            diverged[envs] = True
+            diverged_step[envs] = k
+            alive = [i for i in alive if not diverged[i]]
 
         bar = tqdm(total=n_steps, disable=not progress, desc="sim", leave=False)
         try:
             for k in range(n_steps):
-                t = k * self.dt
-                out = controller(t, torch.from_numpy(X[k].copy()))
+                out = controller(k * self.dt, torch.from_numpy(X[k].copy()))
                 u, extras = self._split_output(out)
                 if k == 0 or self.validate:
                     self._check_u(u)
-                u_np = u.detach().cpu().numpy().astype(np.float64, copy=False)
-                U_cmd[k] = u_np
+                u_np = U_cmd[k]
+                u_np[:] = u.detach().cpu().numpy()
                 if extras:
                     if extras_log is None:
                         extras_log = self._alloc_extras(extras, n_steps)
-                    for key, val in extras.items():
-                        dst = extras_log.get(key)
-                        if dst is None or tuple(val.shape) != dst.shape[1:]:
-                            raise ShapeError(
-                                f"controller extras[{key!r}] changed shape or keys at "
-                                f"step {k}: got {tuple(val.shape)}"
-                            )
-                        dst[k] = val.detach().cpu().numpy()
+                    self._log_extras(extras_log, extras, k)
+                # NaN/inf propagate into the sum (a cheap first test).
+                if not math.isfinite(u_np.sum()):
+                    bad = ~np.isfinite(u_np).all(axis=1) & ~diverged
+                    freeze(np.flatnonzero(bad), k)
+                np.minimum(np.maximum(u_np, lo, out=U_app[k]), hi, out=U_app[k])
 
-                bad_u = ~np.isfinite(u_np).all(axis=1)
-                if bad_u.any():
-                    for i in np.flatnonzero(bad_u):
-                        if not diverged[i]:
-                            diverged[i] = True
-                            diverged_step[i] = k
-                    alive = [i for i in alive if not diverged[i]]
-                U_app[k, alive] = np.clip(u_np[alive], self._ctrl_lo, self._ctrl_hi)
-                qfrc = -scale[:, None] * bias if disturb else None
-
-                newly_bad = []
+                X_next, EE_next = X[k + 1], EE[k + 1]
                 for i in alive:
                     d = data[i]
                     d.ctrl[:] = u_np[i]
                     if disturb:
-                        d.qfrc_applied[:] = qfrc[i]
+                        # qfrc_bias is that of x_k (mj_step1 ran at x_k).
+                        np.multiply(d.qfrc_bias, neg_scale[i], out=d.qfrc_applied)
                     if split:
                         mujoco.mj_step2(m, d)
                         mujoco.mj_step1(m, d)
                     else:
                         mujoco.mj_step(m, d)
                         mujoco.mj_forward(m, d)
-                    X[k + 1, i, :nq] = d.qpos
-                    X[k + 1, i, nq:] = d.qvel
-                    bias[i] = d.qfrc_bias
+                    mujoco.mj_getState(m, d, X_next[i], _STATE_SPEC)
                     if site >= 0:
-                        EE[k + 1, i] = d.site_xpos[site]
-                    # MuJoCo resets the data (and counts a warning) on a bad state.
-                    count = self._bad_warnings(d)
-                    if count != warn_count[i]:
-                        warn_count[i] = count
-                        newly_bad.append(i)
-                nonfinite = ~np.isfinite(X[k + 1]).all(axis=1)
-                nonfinite[diverged] = False
-                for i in set(newly_bad) | set(np.flatnonzero(nonfinite).tolist()):
-                    diverged[i] = True
-                    diverged_step[i] = k
-                    U_app[k, i] = 0.0
-                if diverged.any():
-                    alive = [i for i in alive if not diverged[i]]
-                    X[k + 1, diverged] = X[k, diverged]
-                    EE[k + 1, diverged] = EE[k, diverged]
-                    bias[diverged] = 0.0
+                        EE_next[i] = d.site_xpos[site]
+                    W[i] = d.warning.number
+
+                # MuJoCo counts a warning and resets the data (or zeroes ctrl)
+                # when a value is bad; a non-finite state should never get here.
+                W_now = W[:, _BAD_WARNINGS]
+                warned = (W_now != W_seen).any(axis=1)
+                if warned.any() or not math.isfinite(X_next.sum()):
+                    bad = (warned | ~np.isfinite(X_next).all(axis=1)) & ~diverged
+                    freeze(np.flatnonzero(bad), k)
+                    W_seen = W_now.copy()
+                if len(alive) < N:
+                    X_next[diverged] = X[k, diverged]
+                    EE_next[diverged] = EE[k, diverged]
+                    U_app[k, diverged] = 0.0
                 if (k + 1) % _PROGRESS_CHUNK == 0:
                     bar.update(_PROGRESS_CHUNK)
             bar.update(n_steps - bar.n)
@@ -468,7 +478,3 @@ class MujocoLoop:
             dt=self.dt,
             disturbance_scale=self.disturbance_scale.clone(),
         )
-
-    @staticmethod
-    def _bad_warnings(d: mujoco.MjData) -> int:
-        return int(d.warning.number[_BAD_WARNINGS].sum())

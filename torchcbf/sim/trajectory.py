@@ -25,9 +25,12 @@ PANDA_Q_MID = (0.0658, -1.1579, 0.0648, -2.7427, 0.0222, 2.0191, 0.7854)
 
 
 def _as_config(value, name: str) -> torch.Tensor:
-    t = value if isinstance(value, torch.Tensor) else torch.as_tensor(value)
+    """A floating tensor; numbers and integer tensors become float64."""
+    if not isinstance(value, torch.Tensor):
+        value = torch.as_tensor(value, dtype=torch.float64)
+    t = value
     if not t.is_floating_point():
-        t = t.to(torch.get_default_dtype())
+        t = t.to(torch.float64)
     if t.dim() < 1:
         raise ShapeError(f"expected `{name}` of shape (..., nq), got {tuple(t.shape)}")
     return check_finite(t, name)

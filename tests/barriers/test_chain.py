@@ -1,0 +1,253 @@
+"""Chain checks, validation errors, batching, overflow safety and gradients."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from barrier_toys import Integrator1D, StubGP
+from helpers import assert_close
+
+import torchcbf.barriers as tb
+from torchcbf.classk import ClassK, Linear
+from torchcbf.errors import ConfigurationError, RelativeDegreeError, ShapeError
+from torchcbf.systems import ControlAffineSystem
+
+ETA = 0.7
+
+
+def _h(x):
+    return 1.5 * (x[..., 0] - 0.4)
+
+
+def _x(*shape, n=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(*shape, n, generator=g, dtype=torch.float64)
+
+
+def _cbrt(s):
+    return torch.sign(s) * s.abs() ** (1.0 / 3.0)
+
+
+ALL = ["hocbf", "gp-hocbf", "gp-rhocbf", "issf-hocbf", "gp-p-hocbf"]
+
+
+def _make(name, **kw):
+    kw.setdefault("epsilon", tb.ExpEpsilon(0.8, 0.5) if name == "gp-p-hocbf" else None)
+    return tb.method_from_name(
+        name, _h, Integrator1D(2), StubGP(), alphas=(2.0, 3.0), eta_bar=ETA, **kw
+    )
+
+
+def test_control_enters_early_raises():
+    m = tb.HOCBF(lambda x: x[..., 1], Integrator1D(2), (1.0, 1.0))
+    with pytest.raises(RelativeDegreeError, match="control input enters at order 1"):
+        m.constraints(_x(5))
+
+
+def test_disturbance_enters_early_raises_for_gp_methods_only():
+    class PosDisturbed(Integrator1D):
+        def D(self, x):  # δ acts on the position: relative degree 1 for δ
+            return torch.ones(*x.shape[:-1], 2, 1, dtype=x.dtype)
+
+    sys = PosDisturbed(2)
+    tb.HOCBF(_h, sys, (1.0, 1.0)).constraints(_x(5))  # HOCBF ignores D
+    m = tb.GPHOCBF(_h, sys, StubGP(), (1.0, 1.0))
+    with pytest.raises(RelativeDegreeError, match="disturbance enters at order 1"):
+        m.constraints(_x(5))
+
+
+def test_third_order_error_names_order_two():
+    m = tb.HOCBF(_h, Integrator1D(2), (1.0, 1.0, 1.0))
+    with pytest.raises(RelativeDegreeError, match="order 2"):
+        m.constraints(_x(4))
+
+
+def test_increasing_epsilon_raises():
+    class Growing(tb.Epsilon):
+        def log_value(self, psi):
+            return 30.0 * psi  # autograd log_derivative = 30 > 0
+
+    m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, Growing())
+    with pytest.raises(ConfigurationError, match="epsilon"):
+        m.constraints(torch.tensor([[1.0, 1.0]], dtype=torch.float64))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(alphas=(1.0,)), "relative degree 2"),
+        (dict(alphas=(1.0, -2.0)), "alphas"),
+        (dict(eta_bar=-1.0), "eta_bar"),
+        (dict(eta_bar=(1.0, 2.0)), "eta_bar"),
+        (dict(shrink_order=2), "shrink_order"),
+        (
+            dict(alphas=(1.0, ClassK.from_functions(lambda s: s**3, _cbrt))),
+            "alphas",
+        ),
+    ],
+)
+def test_configuration_errors(kwargs, match):
+    h = tb.Barrier(_h, relative_degree=2)
+    kw = dict(alphas=(1.0, 2.0), eta_bar=ETA, shrink_order=None) | kwargs
+    with pytest.raises(ConfigurationError, match=match):
+        tb.GPPHOCBF(h, Integrator1D(2), StubGP(), **kw)
+
+
+def test_unknown_method_lists_choices():
+    with pytest.raises(ConfigurationError, match="gp-p-hocbf"):
+        tb.method_from_name("cbf", _h, Integrator1D(2), alphas=(1.0, 1.0))
+
+
+def test_barrier_shape_error():
+    m = tb.HOCBF(lambda x: x[..., :1], Integrator1D(2), (1.0, 1.0))
+    with pytest.raises(ShapeError, match="expected h"):
+        m.constraints(_x(3))
+    with pytest.raises(ShapeError, match=r"\(\.\.\., 2\)"):
+        tb.HOCBF(_h, Integrator1D(2), (1.0, 1.0)).constraints(_x(3, n=3))
+
+
+@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("shape", [(), (7,), (2, 3)])
+def test_batched_equals_loop(name, shape):
+    m = _make(name)
+    x = _x(*shape)
+    A, b, diag = m.constraints(x)
+    assert A.shape == (*shape, 1, 1) and b.shape == (*shape, 1)
+    assert diag["psi"].shape == (*shape, 2) and diag["h_star"].shape == shape
+    xf = x.reshape(-1, 2)
+    for i in range(xf.shape[0]):
+        Ai, bi, di = m.constraints(xf[i])
+        assert_close(Ai, A.reshape(-1, 1, 1)[i], "exact")
+        assert_close(bi, b.reshape(-1, 1)[i], "exact")
+        assert_close(di["psi_star"], diag["psi_star"].reshape(-1, 2)[i], "exact")
+
+
+@pytest.mark.parametrize("s", [0, 1])
+@pytest.mark.parametrize("eps_cls", ["exp", "bounded"])
+def test_rows_finite_for_huge_lambda_psi(s, eps_cls):
+    eps = (
+        tb.ExpEpsilon(1.0, 100.0)
+        if eps_cls == "exp"
+        else tb.BoundedExpEpsilon(1.0, 100.0, 0.1)
+    )
+    m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps, s)
+    # ψ_s ≈ ±10, so λψ ≈ ±1e3: 1/ε or ε overflows in float64
+    p = torch.tensor([7.0, -6.0, 0.5, 0.41])
+    v = torch.tensor([0.0, 0.0, 8.0, -8.0])
+    x = torch.stack([p, v], -1).double()
+    A, b, _ = m.constraints(x)
+    assert bool(torch.isfinite(A).all() & torch.isfinite(b).all())
+    norms = A.norm(dim=-1)[..., 0]
+    assert bool(((norms - 1).abs() < 1e-12).logical_or(norms == 0).all())
+    if eps_cls == "exp":
+        # far inside the set ε underflows: 0·u ≥ positive, reported infeasible
+        far = m.constraints(torch.tensor([[30.0, 0.0]], dtype=torch.float64))
+        assert float(far[0].abs().max()) == 0.0 and float(far[1].min()) > 0.0
+
+
+def test_no_graph_unless_needed():
+    m = _make("gp-p-hocbf")
+    x = _x(4)
+    A, b, _ = m.constraints(x)
+    assert not A.requires_grad and not b.requires_grad
+    with torch.no_grad():
+        A, b, _ = m.constraints(x.requires_grad_(True))
+    assert not A.requires_grad
+    A, b, _ = m.constraints(x)
+    assert A.requires_grad and b.requires_grad
+
+
+@pytest.mark.parametrize(
+    "name, s",
+    [("gp-p-hocbf", 1), ("gp-p-hocbf", 0), ("gp-rhocbf", None), ("issf-hocbf", None)],
+)
+def test_gradcheck_state(name, s):
+    eps = tb.ExpEpsilon(0.8, 0.5) if name == "gp-p-hocbf" else tb.ExpEpsilon(0.8, 0.0)
+    m = _make(name, shrink_order=s, epsilon=eps)
+    x = _x(3).requires_grad_(True)
+
+    def fn(x):
+        A, b, _ = m.constraints(x)
+        return A, b
+
+    assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("s", [0, 1])
+def test_gradcheck_learnable_epsilon_and_gain(s):
+    eps = tb.ExpEpsilon(0.8, 0.5, learnable=True)
+    m = tb.GPPHOCBF(
+        _h, Integrator1D(2), StubGP(), (2.0, Linear(3.0, learnable=True)), ETA, eps, s
+    )
+    x = _x(3).requires_grad_(True)
+    names = ["epsilon.lam", "epsilon.log_eps0", "alphas.1.log_k"]
+    params = tuple(dict(m.named_parameters())[n].detach().clone() for n in names)
+    params = tuple(p.requires_grad_(True) for p in params)
+
+    def fn(x, *ps):
+        A, b, _ = torch.func.functional_call(m, dict(zip(names, ps, strict=True)), (x,))
+        return A, b
+
+    assert torch.autograd.gradcheck(fn, (x, *params), eps=1e-6, atol=1e-6)
+
+
+def test_epsilon_functions():
+    psi = torch.linspace(-3, 3, 13, dtype=torch.float64)
+    for e in (
+        tb.ConstantEpsilon(0.5),
+        tb.ExpEpsilon(0.8, 2.0),
+        tb.BoundedExpEpsilon(0.8, 2.0, 0.1),
+    ):
+        ref = e.value(psi)
+        assert_close(e.log_value(psi), ref.log(), "exact")
+        d = torch.func.vmap(torch.func.grad(lambda p, e=e: e.value(p)))(psi)
+        assert_close(e.derivative(psi), d, "tight", rel=True)
+        assert bool((e.derivative(psi) <= 0).all())
+    b = tb.BoundedExpEpsilon(0.8, 2.0, 0.1)
+    assert_close(b.value(psi), 0.1 + 0.7 * torch.exp(-2.0 * psi), "exact", rel=True)
+    assert math.isfinite(float(b.log_value(torch.tensor(-1e3, dtype=torch.float64))))
+    for bad in (
+        lambda: tb.ExpEpsilon(0.0, 1.0),
+        lambda: tb.ExpEpsilon(1.0, -1.0),
+        lambda: tb.BoundedExpEpsilon(1.0, 1.0, 1.0),
+        lambda: tb.ConstantEpsilon(-1.0),
+    ):
+        with pytest.raises(ConfigurationError):
+            bad()
+
+
+def test_float32_system_and_float32_state():
+    # g, D come back float32 from the toy; state float64: rows are float64
+    A, b, _ = _make("gp-p-hocbf").constraints(_x(3))
+    assert A.dtype == torch.float64
+    A32, b32, _ = _make("gp-p-hocbf").constraints(_x(3).float())
+    assert A32.dtype == torch.float32
+    assert_close(A32, A, 1e-6)
+    assert_close(b32, b, 1e-5)
+
+
+class _Plane(ControlAffineSystem):
+    """2-D single integrator: h(x) = x_0 has relative degree 1 (m = 1 works)."""
+
+    def f(self, x):
+        return torch.zeros_like(x)
+
+    def g(self, x):
+        return torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2)
+
+
+class _ZeroGP:
+    def mean(self, x):
+        return torch.zeros_like(x)
+
+
+def test_relative_degree_one():
+    m = tb.GPPHOCBF(lambda x: x[..., 0], _Plane(), _ZeroGP(), 2.0, ETA)
+    A, b, diag = m.constraints(_x(5))
+    x = _x(5)
+    gam = ETA**2 / (4 * 2.0)
+    assert_close(A[..., 0, :], torch.tensor([1.0, 0.0]).double().expand(5, 2), "exact")
+    assert_close(b[..., 0], -(-1.0 + 2.0 * (x[..., 0] - gam)), "exact")
+    assert_close(diag["h_star"], x[..., 0] - gam, "exact")

@@ -1,0 +1,85 @@
+"""The autograd chain on the Panda sphere barrier against central differences."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import assert_close
+
+import torchcbf.barriers as tb
+from torchcbf.classk import Linear
+
+robots = pytest.importorskip("torchcbf.robots")
+if not hasattr(robots, "Panda"):
+    pytest.skip("torchcbf.robots.Panda not available", allow_module_level=True)
+
+CENTER, RADIUS, K1 = (0.295, 0.038, 0.458), 0.02, 5.0
+N_STATES, TAU = 100, 1e-4
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return robots.Panda()
+
+
+@pytest.fixture(scope="module")
+def states(panda):
+    g = torch.Generator().manual_seed(7)
+    lo, hi = panda.q_min, panda.q_max
+    q = lo + (hi - lo) * (
+        0.1 + 0.8 * torch.rand(N_STATES, 7, generator=g, dtype=torch.float64)
+    )
+    qd = 0.5 * torch.randn(N_STATES, 7, generator=g, dtype=torch.float64)
+    return torch.cat([q, qd], -1)
+
+
+def _psi1_fd(h, sys, x):
+    """``ψ_1 = L_f h + k_1 h`` with ``L_f h`` a central difference along ``f``."""
+    f = sys.f(x)
+    return (h(x + TAU * f) - h(x - TAU * f)) / (2 * TAU) + K1 * h(x)
+
+
+def _directional(fn, x, dirs):
+    """Central differences of ``fn`` at ``x`` `(B, n)` along ``dirs`` `(B, k, n)`."""
+    B, k, n = dirs.shape
+    xp = (x.unsqueeze(1) + TAU * dirs).reshape(-1, n)
+    xm = (x.unsqueeze(1) - TAU * dirs).reshape(-1, n)
+    return ((fn(xp) - fn(xm)) / (2 * TAU)).reshape(B, k)
+
+
+def test_chain_matches_finite_differences(panda, states):
+    h = tb.SphereBarrier(panda, CENTER, RADIUS)
+    x = states
+    with torch.no_grad():
+        c = tb.hocbf_chain(h, panda, (Linear(K1), Linear(10.0)), x, check=True)
+        psi1 = _psi1_fd(h, panda, x)
+        fn = lambda y: _psi1_fd(h, panda, y)  # noqa: E731
+        eye = torch.eye(14, dtype=x.dtype).expand(len(x), 14, 14)
+        grad = _directional(fn, x, eye)
+        lie_f = _directional(fn, x, panda.f(x).unsqueeze(1))[:, 0]
+        lie_g = _directional(fn, x, panda.g(x).transpose(-1, -2))
+    assert_close(c.psi[:, 0], h(x), "exact")
+    assert_close(c.psi[:, 1], psi1, "fd", rel=True)
+    assert_close(c.grad, grad, "fd", rel=True)
+    assert_close(c.lie_f, lie_f, "fd", rel=True)
+    assert_close(c.lie_g, lie_g, "fd", rel=True)
+    assert_close(c.grad_D, c.grad[:, 7:], "exact")
+
+
+class _StubGP:
+    def mean(self, x):
+        return 0.2 * torch.tanh(x[..., 7:])
+
+
+def test_gpphocbf_batched_equals_loop(panda, states):
+    h = tb.SphereBarrier(panda, CENTER, RADIUS)
+    m = tb.GPPHOCBF(h, panda, _StubGP(), (5.0, 10.0), 3.56, tb.ExpEpsilon(1.0, 10.0))
+    x = states[:6].reshape(2, 3, 14)
+    A, b, diag = m.constraints(x)
+    assert A.shape == (2, 3, 1, 7) and b.shape == (2, 3, 1)
+    for i in range(2):
+        for j in range(3):
+            Ai, bi, di = m.constraints(x[i, j])
+            assert_close(Ai, A[i, j], "exact")
+            assert_close(bi, b[i, j], "exact", rel=True)
+            assert_close(di["h_star"], diag["h_star"][i, j], "exact")

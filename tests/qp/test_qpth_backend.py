@@ -1,0 +1,69 @@
+"""Checked qpth backend: agreement with references and the exact backend, gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import assert_close
+from problems import U_MAX, random_problems, ref_one_row, ref_rows
+
+from torchcbf.qp import solve_cbf_qp
+from torchcbf.qp.solve import solve_cbf_qp_with_report
+
+f64 = torch.float64
+CAUGHT = {}  # qpth answers the KKT check caught, reported at the end
+
+
+def test_one_row_matches_bisection_and_exact():
+    u_nom, A, b, _ = random_problems(1200, 1, seed=11)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
+    CAUGHT["1 row"] = (rep.stats["n_check_failed"], rep.stats["n_qpth"])
+    assert bool(rep.reliable.all()) and bool(sol.feasible.all())
+    assert_close(sol.u, ref_one_row(u_nom, A[:, 0], b[:, 0]), 1e-6)
+    exact = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
+    assert_close(sol.u, exact.u, 1e-6)
+
+
+def test_three_rows_match_dual_reference():
+    u_nom, A, b, _ = random_problems(500, 3, seed=12)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
+    CAUGHT["3 rows"] = (rep.stats["n_check_failed"], rep.stats["n_qpth"])
+    ref, ok = ref_rows(u_nom, A, b)
+    assert bool(ok.all()) and bool(sol.feasible.all())
+    assert_close(sol.u, ref, 1e-6)
+
+
+@pytest.mark.parametrize("r", [1, 3])
+def test_infeasible_members_do_not_spoil_feasible(r):
+    u_nom, A, b, bad = random_problems(200, r, seed=13, infeasible_frac=0.25)
+    sol = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
+    ex = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
+    assert torch.equal(sol.feasible, ~bad) and torch.equal(ex.feasible, ~bad)
+    assert_close(sol.u[~bad], ex.u[~bad], 1e-6)
+    assert_close(sol.u[bad], ex.u[bad], 1e-5)  # relaxed problem: qpth less accurate
+    assert_close(sol.slack, ex.slack, 1e-5)
+    assert bool((sol.u.abs() <= U_MAX).all())
+
+
+@pytest.mark.parametrize("r", [1, 3])
+def test_gradcheck_qpth_and_agreement(r):
+    # qpth's backward clamps multipliers and slacks at 1e-8: tolerance 1e-4
+    u_nom, A, b, _ = random_problems(4, r, seed=14)
+    u_nom.requires_grad_()
+    b.requires_grad_()
+
+    def f(backend):
+        return lambda u, bb: solve_cbf_qp(u, A, bb, -U_MAX, U_MAX, backend=backend).u
+
+    assert torch.autograd.gradcheck(f("qpth"), (u_nom, b), eps=1e-6, atol=1e-4)
+    w = torch.randn(4, 7, dtype=f64)
+    g_q = torch.autograd.grad((f("qpth")(u_nom, b) * w).sum(), (u_nom, b))
+    g_e = torch.autograd.grad((f("exact")(u_nom, b) * w).sum(), (u_nom, b))
+    for gq, ge in zip(g_q, g_e, strict=True):
+        assert_close(gq, ge, 1e-4)
+
+
+def test_report_caught(capsys):
+    # not a check: prints how many qpth answers the KKT check caught above
+    with capsys.disabled():
+        print(f"\nqpth answers caught by the KKT check (caught, solved): {CAUGHT}")

@@ -1,0 +1,81 @@
+"""Class-K functions: linear gains, user functions and their validation."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import assert_close
+
+from torchcbf.classk import ClassK, Linear, as_class_k
+from torchcbf.errors import ConfigurationError
+
+S = torch.linspace(-3, 3, 25, dtype=torch.float64)
+
+
+def _cbrt(s):
+    return torch.sign(s) * s.abs() ** (1.0 / 3.0)
+
+
+def test_linear():
+    a = Linear(2.5)
+    assert_close(a(S), 2.5 * S, "exact")
+    assert_close(a.inverse(a(S)), S, "exact")
+    assert_close(a.derivative(S), torch.full_like(S, 2.5), "exact")
+    assert not list(a.parameters())
+    assert len(list(Linear(2.5, learnable=True).parameters())) == 1
+    assert a(S.float()).dtype == torch.float32
+
+
+@pytest.mark.parametrize("k", [0.0, -1.0, float("inf"), float("nan")])
+def test_linear_rejects_bad_gain(k):
+    with pytest.raises(ConfigurationError):
+        Linear(k)
+
+
+def test_numbers_become_linear():
+    a = as_class_k(3)
+    assert isinstance(a, Linear) and float(a.k) == pytest.approx(3.0)
+    with pytest.raises(ConfigurationError, match="alpha"):
+        as_class_k(-1.0)
+    with pytest.raises(TypeError):
+        as_class_k("fast")
+
+
+def test_from_functions_cubic():
+    a = ClassK.from_functions(lambda s: s**3, _cbrt)
+    assert_close(a(S), S**3, "exact")
+    assert_close(a.derivative(S), 3 * S**2, "exact")  # autograd default
+    b = ClassK.from_functions(lambda s: s**3, _cbrt, lambda s: 3 * s**2)
+    assert_close(b.derivative(S), 3 * S**2, "exact")
+
+
+@pytest.mark.parametrize(
+    "fn, inv, match",
+    [
+        (lambda s: s + 1.0, lambda s: s - 1.0, "alpha\\(0\\) = 0"),
+        (lambda s: -s, lambda s: -s, "increasing"),
+        (lambda s: s**2, torch.sqrt, "increasing"),
+        (lambda s: 2 * s, lambda s: s, "inverse"),
+    ],
+)
+def test_from_functions_rejects(fn, inv, match):
+    with pytest.raises(ConfigurationError, match=match):
+        ClassK.from_functions(fn, inv)
+
+
+def test_subclass_is_checked_when_used():
+    class Tanh(ClassK):
+        def forward(self, s):
+            return torch.tanh(s)
+
+        def inverse(self, s):
+            return torch.atanh(s)
+
+    assert as_class_k(Tanh()) is not None
+
+    class Bad(Tanh):
+        def forward(self, s):
+            return -torch.tanh(s)
+
+    with pytest.raises(ConfigurationError, match="increasing"):
+        as_class_k(Bad())

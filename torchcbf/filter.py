@@ -1,0 +1,163 @@
+"""The QP safety filter as an ``nn.Module``.
+
+``u* = argmin ‖u − u_nom‖²  s.t.  A(x) u ≥ b(x),  u_min ≤ u ≤ u_max`` with the
+rows of every constraint method stacked; differentiable w.r.t. ``u_nom``, ``x``
+and the constraints' parameters. Infeasible elements get the relaxed solution,
+``feasible=False`` and their slack, and an :class:`InfeasibleQPWarning`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from torchcbf._validation import check_finite, check_positive, check_tensor
+from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
+from torchcbf.qp.solve import BACKENDS, solve_cbf_qp
+
+ACTIVE_TOL = 1e-7  # a row counts as active when A u − b ≤ ACTIVE_TOL (1 + |b|)
+
+
+@dataclass
+class FilterInfo:
+    """What the filter did, per batch element.
+
+    Attributes:
+        feasible: `...` bool, whether the hard QP had a feasible point.
+        slack: `...` largest row slack of the relaxed problem (0 if feasible).
+        active: `... x rows` bool, rows met with equality (within tolerance).
+        A: `... x rows x s` the stacked rows.
+        b: `... x rows` the stacked right-hand sides.
+        diag: one diagnostics dict per constraint (e.g. ``psi``, ``h_star``).
+    """
+
+    feasible: torch.Tensor
+    slack: torch.Tensor
+    active: torch.Tensor
+    A: torch.Tensor
+    b: torch.Tensor
+    diag: list
+
+
+class SafetyFilter(nn.Module):
+    """Minimally modify a nominal input so that every constraint holds.
+
+    Args:
+        constraints: modules with ``constraints(x) -> (A `... x r_i x s`,
+            b `... x r_i`, diag dict)``, rows meaning ``A u ≥ b``.
+        u_min, u_max: input bounds, floats or `s` tensors (kept hard).
+        backend: ``"auto"``, ``"exact"`` or ``"qpth"`` (see
+            :func:`~torchcbf.qp.solve_cbf_qp`).
+        slack_penalty: ``ρ`` of the relaxed problem used when infeasible.
+        warn_infeasible: issue an :class:`InfeasibleQPWarning` when some
+            element is infeasible.
+
+    Raises:
+        ConfigurationError: no constraint, unknown backend, ``u_min > u_max``.
+    """
+
+    def __init__(
+        self,
+        constraints,
+        *,
+        u_min: float | torch.Tensor,
+        u_max: float | torch.Tensor,
+        backend: str = "auto",
+        slack_penalty: float = 1e6,
+        warn_infeasible: bool = True,
+    ) -> None:
+        super().__init__()
+        constraints = list(constraints)
+        if not constraints:
+            raise ConfigurationError("expected at least one constraint, got none")
+        for c in constraints:
+            if not callable(getattr(c, "constraints", None)):
+                raise ConfigurationError(
+                    f"expected constraint modules with a `constraints(x)` method, "
+                    f"got {type(c).__name__}"
+                )
+        if backend not in BACKENDS:
+            raise ConfigurationError(
+                f"unknown backend {backend!r}; choose one of {BACKENDS}"
+            )
+        self.constraint_modules = nn.ModuleList(constraints)
+        lo = torch.as_tensor(u_min, dtype=torch.float64)
+        hi = torch.as_tensor(u_max, dtype=torch.float64)
+        for t, name in ((lo, "u_min"), (hi, "u_max")):
+            check_finite(t, name)
+            if t.dim() > 1:
+                raise ShapeError(
+                    f"expected `{name}` a float or of shape (s,), got {tuple(t.shape)}"
+                )
+        if bool((lo > hi).any()):
+            raise ConfigurationError("expected `u_min` <= `u_max` elementwise")
+        self.register_buffer("u_min", lo)
+        self.register_buffer("u_max", hi)
+        self.backend = backend
+        self.slack_penalty = check_positive(slack_penalty, "slack_penalty")
+        self.warn_infeasible = warn_infeasible
+
+    def rows(self, x: torch.Tensor):
+        """Stacked rows ``(A `... x rows x s`, b `... x rows`, diags)`` at ``x``."""
+        As, bs, diags = [], [], []
+        for c in self.constraint_modules:
+            A, b, diag = c.constraints(x)
+            As.append(A)
+            bs.append(b)
+            diags.append(diag)
+        batch = torch.broadcast_shapes(*(A.shape[:-2] for A in As), x.shape[:-1])
+        s = As[0].shape[-1]
+        for k, A in enumerate(As):
+            if A.shape[-1] != s:
+                raise ShapeError(
+                    f"constraint {k} returned `A` of shape {tuple(A.shape)}; "
+                    f"expected (..., r, {s}) like constraint 0"
+                )
+        A = torch.cat([A.expand(*batch, *A.shape[-2:]) for A in As], -2)
+        b = torch.cat([b.expand(*batch, b.shape[-1]) for b in bs], -1)
+        return A, b, diags
+
+    def forward(self, x: torch.Tensor, u_nom: torch.Tensor):
+        """Filter ``u_nom`` at states ``x``.
+
+        Args:
+            x: `... x n` states.
+            u_nom: `... x s` nominal inputs, same leading shape as ``x``.
+
+        Returns:
+            ``(u `... x s`, FilterInfo)``.
+
+        Raises:
+            ShapeError: ``u_nom`` does not match ``x``'s batch or the rows' width.
+        """
+        check_tensor(x, "x")
+        check_tensor(u_nom, "u_nom")
+        A, b, diags = self.rows(x)
+        s = A.shape[-1]
+        if u_nom.shape != (*x.shape[:-1], s):
+            raise ShapeError(
+                f"expected `u_nom` of shape {(*x.shape[:-1], s)}, "
+                f"got {tuple(u_nom.shape)}"
+            )
+        lo = self.u_min.to(u_nom.dtype)
+        hi = self.u_max.to(u_nom.dtype)
+        sol = solve_cbf_qp(
+            u_nom, A, b, lo, hi, backend=self.backend, slack_penalty=self.slack_penalty
+        )
+        with torch.no_grad():
+            gap = (A @ sol.u.unsqueeze(-1)).squeeze(-1) - b
+            active = gap <= ACTIVE_TOL * (1.0 + b.abs())
+        if self.warn_infeasible and not bool(sol.feasible.all()):
+            n_bad = int((~sol.feasible).sum())
+            worst = float(sol.slack.detach().max())
+            warnings.warn(
+                f"{n_bad} of {sol.feasible.numel()} safety-filter QPs were infeasible; "
+                f"the relaxed solution was used (max slack {worst:.3g})",
+                InfeasibleQPWarning,
+                stacklevel=2,
+            )
+        info = FilterInfo(sol.feasible, sol.slack, active, A, b, diags)
+        return sol.u, info
