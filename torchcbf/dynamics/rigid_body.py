@@ -145,6 +145,9 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
         "armature": np.asarray(model.dof_armature, dtype=np.float64),
         "gravity": gravity,
         "joint_body": joint_body,
+        "body_link": link,
+        "body_R": np.stack(pose_R),
+        "body_p": np.stack(pose_p),
     }
 
 

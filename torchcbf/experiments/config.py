@@ -125,8 +125,9 @@ class FrankaScenario:
     rkhs_bound: float | None = None
     rkhs_safety_factor: float = 2.0
     collection_envs: int = 12
-    collection_target_std: float = 0.15
-    collection_overshoot_range: tuple[float, float] = (0.6, 1.8)
+    collection_target_std: float = 0.1
+    collection_overshoot_range: tuple[float, float] = (0.7, 1.6)
+    collection_limit_margin: float = 0.01
     seed: int = 0
     methods: tuple[MethodSpec, ...] = field(default_factory=_default_methods)
 

@@ -96,12 +96,19 @@ def collect_gp_data(
     loop = MujocoLoop(panda, n, disturbance_scale=config.disturbance_scale)
     log = loop.run(nominal, config.duration, progress=progress)
     x, u, x_next = log.transitions()
+    # MuJoCo's joint-limit constraint forces act only beyond a limit; they are
+    # not part of δ, so transitions that touch a limit are left out.
+    q_lo = panda.q_min + config.collection_limit_margin
+    q_hi = panda.q_max - config.collection_limit_margin
+    inside = ((x[:, :7] > q_lo) & (x[:, :7] < q_hi)).all(-1)
+    inside &= ((x_next[:, :7] > q_lo) & (x_next[:, :7] < q_hi)).all(-1)
+    x, u, x_next = x[inside], u[inside], x_next[inside]
     data = disturbance_targets(
         x, u, x_next, log.dt, panda, noise_bound=config.noise_bound, seed=config.seed
     )
     xs, ys = subsample(data.x, data.y, config.gp_points, method="farthest", seed=config.seed)
     dataset = DisturbanceDataset(x=xs, y=ys, noise_bound=config.noise_bound)
-    region = log.states()[::_REGION_STRIDE][log.valid()[::_REGION_STRIDE]]
+    region = x[::_REGION_STRIDE]
     return GPData(dataset=dataset, region=region, n_transitions=int(x.shape[0]))
 
 
@@ -164,7 +171,7 @@ def build_filter(
             shrink_order=1 if spec.shrink_order is None else spec.shrink_order,
         )
     limits = panda.torque_limits * config.torque_scale
-    return SafetyFilter([cbf], u_min=-limits, u_max=limits)
+    return SafetyFilter([cbf], u_min=-limits, u_max=limits, warn_infeasible=False)
 
 
 class BatchedMethods:
