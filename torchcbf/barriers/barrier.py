@@ -22,6 +22,10 @@ class Barrier(nn.Module):
         relative_degree: ``m`` if known; constraint methods check that their
             ``alphas`` have this length.
         name: label used in messages and diagnostics.
+        position_only: ``h`` depends on ``q = x[..., :nq]`` only, for a system
+            with ``x = [q, q']`` (``system.second_order``); the chain then
+            differentiates through the kinematics only. Checked on the first
+            validated call of a constraint method.
 
     Raises:
         ConfigurationError: ``relative_degree`` is not a positive integer.
@@ -33,6 +37,7 @@ class Barrier(nn.Module):
         *,
         relative_degree: int | None = None,
         name: str | None = None,
+        position_only: bool = False,
     ) -> None:
         super().__init__()
         if relative_degree is not None and (
@@ -45,6 +50,7 @@ class Barrier(nn.Module):
             )
         self.fn = fn
         self.relative_degree = relative_degree
+        self.position_only = bool(position_only)
         self.name = name or getattr(fn, "__name__", None) or type(self).__name__
 
     def barrier(self, x: torch.Tensor) -> torch.Tensor:
@@ -66,7 +72,10 @@ class Barrier(nn.Module):
         return h
 
     def extra_repr(self) -> str:
-        return f"name={self.name!r}, relative_degree={self.relative_degree}"
+        return (
+            f"name={self.name!r}, relative_degree={self.relative_degree}, "
+            f"position_only={self.position_only}"
+        )
 
 
 def as_barrier(h) -> Barrier:

@@ -31,7 +31,9 @@ class SphereBarrier(Barrier):
     """
 
     def __init__(self, robot, center, radius: float, *, relative_degree: int = 2):
-        super().__init__(relative_degree=relative_degree, name="sphere")
+        super().__init__(
+            relative_degree=relative_degree, name="sphere", position_only=True
+        )
         self.robot = robot
         c = torch.as_tensor(center, dtype=torch.float64).detach().clone()
         if tuple(c.shape) != (3,):
@@ -60,7 +62,9 @@ class JointLimitBarrier(Barrier):
 
     def __init__(self, joint: int, limit: float, *, upper: bool = True):
         side = "max" if upper else "min"
-        super().__init__(relative_degree=2, name=f"q{joint}_{side}")
+        super().__init__(
+            relative_degree=2, name=f"q{joint}_{side}", position_only=True
+        )
         if isinstance(joint, bool) or not isinstance(joint, int) or joint < 0:
             raise ConfigurationError(
                 f"expected `joint` a non-negative int, got {joint!r}"

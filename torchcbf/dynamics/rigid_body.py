@@ -332,3 +332,70 @@ class RigidBodyDynamics(nn.Module):
         c = self._consts(q)
         z, v, m, h, I_O = self._spatial(q, c)
         return self._mass_matrix(z, v, m, h, I_O, c), self._bias(z, v, m, h, I_O, qd, c)
+
+
+class SitePosition(nn.Module):
+    """World position ``p(q)`` of a site fixed to a link of a serial hinge chain.
+
+    Link ``k`` moves by the homogeneous transform ``T_k(q_k) = C_k + sin q_k S_k +
+    (1 - cos q_k) K_k`` (constant matrices from the model), so
+    ``p = T_0 ⋯ T_L r`` with ``r`` the site in its link's frame. The product is
+    taken as a balanced tree of batched 4x4 products (``⌈log₂(L+2)⌉`` matmuls), so
+    autograd, also to second order, sees a few dozen nodes instead of the per-link
+    loop of a general kinematics library.
+
+    Args:
+        model: a compiled MuJoCo model (see :class:`RigidBodyDynamics`).
+        site: name of the site.
+
+    Raises:
+        ModelError: ``site`` is not a site of ``model``, or the chain is not a
+            serial hinge chain.
+    """
+
+    def __init__(self, model: mujoco.MjModel, site: str) -> None:
+        super().__init__()
+        names = [model.site(i).name for i in range(model.nsite)]
+        if site not in names:
+            raise ModelError(f"`site` {site!r} is not a site of the model: {names}")
+        data = _chain_from_model(model)
+        sid = names.index(site)
+        body = int(model.site_bodyid[sid])
+        link = int(data["body_link"][body])
+        R_b, p_b = data["body_R"][body], data["body_p"][body]
+        r = R_b @ np.asarray(model.site_pos[sid], dtype=np.float64) + p_b
+        self.site = site
+        self.nv = int(model.nv)
+        self.n_links = link + 1  # joints that move the site
+        # slots 0..link: the joints; slot link+1: the site offset; then identities
+        n_slots = 1 << max(1, int(np.ceil(np.log2(self.n_links + 1))))
+        C = np.tile(np.eye(4), (n_slots, 1, 1))
+        SK = np.zeros((n_slots, 2, 4, 4))
+        axis = data["axis"] / np.linalg.norm(data["axis"], axis=-1, keepdims=True)
+        for k in range(self.n_links):
+            R0, K = data["fixed_R"][k], _skew(axis[k])
+            anchor = data["anchor"][k]
+            C[k, :3, :3], C[k, :3, 3] = R0, data["fixed_p"][k]
+            SK[k, 0, :3, :3], SK[k, 0, :3, 3] = R0 @ K, -(R0 @ K @ anchor)
+            SK[k, 1, :3, :3] = R0 @ K @ K
+            SK[k, 1, :3, 3] = -(R0 @ K @ K @ anchor)
+        C[self.n_links, :3, 3] = r
+        self.n_slots = n_slots
+        self.register_buffer("_C", torch.as_tensor(C, dtype=torch.float64))
+        self.register_buffer("_S", torch.as_tensor(SK[:, 0], dtype=torch.float64))
+        self.register_buffer("_K", torch.as_tensor(SK[:, 1], dtype=torch.float64))
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        """``p(q)``: `(..., nv)` -> `(..., 3)`, differentiable to any order."""
+        C, S, K = self._C, self._S, self._K
+        if C.dtype != q.dtype or C.device != q.device:
+            C, S, K = (t.to(dtype=q.dtype, device=q.device) for t in (C, S, K))
+        # padded slots have q = 0, so their sin and 1 - cos vanish
+        pad = (0, self.n_slots - self.n_links)
+        qp = torch.nn.functional.pad(q[..., : self.n_links], pad)[..., None, None]
+        T = C + torch.sin(qp) * S + (1.0 - torch.cos(qp)) * K
+        while T.shape[-3] > 2:
+            a, b = T.unflatten(-3, (-1, 2)).unbind(-3)
+            T = a @ b
+        a, b = T.unbind(-3)
+        return (a[..., :3, :] @ b[..., :, 3:]).squeeze(-1)

@@ -7,8 +7,8 @@ State ``x = (q, q')`` in R^14, input the joint torques ``τ`` in R^7:
 so ``f = [q'; −M^{-1}(C q' + G)]``, ``g = [0; M^{-1}]`` and ``D = [0; I_7]``
 (``δ = −M^{-1} τ_d`` is the acceleration-level disturbance). ``M`` includes
 MuJoCo's armature. Dynamics come from :class:`~torchcbf.dynamics.RigidBodyDynamics`
-on the compiled MJCF, the end-effector position from a pytorch-kinematics
-chain built from the same file.
+on the compiled MJCF, the end-effector position from a fused forward kinematics
+of the same model (checked against a pytorch-kinematics chain of the same file).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import pytorch_kinematics.transforms as pk_tf
 import torch
 
 from torchcbf._validation import check_finite, check_last_dim
-from torchcbf.dynamics.rigid_body import RigidBodyDynamics
+from torchcbf.dynamics.rigid_body import RigidBodyDynamics, SitePosition
 from torchcbf.errors import ModelError, ShapeError
 from torchcbf.systems.control_affine import ControlAffineSystem
 
@@ -102,6 +102,7 @@ class Panda(ControlAffineSystem):
     """
 
     nq = 7
+    second_order = True  # f = [q'; a], g = [0; B], D = [0; I]: the chain's fast path
 
     def __init__(
         self,
@@ -138,6 +139,7 @@ class Panda(ControlAffineSystem):
         self.rigid_body = RigidBodyDynamics(model)
         self._chain = _build_kinematic_chain(self.mjcf_path, model)
         self._ee_index = int(self._chain.frame_to_idx[ee_site])
+        self._ee = SitePosition(model, ee_site)
 
         f64 = torch.float64
         limited = np.asarray(model.jnt_limited, dtype=bool)
@@ -265,10 +267,15 @@ class Panda(ControlAffineSystem):
     def ee_position(self, q: torch.Tensor) -> torch.Tensor:
         """World position of the ``ee_site``: `(..., 7)` -> `(..., 3)`.
 
-        Differentiable to any order (pytorch-kinematics' analytical backward,
-        which is first-order only, is not used).
+        A fused forward kinematics of the site
+        (:class:`~torchcbf.dynamics.rigid_body.SitePosition`), differentiable to
+        any order; it equals the pytorch-kinematics chain to rounding.
         """
         self._check(q, 7, "q")
+        return self._ee(q)
+
+    def _ee_position_pk(self, q: torch.Tensor) -> torch.Tensor:
+        """``ee_position`` by the pytorch-kinematics chain (the reference)."""
         chain = self._chain
         if chain.device != q.device:
             self._chain = chain = chain.to(device=q.device)

@@ -23,7 +23,17 @@ class ControlAffineSystem(nn.Module):
         disturbance_dim: ``p``; inferred from ``D`` if ``None`` (default ``D = I_n``).
 
     Subclasses override :meth:`f`, :meth:`g` and optionally :meth:`D`.
+
+    Attributes:
+        second_order: ``True`` declares ``x = [q, q']`` with ``q`` of size ``nq``,
+            ``f = [q'; a(x)]``, ``g = [0; B(x)]`` and ``D = [0; I_nq]``; the barrier
+            chain then takes a cheaper path for barriers of ``q`` alone (checked
+            on the first validated call).
+        nq: size of ``q`` when ``second_order``.
     """
+
+    second_order: bool = False
+    nq: int | None = None
 
     def __init__(
         self,
@@ -44,6 +54,10 @@ class ControlAffineSystem(nn.Module):
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input gain ``g(x)``: `(..., n)` -> `(..., n, s)`."""
         raise NotImplementedError
+
+    def dynamics_terms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(f(x), g(x))``; override to share work between the two."""
+        return self.f(x), self.g(x)
 
     def D(self, x: torch.Tensor) -> torch.Tensor:
         """Disturbance map ``D(x)``: `(..., n)` -> `(..., n, p)`; default ``I_n``."""
