@@ -1,7 +1,13 @@
 """Barriers, the autograd HOCBF chain, ε functions and the constraint methods."""
 
 from torchcbf.barriers.barrier import Barrier, as_barrier
-from torchcbf.barriers.chain import ChainResult, ChainShrink, hocbf_chain
+from torchcbf.barriers.chain import (
+    ChainResult,
+    ChainShrink,
+    check_fast_structure,
+    fast_chain_applies,
+    hocbf_chain,
+)
 from torchcbf.barriers.epsilon import (
     BoundedExpEpsilon,
     ConstantEpsilon,
@@ -35,6 +41,8 @@ __all__ = [
     "ChainResult",
     "ChainShrink",
     "hocbf_chain",
+    "fast_chain_applies",
+    "check_fast_structure",
     "Epsilon",
     "ConstantEpsilon",
     "ExpEpsilon",

@@ -7,6 +7,11 @@ and, at the top ``φ = ψ_{m-1}`` with ``a = ∂φ/∂x``: ``L_f φ = a f``, ``L
 ``ψ*_s = ψ_s - γ(ψ_s)`` and continues ``ψ*_j = L_f ψ*_{j-1} + α_j(ψ*_{j-1})``.
 Gradients are per sample: every function is evaluated row-wise, so the gradient of
 the batch sum is the batch of gradients.
+
+Fast path (``m = 2``, ``h`` of ``q`` only, ``x = [q, q']`` with ``f = [q'; a]``,
+``g = [0; B]``, ``D = [0; I]``): ``ψ_1 = ∇_q h·q' + α_1(h)``,
+``a = [∂ψ_1/∂q, ∇_q h]``, ``L_f ψ_1 = a_q·q' + ∇_q h·a``, ``L_g ψ_1 = ∇_q h B``,
+``a_D = ∇_q h``: autograd runs over the kinematics only, never the dynamics.
 """
 
 from __future__ import annotations
@@ -16,9 +21,15 @@ from typing import NamedTuple
 
 import torch
 
-from torchcbf.errors import RelativeDegreeError
+from torchcbf.errors import ConfigurationError, RelativeDegreeError
 
-__all__ = ["ChainResult", "ChainShrink", "hocbf_chain"]
+__all__ = [
+    "ChainResult",
+    "ChainShrink",
+    "check_fast_structure",
+    "fast_chain_applies",
+    "hocbf_chain",
+]
 
 
 class ChainShrink(NamedTuple):
@@ -87,6 +98,112 @@ def _check_vanishes(grad, mat, order, m, what, name) -> None:
         )
 
 
+def fast_chain_applies(h, system, m: int, shrink: ChainShrink | None = None) -> bool:
+    """Whether :func:`hocbf_chain` can take the second-order, position-only path.
+
+    Needs ``m = 2``, ``h.position_only``, ``system.second_order`` with an integer
+    ``system.nq`` and no shrink or a shrink of order 0.
+    """
+    nq = getattr(system, "nq", None)
+    return (
+        m == 2
+        and bool(getattr(h, "position_only", False))
+        and bool(getattr(system, "second_order", False))
+        and isinstance(nq, int)
+        and not isinstance(nq, bool)
+        and (shrink is None or shrink.order == 0)
+    )
+
+
+def _dynamics_terms(system, x):
+    terms = getattr(system, "dynamics_terms", None)
+    return terms(x) if terms is not None else (system.f(x), system.g(x))
+
+
+def check_fast_structure(h, system, x: torch.Tensor, name: str = "h") -> None:
+    """Test the declarations the fast path relies on, at the states ``x``.
+
+    ``∂h/∂q' = 0`` (``h.position_only``) and ``f[..., :nq] = q'``,
+    ``g[..., :nq, :] = 0``, ``D = [0; I_nq]`` (``system.second_order``).
+
+    Raises:
+        ConfigurationError: naming the declaration that does not hold.
+    """
+    nq = int(system.nq)
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        d = _grad(h(xg), xg, False)
+    with torch.no_grad():
+        xd = x.detach()
+        fx, gx = _dynamics_terms(system, xd)
+        fx, gx = fx.to(x.dtype), gx.to(x.dtype)
+        Dx = system.D(xd).to(x.dtype)
+        rtol = torch.finfo(x.dtype).eps ** 0.5
+        tiny = torch.finfo(x.dtype).tiny
+        vel = d[..., nq:].abs().amax(-1)
+        if bool((vel > rtol * d.abs().amax(-1) + tiny).any()):
+            raise ConfigurationError(
+                f"barrier `{name}` declares `position_only` but depends on q' "
+                f"(|∂h/∂q'| up to {float(vel.max()):.3e}); set position_only=False"
+            )
+        eye = torch.eye(nq, dtype=x.dtype, device=x.device)
+        D_ref = torch.cat([torch.zeros_like(eye), eye], -2)
+        sys_name = type(system).__name__
+        checks = (
+            ("f[..., :nq] = q'", fx[..., :nq] - xd[..., nq:], xd[..., nq:]),
+            ("g[..., :nq, :] = 0", gx[..., :nq, :], gx),
+            ("D = [0; I]", Dx - D_ref if Dx.shape[-2:] == D_ref.shape else None, Dx),
+        )
+        for what, err, ref in checks:
+            if err is None or bool(
+                (err.abs().amax() > rtol * (1.0 + ref.abs().amax())).item()
+            ):
+                raise ConfigurationError(
+                    f"{sys_name} declares `second_order` (nq = {nq}) but "
+                    f"{what} does not hold; set second_order=False"
+                )
+
+
+def _second_order_chain(h, system, alphas, x, shrink, disturbance, create_graph):
+    """The fast path of :func:`hocbf_chain` (see the module docstring)."""
+    nq = int(system.nq)
+    with torch.enable_grad():
+        if create_graph and x.requires_grad:
+            q, qd = x[..., :nq], x[..., nq:]
+        else:
+            q = x[..., :nq].detach().requires_grad_(True)
+            qd = x[..., nq:].detach()
+        psi0 = h(torch.cat([q, qd], -1))
+        dq = _grad(psi0, q, True)
+        psi1 = (dq * qd).sum(-1) + alphas[0](psi0)
+        if shrink is None:
+            star0, star1, dq_star = psi0, psi1, dq
+        else:  # order 0: ψ*_0 = h - γ(h) is again a function of q
+            star0 = psi0 - shrink.gamma(psi0)
+            dq_star = (1.0 - shrink.gamma_derivative(psi0)).unsqueeze(-1) * dq
+            star1 = (dq_star * qd).sum(-1) + alphas[0](star0)
+        a_q = _grad(star1, q, create_graph)
+        ctx = torch.enable_grad() if create_graph else torch.no_grad()
+        with ctx:
+            fx, gx = _dynamics_terms(system, x if create_graph else x.detach())
+            acc = fx[..., nq:].to(x.dtype)
+            B = gx[..., nq:, :].to(x.dtype)
+            a_qd = dq_star if create_graph else dq_star.detach()
+            lie_f = (a_q * qd).sum(-1) + (a_qd * acc).sum(-1)
+            lie_g = _row_times(a_qd, B)
+            a = torch.cat([a_q, a_qd], -1)
+    grad_D = a_qd if disturbance else None
+    return ChainResult(
+        torch.stack([psi0, psi1], -1),
+        torch.stack([star0, star1], -1),
+        star1,
+        a,
+        lie_f,
+        lie_g,
+        grad_D,
+    )
+
+
 def hocbf_chain(
     h: Callable[[torch.Tensor], torch.Tensor],
     system,
@@ -98,6 +215,7 @@ def hocbf_chain(
     create_graph: bool = False,
     check: bool = False,
     name: str = "h",
+    fast: bool = True,
 ) -> ChainResult:
     """Build ``ψ_0..ψ_{m-1}`` and the top-order row quantities by autograd.
 
@@ -112,6 +230,9 @@ def hocbf_chain(
             parameters; otherwise every output is detached.
         check: test that ``L_g ψ_i`` (and ``∂ψ_i/∂x D``) vanish for ``i < m-1``.
         name: barrier name for messages.
+        fast: take the second-order, position-only path when
+            :func:`fast_chain_applies` and ``check`` is off; ``False`` forces the
+            generic path (the reference).
 
     Returns:
         :class:`ChainResult`.
@@ -121,6 +242,13 @@ def hocbf_chain(
     """
     m = len(alphas)
     s = None if shrink is None else shrink.order
+    if fast and not check and fast_chain_applies(h, system, m, shrink):
+        out = _second_order_chain(
+            h, system, alphas, x, shrink, disturbance, create_graph
+        )
+        if not create_graph:
+            out = ChainResult(*(None if t is None else t.detach() for t in out))
+        return out
     with torch.enable_grad():
         xg = (
             x if (create_graph and x.requires_grad) else x.detach().requires_grad_(True)

@@ -26,7 +26,12 @@ from torch import nn
 
 from torchcbf._validation import check_finite, check_last_dim, check_tensor
 from torchcbf.barriers.barrier import as_barrier
-from torchcbf.barriers.chain import ChainShrink, hocbf_chain
+from torchcbf.barriers.chain import (
+    ChainShrink,
+    check_fast_structure,
+    fast_chain_applies,
+    hocbf_chain,
+)
 from torchcbf.barriers.epsilon import Epsilon, ExpEpsilon, as_epsilon
 from torchcbf.classk import ClassK, Linear, as_class_k
 from torchcbf.errors import ConfigurationError, ShapeError
@@ -91,6 +96,12 @@ class ConstraintMethod(nn.Module):
         validate: check the relative degree on the first call (and ``∂γ/∂ψ < 1``
             on every call for GP-P-HOCBF); ``False`` for hot loops.
 
+    Attributes:
+        fast: use the chain's second-order, position-only path where it applies
+            (``m = 2``, ``h.position_only``, ``system.second_order``; checked on
+            the first validated call, which runs the generic path); set ``False``
+            to force the generic autograd chain.
+
     Raises:
         ConfigurationError: bad ``alphas`` or a length that contradicts
             ``h.relative_degree``.
@@ -120,6 +131,7 @@ class ConstraintMethod(nn.Module):
                 f"{len(self.alphas)} alphas were given (one per order, α_1..α_m)"
             )
         self.validate = bool(validate)
+        self.fast = True
         self._checked = False
 
     @property
@@ -143,6 +155,7 @@ class ConstraintMethod(nn.Module):
             create_graph=graph,
             check=check,
             name=self.h.name,
+            fast=self.fast,
         )
 
     def _mean(self, x, graph, grad_D):
@@ -199,6 +212,10 @@ class ConstraintMethod(nn.Module):
         if check:
             check_finite(x, "x")
             self.system.ensure_validated(x)
+            if self.fast and fast_chain_applies(
+                self.h, self.system, self.relative_degree
+            ):
+                check_fast_structure(self.h, self.system, x, self.h.name)
         graph = self._needs_graph(x)
         A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
         if check:

@@ -62,9 +62,7 @@ class JointLimitBarrier(Barrier):
 
     def __init__(self, joint: int, limit: float, *, upper: bool = True):
         side = "max" if upper else "min"
-        super().__init__(
-            relative_degree=2, name=f"q{joint}_{side}", position_only=True
-        )
+        super().__init__(relative_degree=2, name=f"q{joint}_{side}", position_only=True)
         if isinstance(joint, bool) or not isinstance(joint, int) or joint < 0:
             raise ConfigurationError(
                 f"expected `joint` a non-negative int, got {joint!r}"

@@ -1,0 +1,223 @@
+"""The second-order, position-only fast path of the chain against the generic one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from barrier_toys import DoubleIntegrator2D
+from helpers import assert_close
+
+import torchcbf.barriers as tb
+from torchcbf.classk import Linear
+from torchcbf.errors import ConfigurationError
+
+robots = pytest.importorskip("torchcbf.robots")
+
+CENTER, RADIUS, ETA = (0.295, 0.038, 0.458), 0.02, 3.56
+N_STATES = 100
+
+
+class PandaGP:
+    def mean(self, x):
+        return 0.2 * torch.tanh(x[..., 7:]) + 0.1 * torch.sin(x[..., :7])
+
+
+class PlanarGP:
+    def mean(self, x):
+        return 0.3 * torch.sin(x[..., :2]) + 0.1 * x[..., 2:]
+
+
+class SecondOrderDI(DoubleIntegrator2D):
+    second_order = True
+    nq = 2
+
+
+def _disc(x):
+    return (x[..., 0] - 1.0) ** 2 + 2.0 * (x[..., 1] + 0.5) ** 2 - 0.25
+
+
+def _methods(h, system, gp):
+    """Every method (and GP-P-HOCBF variant) the fast path must reproduce."""
+    out = {
+        "hocbf": tb.HOCBF(h, system, (5.0, 10.0)),
+        "gp-hocbf": tb.GPHOCBF(h, system, gp, (5.0, 10.0)),
+        "gp-rhocbf": tb.GPRHOCBF(h, system, gp, (5.0, 10.0), ETA),
+        "issf-hocbf": tb.ISSfHOCBF(
+            h, system, gp, (5.0, 10.0), ETA, tb.ExpEpsilon(1.0, 10.0)
+        ),
+    }
+    for s in (0, 1):
+        for lam in (0.0, 10.0, 100.0):
+            out[f"gpp-s{s}-lam{lam:g}"] = tb.GPPHOCBF(
+                h, system, gp, (5.0, 10.0), ETA, tb.ExpEpsilon(1.0, lam), s
+            )
+        out[f"gpp-s{s}-bounded"] = tb.GPPHOCBF(
+            h, system, gp, (5.0, 10.0), ETA, tb.BoundedExpEpsilon(1.0, 10.0, 0.1), s
+        )
+    return out
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return robots.Panda()
+
+
+@pytest.fixture(scope="module")
+def panda_states(panda):
+    g = torch.Generator().manual_seed(11)
+    lo, hi = panda.q_min, panda.q_max
+    q = lo + (hi - lo) * (
+        0.1 + 0.8 * torch.rand(N_STATES, 7, generator=g, dtype=torch.float64)
+    )
+    qd = 0.5 * torch.randn(N_STATES, 7, generator=g, dtype=torch.float64)
+    return torch.cat([q, qd], -1)
+
+
+@pytest.fixture(scope="module")
+def di_states():
+    g = torch.Generator().manual_seed(3)
+    return torch.randn(N_STATES, 4, generator=g, dtype=torch.float64)
+
+
+def _barriers(panda):
+    return {
+        "sphere": tb.SphereBarrier(panda, CENTER, RADIUS),
+        "joint": tb.JointLimitBarrier(3, float(panda.q_max[3]) - 0.1),
+    }
+
+
+def _compare(m, x):
+    m.constraints(x[:1])  # the validated first call (generic path)
+    m.fast = False
+    A0, b0, d0 = m.constraints(x)
+    m.fast = True
+    A1, b1, d1 = m.constraints(x)
+    assert_close(A1, A0, "tight")
+    assert_close(b1, b0, "tight", rel=True)
+    for key in d0:
+        assert_close(d1[key], d0[key], "tight", rel=True, msg=key)
+
+
+@pytest.mark.parametrize("barrier", ["sphere", "joint"])
+def test_fast_equals_generic_panda(panda, panda_states, barrier):
+    h = _barriers(panda)[barrier]
+    for name, m in _methods(h, panda, PandaGP()).items():
+        assert tb.fast_chain_applies(m.h, m.system, m.relative_degree), name
+        _compare(m, panda_states)
+
+
+def test_fast_equals_generic_double_integrator(di_states):
+    h = tb.Barrier(_disc, relative_degree=2, position_only=True)
+    for m in _methods(h, SecondOrderDI(), PlanarGP()).values():
+        _compare(m, di_states)
+
+
+def test_chain_result_fast_equals_generic(panda, panda_states):
+    h = _barriers(panda)["sphere"]
+    alphas = (Linear(5.0), Linear(10.0))
+    shrink = tb.ChainShrink(
+        0, lambda p: 0.3 * torch.tanh(p), lambda p: 0.3 / p.cosh() ** 2
+    )
+    for sh in (None, shrink):
+        ref = tb.hocbf_chain(h, panda, alphas, panda_states, shrink=sh, fast=False)
+        got = tb.hocbf_chain(h, panda, alphas, panda_states, shrink=sh)
+        for a, b in zip(got, ref, strict=True):
+            assert_close(a, b, "tight", rel=True)
+
+
+def test_fast_path_skips_dynamics_graph(panda, panda_states):
+    """After validation the fast path never calls ``f`` (only dynamics_terms)."""
+    m = tb.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA)
+    m.constraints(panda_states[:1])
+
+    class NoF(type(panda)):
+        def f(self, x):
+            raise AssertionError("generic path taken")
+
+    m.system.__class__ = NoF
+    try:
+        A, b, _ = m.constraints(panda_states)
+    finally:
+        m.system.__class__ = robots.Panda
+    assert torch.isfinite(A).all() and torch.isfinite(b).all()
+
+
+def test_fast_batched_equals_loop(panda, panda_states):
+    m = tb.GPPHOCBF(
+        _barriers(panda)["sphere"],
+        panda,
+        PandaGP(),
+        (5.0, 10.0),
+        ETA,
+        tb.ExpEpsilon(1.0, 10.0),
+        0,
+    )
+    x = panda_states[:6].reshape(2, 3, 14)
+    A, b, diag = m.constraints(x)
+    for i in range(2):
+        for j in range(3):
+            Ai, bi, di = m.constraints(x[i, j])
+            assert_close(Ai, A[i, j], "exact")
+            assert_close(bi, b[i, j], "tight", rel=True)
+            assert_close(di["psi_star"], diag["psi_star"][i, j], "tight", rel=True)
+
+
+@pytest.mark.parametrize("s", [0, 1])
+def test_fast_gradcheck(panda, panda_states, s):
+    # λ = 1: with λ = 10 the second state's ε^{-1} ~ e^{53} saturates the row
+    # normalisation and central differences fail on either path
+    m = tb.GPPHOCBF(
+        _barriers(panda)["sphere"],
+        panda,
+        PandaGP(),
+        (5.0, 10.0),
+        ETA,
+        tb.ExpEpsilon(1.0, 1.0),
+        s,
+    )
+    m.constraints(panda_states[:1])
+    x = panda_states[:2].clone().requires_grad_(True)
+
+    def rows(y):
+        A, b, _ = m.constraints(y)
+        return A, b
+
+    assert torch.autograd.gradcheck(rows, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    # and the fast gradients equal the generic ones
+    xs = panda_states[:8].clone().requires_grad_(True)
+    grads = []
+    for fast in (True, False):
+        m.fast = fast
+        A, b, _ = m.constraints(xs)
+        grads.append(torch.autograd.grad((A.sum(-1) + b).sum(), xs)[0])
+    m.fast = True
+    assert_close(grads[0], grads[1], "tight", rel=True)
+
+
+def test_learnable_gain_keeps_graph(panda, panda_states):
+    """A parameter that requires grad keeps the fast path's outputs differentiable."""
+    k1 = Linear(5.0, learnable=True)
+    m = tb.HOCBF(_barriers(panda)["sphere"], panda, (k1, 10.0))
+    m.constraints(panda_states[:1])
+    grads = []
+    for fast in (True, False):
+        m.fast = fast
+        _, b, _ = m.constraints(panda_states[:4])
+        grads.append(torch.autograd.grad(b.sum(), k1.log_k)[0])
+    assert_close(grads[0], grads[1], "tight", rel=True)
+
+
+def test_wrong_declarations_raise(di_states):
+    vel = tb.Barrier(lambda x: x[..., 0] - 0.1 * x[..., 2], position_only=True)
+    with pytest.raises(ConfigurationError, match="position_only"):
+        tb.HOCBF(vel, SecondOrderDI(), (1.0, 1.0)).constraints(di_states[:3])
+
+    class NotSecondOrder(SecondOrderDI):
+        def D(self, x):
+            return torch.ones(*x.shape[:-1], 4, 2, dtype=x.dtype)
+
+    h = tb.Barrier(_disc, position_only=True)
+    with pytest.raises(ConfigurationError, match="second_order"):
+        tb.GPHOCBF(h, NotSecondOrder(), PlanarGP(), (1.0, 1.0)).constraints(
+            di_states[:3]
+        )

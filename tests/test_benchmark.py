@@ -1,0 +1,74 @@
+"""The benchmark harness runs end to end and writes every section (no timing
+thresholds: the numbers depend on the machine)."""
+
+import json
+import math
+
+from torchcbf.benchmark import BenchmarkSizes, format_table, run_benchmark
+
+TINY = BenchmarkSizes(
+    filter_steps=5,
+    filter_batches=(4,),
+    qp_batches=(1, 8),
+    sim_envs=(1, 2),
+    sim_horizon=0.003,
+    gp_queries=(1, 8),
+    peer_batches=(1, 8),
+    gp_points=50,
+    repeats=2,
+    min_repeats=1,
+    budget_s=0.01,
+    warmup=1,
+)
+
+TIMING_KEYS = ("median_ms", "p99_ms", "states_per_s", "env_steps_per_s", "wall_s")
+
+
+def _timings(node, path=""):
+    """Every (path, value) of a timing key in the nested results."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if k in TIMING_KEYS or k.endswith("_over_exact_forward"):
+                yield f"{path}/{k}", v
+            else:
+                yield from _timings(v, f"{path}/{k}")
+
+
+def test_quick_benchmark_writes_every_section(tmp_path):
+    out = tmp_path / "bench" / "latest.json"
+    results = run_benchmark(out, quick=True, progress=False, sizes=TINY)
+    data = json.loads(out.read_text())
+    assert data == json.loads(json.dumps(results))
+    for section in (
+        "machine",
+        "panda_filter",
+        "qp_backends",
+        "closed_loop",
+        "gp",
+        "peer_problem",
+    ):
+        assert section in data, section
+
+    pf = data["panda_filter"]
+    assert set(pf["B1"]["stages"]) == {"gp_mean", "barrier_rows", "qp"}
+    assert set(pf["batched"]) == {"4"}
+    assert set(data["qp_backends"]["batches"]) == {"1", "8"}
+    for r in data["qp_backends"]["batches"].values():
+        for backend in ("exact", "qpth", "qpth_raw"):
+            assert set(r[backend]) == {"forward", "backward"}
+    assert set(data["closed_loop"]["envs"]) == {"1", "2"}
+    assert data["closed_loop"]["envs"]["1"]["real_time_factor"] > 0
+    assert set(data["gp"]["queries"]) == {"1", "8"}
+    pp = data["peer_problem"]
+    assert set(pp["torchcbf"]) == {"1", "8"}
+    assert 0.0 <= pp["nominal_violation"]["row_or_box"] <= 1.0
+    assert pp["peers"]["rows"] and "not in this run" in pp["peers"]["note"]
+
+    values = list(_timings(data))
+    assert len(values) > 40
+    for path, v in values:
+        assert isinstance(v, float) and math.isfinite(v) and v > 0, (path, v)
+
+    table = format_table(results)
+    for heading in ("1. Panda", "2. QP", "3. Closed loop", "4. GP", "5. Shared"):
+        assert heading in table

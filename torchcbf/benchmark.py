@@ -1,0 +1,684 @@
+"""``torchcbf benchmark``: timings of the filter pipeline, measured side by side.
+
+Every number comes from one process and one run, so ratios between rows are
+meaningful; each timing is the median (and where asked the 99th percentile) of
+repeated ``time.perf_counter`` measurements after warm-up, under
+``torch.no_grad()`` except where a backward pass is what is measured. States/s
+is ``B / median`` of one batched call.
+
+Sections: (1) the Panda GP-P-HOCBF filter step and its stages, (2) the exact QP
+backend against qpth, (3) the closed MuJoCo loop, (4) the GP fast path against
+GPyTorch, (5) the shared 7-DOF peer problem of ``facts/peer_benchmark.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from functools import partial
+from pathlib import Path
+
+import gpytorch
+import torch
+
+import torchcbf as tc
+from torchcbf.errors import ConfigurationError
+from torchcbf.experiments.reproduce import machine_info
+from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
+from torchcbf.sim.trajectory import PANDA_Q0, PANDA_Q_MID
+
+__all__ = ["PEER_RESULTS", "BenchmarkSizes", "format_table", "run_benchmark"]
+
+F64 = torch.float64
+OBSTACLE_CENTER = (0.295, 0.038, 0.458)
+OBSTACLE_RADIUS = 0.02
+ALPHAS = (5.0, 10.0)
+ETA_BAR = 1.0
+RKHS_BOUND = 50.0  # fixed, large enough that every β_i > 0 on the synthetic data
+DISTURBANCE_SCALE = 0.2
+
+#: The peers on the shared 7-DOF problem, copied from facts/peer_benchmark.md
+#: (medians, states/s; measured elsewhere on this machine kind, NOT in this run).
+PEER_RESULTS = {
+    "source": "/work/shared/facts/peer_benchmark.md",
+    "note": (
+        "measured elsewhere on this machine kind (2 cores, float64), not in this "
+        "run; the machine is shared, runs vary by about ±30%"
+    ),
+    "rows": [
+        {
+            "library": "CBFpy 0.1.0, JAX 0.4.30, qpax, hard QP, jit",
+            "what": "whole controller",
+            "states_per_s": {"1": 31.5e3, "64": 31e3, "1024": 50e3, "4096": 38e3},
+        },
+        {
+            "library": "CBFpy 0.1.0, JAX 0.10.2, elastiqp, jit",
+            "what": "whole controller",
+            "states_per_s": {"1": 8.2e3, "64": 100e3, "1024": 91e3, "4096": 76e3},
+            "range_low": {"1": 5.7e3, "64": 60e3, "1024": 70e3, "4096": 70e3},
+        },
+        {
+            "library": "cbftorch 0.1.1 (torch, autograd + qpth)",
+            "what": "HOCBF + box QP",
+            "states_per_s": {"1": 101.0, "64": 2.9e3, "1024": 3.4e3, "4096": 3.7e3},
+        },
+        {
+            "library": "cbftorch 0.1.1",
+            "what": "HOCBF + closed form, box NOT enforced",
+            "states_per_s": {"1": 778.0, "64": 36e3, "1024": 393e3, "4096": 555e3},
+        },
+        {
+            "library": "cbftorch 0.1.1",
+            "what": "HOCBF and Lie derivatives only",
+            "states_per_s": {"1": 1.2e3, "64": 64e3, "1024": 434e3, "4096": 580e3},
+        },
+    ],
+    "nominal_violation_fraction": 0.59,
+}
+
+
+@dataclass(frozen=True)
+class BenchmarkSizes:
+    """Problem sizes and repeat counts of one benchmark run.
+
+    Attributes:
+        filter_steps: B = 1 filter steps timed (median and p99).
+        filter_batches: batch sizes of the batched Panda filter.
+        qp_batches: batch sizes of the QP backend comparison.
+        sim_envs: numbers of MuJoCo environments of the closed loop.
+        sim_horizon: simulated seconds per closed-loop run.
+        gp_queries: query-point counts of the GP comparison.
+        peer_batches: batch sizes of the peer problem (1 is timed per state).
+        gp_points: ``M``, the GP's data size.
+        repeats: most repeats of one batched timing.
+        min_repeats: fewest repeats of one batched timing.
+        budget_s: wall seconds one batched timing aims at (bounded by the repeats).
+        warmup: untimed calls before each timing.
+        seed: seed of every random draw.
+    """
+
+    filter_steps: int = 1000
+    filter_batches: tuple[int, ...] = (64, 1024, 4096)
+    qp_batches: tuple[int, ...] = (1, 256, 4096)
+    sim_envs: tuple[int, ...] = (1, 16, 256)
+    sim_horizon: float = 0.2
+    gp_queries: tuple[int, ...] = (1, 256, 4096)
+    peer_batches: tuple[int, ...] = (1, 64, 1024, 4096)
+    gp_points: int = 400
+    repeats: int = 50
+    min_repeats: int = 3
+    budget_s: float = 1.0
+    warmup: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("filter_steps", "gp_points", "repeats", "min_repeats"):
+            if getattr(self, name) < 1:
+                raise ConfigurationError(f"expected `{name}` >= 1")
+        for name in (
+            "filter_batches",
+            "qp_batches",
+            "sim_envs",
+            "gp_queries",
+            "peer_batches",
+        ):
+            if any(int(b) < 1 for b in getattr(self, name)):
+                raise ConfigurationError(f"expected every entry of `{name}` >= 1")
+        if not self.sim_horizon > 0 or not self.budget_s > 0:
+            raise ConfigurationError("expected `sim_horizon` and `budget_s` > 0")
+
+    def quick(self) -> BenchmarkSizes:
+        """Fewer steps, a shorter closed loop without N = 256, less repetition."""
+        return replace(
+            self,
+            filter_steps=200,
+            sim_envs=tuple(n for n in self.sim_envs if n <= 16),
+            sim_horizon=0.05,
+            repeats=10,
+            budget_s=0.3,
+        )
+
+
+# ---------------------------------------------------------------- timing helpers
+
+
+def _times(fn: Callable[[], object], n: int, warmup: int) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _adaptive(fn: Callable[[], object], sizes: BenchmarkSizes) -> list[float]:
+    """Warm up, then as many repeats as fit the budget (within the bounds)."""
+    first = _times(fn, 1, sizes.warmup)[0]
+    n = int(sizes.budget_s / max(first, 1e-9))
+    n = max(sizes.min_repeats, min(sizes.repeats, n))
+    return _times(fn, n, 0)
+
+
+def _percentile(values: list[float], q: float) -> float:
+    v = sorted(values)
+    k = min(len(v) - 1, max(0, math.ceil(q * len(v)) - 1))
+    return v[k]
+
+
+def _stats(times: list[float], *, batch: int = 1, p99: bool = False) -> dict:
+    med = statistics.median(times)
+    out = {"median_ms": 1e3 * med, "states_per_s": batch / med, "n": len(times)}
+    if p99:
+        out["p99_ms"] = 1e3 * _percentile(times, 0.99)
+    return out
+
+
+# ------------------------------------------------------------------ problem setup
+
+
+def _panda_states(panda, n: int, gen: torch.Generator) -> torch.Tensor:
+    """States on and around the scenario path from ``q0`` towards ``q_mid``."""
+    q0 = torch.tensor(PANDA_Q0, dtype=F64)
+    q_mid = torch.tensor(PANDA_Q_MID, dtype=F64)
+    s = 1.5 * torch.rand(n, 1, generator=gen, dtype=F64)
+    q = q0 + s * (q_mid - q0) + 0.05 * torch.randn(n, 7, generator=gen, dtype=F64)
+    q = torch.maximum(torch.minimum(q, panda.q_max), panda.q_min)
+    qd = 0.3 * torch.randn(n, 7, generator=gen, dtype=F64)
+    return panda.state(q, qd)
+
+
+def _panda_gp(panda, M: int, gen: torch.Generator) -> tc.DisturbanceGP:
+    """A GP on ``M`` random states near ``q0`` with the scenario's disturbance
+    ``δ = −c M⁻¹(C q' + G)`` plus noise in ``[−σ_v, σ_v]``."""
+    q0 = torch.tensor(PANDA_Q0, dtype=F64)
+    q = q0 + 0.2 * torch.randn(M, 7, generator=gen, dtype=F64)
+    q = torch.maximum(torch.minimum(q, panda.q_max), panda.q_min)
+    qd = 0.3 * torch.randn(M, 7, generator=gen, dtype=F64)
+    with torch.no_grad():
+        tau = DISTURBANCE_SCALE * panda.bias(q, qd)
+        y = -torch.linalg.solve(panda.mass_matrix(q), tau.unsqueeze(-1)).squeeze(-1)
+    noise_bound = 0.02
+    y = y + noise_bound * (2 * torch.rand(M, 7, generator=gen, dtype=F64) - 1)
+    return tc.DisturbanceGP(
+        panda.state(q, qd),
+        y,
+        lengthscale=1.0,
+        noise_bound=noise_bound,
+        rkhs_bound=RKHS_BOUND,
+    )
+
+
+def _random_qps(B: int, gen: torch.Generator):
+    """``B`` feasible one-row + box problems (s = 7, box ±10) whose clipped
+    nominal breaks the row, so every element reaches the backend."""
+    s = 7
+    u_nom = 15.0 * (2 * torch.rand(B, s, generator=gen, dtype=F64) - 1)
+    a = torch.randn(B, s, generator=gen, dtype=F64)
+    a = a / a.norm(dim=-1, keepdim=True)
+    gap = 0.5 + 4.5 * torch.rand(B, generator=gen, dtype=F64)
+    b = (a * u_nom.clamp(-10.0, 10.0)).sum(-1) + gap
+    b = torch.minimum(b, 0.9 * 10.0 * a.abs().sum(-1))  # still reachable in the box
+    return u_nom, a.unsqueeze(-2), b.unsqueeze(-1)
+
+
+def _qpth_raw(u_nom, A, b, lo, hi):
+    """qpth's QPFunction alone (no feasibility split, no certificate)."""
+    from qpth.qp import QPFunction
+
+    N, _, n = A.shape
+    eye = torch.eye(n, dtype=F64).expand(N, n, n).contiguous()
+    G = torch.cat([-A, eye, -eye], 1)
+    h = torch.cat([-b, hi.expand(N, n), -lo.expand(N, n)], 1)
+    empty = torch.empty(0, dtype=F64)
+    return QPFunction(verbose=-1)(eye, -u_nom, G, h, empty, empty)
+
+
+# ----------------------------------------------------------- the 7-DOF peer problem
+
+
+class Arm7(tc.ControlAffineSystem):  # n = 14, s = 7 (SPEC §8, verbatim)
+    def f(self, x):
+        return torch.cat([x[..., 7:], torch.zeros_like(x[..., 7:])], -1)
+
+    def g(self, x):
+        return torch.cat([torch.zeros(7, 7), torch.eye(7)]).expand(*x.shape[:-1], 14, 7)
+
+
+def _peer_problem(n: int, gen: torch.Generator):
+    def p(q):  # planar-ish 7-link position, L = 0.3
+        phi = torch.cumsum(q, -1)
+        return 0.3 * torch.stack(
+            [phi.cos().sum(-1), phi.sin().sum(-1), q.sin().sum(-1)], -1
+        )
+
+    p0 = torch.tensor([1.2, 0.0, 0.0], dtype=F64)
+    h = tc.Barrier(lambda x: ((p(x[..., :7]) - p0) ** 2).sum(-1) - 0.4**2)
+    filt = tc.SafetyFilter(
+        [tc.HOCBF(h, Arm7(), alphas=(1.0, 1.0))], u_min=-10.0, u_max=10.0
+    )
+    q, qd, q_des, qd_des = (
+        2 * torch.rand(n, 7, generator=gen, dtype=F64) - 1 for _ in range(4)
+    )
+    x = torch.cat([q, qd], -1)
+    u_nom = 5 * (q_des - q) + 2 * (qd_des - qd)
+    return filt, x, u_nom
+
+
+# ----------------------------------------------------------------------- sections
+
+
+def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
+    panda = tc.robots.Panda()
+    t0 = time.perf_counter()
+    gp = _panda_gp(panda, sizes.gp_points, gen)
+    gp_build_s = time.perf_counter() - t0
+    h = tc.SphereBarrier(panda, center=OBSTACLE_CENTER, radius=OBSTACLE_RADIUS)
+    cbf = tc.GPPHOCBF(
+        h,
+        panda,
+        gp,
+        alphas=ALPHAS,
+        eta_bar=ETA_BAR,
+        epsilon=tc.ExpEpsilon(eps0=1.0, lam=0.0),
+    )
+    lim = panda.torque_limits
+    filt = tc.SafetyFilter([cbf], u_min=-lim, u_max=lim)
+    lim_b = lim.expand(1, 7)
+
+    n_pool = min(sizes.filter_steps, 1000)
+    xs = _panda_states(panda, n_pool, gen)
+    us = 0.5 * lim * (2 * torch.rand(n_pool, 7, generator=gen, dtype=F64) - 1)
+    steps = sizes.filter_steps
+
+    def per_step(fn) -> list[float]:
+        for k in range(min(sizes.warmup * 5, n_pool)):
+            fn(k)
+        out = []
+        for k in range(steps):
+            i = k % n_pool
+            t = time.perf_counter()
+            fn(i)
+            out.append(time.perf_counter() - t)
+        return out
+
+    rows = [cbf.constraints(xs[i : i + 1]) for i in range(n_pool)]
+    log("panda filter: B = 1 step and stages")
+    t_full = per_step(lambda i: filt(xs[i : i + 1], us[i : i + 1]))
+    t_gp = per_step(lambda i: gp.mean(xs[i : i + 1]))
+    t_rows = per_step(lambda i: cbf.constraints(xs[i : i + 1]))
+    t_qp = per_step(
+        lambda i: tc.solve_cbf_qp(us[i : i + 1], rows[i][0], rows[i][1], -lim_b, lim_b)
+    )
+    A_pool = torch.cat([r[0] for r in rows])
+    b_pool = torch.cat([r[1] for r in rows])
+    active = ((A_pool @ us.clamp(-lim, lim).unsqueeze(-1)).squeeze(-1) < b_pool).any(-1)
+    single = {
+        "full_step": _stats(t_full, p99=True),
+        "stages": {
+            "gp_mean": _stats(t_gp, p99=True),
+            "barrier_rows": _stats(t_rows, p99=True),
+            "qp": _stats(t_qp, p99=True),
+        },
+        "note": "barrier_rows = cbf.constraints(x), which includes its own GP mean",
+        "qp_active_fraction": float(active.double().mean()),
+        "distinct_states": n_pool,
+    }
+    batched = {}
+    for B in sizes.filter_batches:
+        log(f"panda filter: B = {B}")
+        x = _panda_states(panda, B, gen)
+        u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
+        batched[str(B)] = _stats(_adaptive(partial(filt, x, u), sizes), batch=B)
+    config = {
+        "gp_points": sizes.gp_points,
+        "gp_rkhs_bound": RKHS_BOUND,
+        "gp_build_s": gp_build_s,
+        "barrier": f"sphere center {OBSTACLE_CENTER}, r = {OBSTACLE_RADIUS}",
+        "method": "GPPHOCBF alphas (5, 10), ExpEpsilon(1, 0), eta_bar 1.0",
+        "box": "Panda torque limits",
+        "states": "q0 + s (q_mid - q0) + N(0, 0.05²), s ~ U[0, 1.5]; qd ~ N(0, 0.3²)",
+        "u_nom": "U[-0.5, 0.5] × torque limits",
+    }
+    section = {"config": config, "B1": single, "batched": batched}
+    return section, {"panda": panda, "gp": gp, "filter": filt, "cbf": cbf}
+
+
+def _section_qp(sizes: BenchmarkSizes, gen, log) -> dict:
+    lo = torch.full((7,), -10.0, dtype=F64)
+    hi = torch.full((7,), 10.0, dtype=F64)
+    out = {}
+    solvers = {
+        "exact": lambda u, A, b: tc.solve_cbf_qp(u, A, b, lo, hi, backend="exact").u,
+        "qpth": lambda u, A, b: tc.solve_cbf_qp(u, A, b, lo, hi, backend="qpth").u,
+        "qpth_raw": lambda u, A, b: _qpth_raw(u, A, b, lo, hi),
+    }
+    for B in sizes.qp_batches:
+        u_nom, A, b = _random_qps(B, gen)
+        res = {}
+        for name, solve in solvers.items():
+            log(f"qp: {name}, B = {B}")
+            fwd = _adaptive(partial(solve, u_nom, A, b), sizes)
+            leaves = [t.clone().requires_grad_(True) for t in (u_nom, A, b)]
+
+            def backward(s=solve, leaves=leaves):
+                with torch.enable_grad():
+                    loss = s(*leaves).sum()
+                t = time.perf_counter()
+                loss.backward()
+                return time.perf_counter() - t
+
+            for _ in range(sizes.warmup):
+                backward()
+            n_bwd = max(sizes.min_repeats, min(sizes.repeats, len(fwd)))
+            bwd = [backward() for _ in range(n_bwd)]
+            res[name] = {
+                "forward": _stats(fwd, batch=B),
+                "backward": _stats(bwd, batch=B),
+            }
+        ex = res["exact"]
+        for other in ("qpth", "qpth_raw"):
+            for what in ("forward", "backward"):
+                res[f"{other}_over_exact_{what}"] = (
+                    res[other][what]["median_ms"] / ex[what]["median_ms"]
+                )
+        with torch.no_grad():
+            diff = solvers["exact"](u_nom, A, b) - solvers["qpth_raw"](u_nom, A, b)
+        res["max_abs_diff_exact_vs_qpth_raw"] = float(diff.abs().max())
+        out[str(B)] = res
+    return {
+        "problems": "random one row + box ±10, s = 7, clipped nominal breaks the row",
+        "backward": "time of loss.backward() alone (loss = u.sum(), grads w.r.t. "
+        "u_nom, A, b), after an untimed forward with grad",
+        "qpth": "torchcbf's qpth backend (feasibility split + KKT certificate)",
+        "qpth_raw": "qpth.qp.QPFunction alone",
+        "batches": out,
+    }
+
+
+def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
+    panda, gp, filt = ctx["panda"], ctx["gp"], ctx["filter"]
+    nominal = ComputedTorquePD(panda, QuinticReference(), disturbance_model=gp)
+
+    def controller(t, x):
+        return filt(x, nominal(t, x))[0]
+
+    out = {}
+    for N in sizes.sim_envs:
+        log(f"closed loop: N = {N}")
+        loop = MujocoLoop(panda, N, disturbance_scale=DISTURBANCE_SCALE)
+        loop.run(controller, 5 * loop.dt, progress=False)  # warm-up
+        t0 = time.perf_counter()
+        res = loop.run(controller, sizes.sim_horizon, progress=False)
+        wall = time.perf_counter() - t0
+        T = res.n_steps
+        row = {
+            "n_steps": T,
+            "wall_s": wall,
+            "env_steps_per_s": N * T / wall,
+            "ms_per_step": 1e3 * wall / T,
+        }
+        if N == 1:
+            row["real_time_factor"] = T * loop.dt / wall
+        out[str(N)] = row
+    return {
+        "horizon_s": sizes.sim_horizon,
+        "controller": "ComputedTorquePD(QuinticReference(), GP mean) -> SafetyFilter "
+        "on the whole batch; MuJoCo dt = 1 ms, disturbance 0.2 (C q' + G)",
+        "envs": out,
+    }
+
+
+def _section_gp(sizes: BenchmarkSizes, ctx, gen, log) -> dict:
+    panda, gp = ctx["panda"], ctx["gp"]
+
+    def gpytorch_mean(x):
+        with gpytorch.settings.skip_posterior_variances(True):
+            return gp.posterior_gpytorch(x)[0]
+
+    out = {}
+    for n in sizes.gp_queries:
+        log(f"gp: {n} query points")
+        x = _panda_states(panda, n, gen)
+        res = {
+            "mean": {
+                "torchcbf": _stats(_adaptive(partial(gp.mean, x), sizes), batch=n),
+                "gpytorch": _stats(
+                    _adaptive(partial(gpytorch_mean, x), sizes), batch=n
+                ),
+            },
+            "mean_variance": {
+                "torchcbf": _stats(_adaptive(partial(gp.posterior, x), sizes), batch=n),
+                "gpytorch": _stats(
+                    _adaptive(partial(gp.posterior_gpytorch, x), sizes), batch=n
+                ),
+            },
+        }
+        for what in ("mean", "mean_variance"):
+            r = res[what]
+            r["gpytorch_over_torchcbf"] = (
+                r["gpytorch"]["median_ms"] / r["torchcbf"]["median_ms"]
+            )
+        out[str(n)] = res
+    return {
+        "M": gp.M,
+        "input_dim": gp.input_dim,
+        "output_dim": gp.output_dim,
+        "torchcbf": "DisturbanceGP.mean / .posterior (one shared Cholesky)",
+        "gpytorch": "DisturbanceGP.posterior_gpytorch (exact Cholesky; mean-only "
+        "with skip_posterior_variances)",
+        "queries": out,
+    }
+
+
+def _section_peer(sizes: BenchmarkSizes, gen, log) -> dict:
+    n_max = max(max(sizes.peer_batches), 1)
+    filt, X, U = _peer_problem(max(n_max, 64), gen)
+    with torch.no_grad():
+        A, b, _ = filt.rows(X)
+        row_viol = ((A @ U.unsqueeze(-1)).squeeze(-1) < b).any(-1)
+        box_viol = (U.abs() > 10.0).any(-1)
+    viol = row_viol | box_viol
+    out = {}
+    for B in sizes.peer_batches:
+        log(f"peer problem: B = {B}")
+        if B == 1:
+            n_pool = min(len(X), 1000)
+            steps = max(sizes.filter_steps, 1)
+            for i in range(min(10, n_pool)):
+                filt(X[i : i + 1], U[i : i + 1])
+            times = []
+            for k in range(steps):
+                i = k % n_pool
+                t = time.perf_counter()
+                filt(X[i : i + 1], U[i : i + 1])
+                times.append(time.perf_counter() - t)
+            out["1"] = _stats(times, p99=True)
+        else:
+            x, u = X[:B], U[:B]
+            out[str(B)] = _stats(_adaptive(partial(filt, x, u), sizes), batch=B)
+    return {
+        "problem": "facts/peer_benchmark.md: Arm7 (f = [qd, 0], g = [0; I7]), "
+        "tc.Barrier h = |p(q) - p0|² - r², tc.HOCBF alphas (1, 1), "
+        "tc.SafetyFilter box ±10, "
+        "u_nom = 5 (q_des - q) + 2 (qd_des - qd), samples U[-1, 1]",
+        "torchcbf": out,
+        "nominal_violation": {
+            "states": len(X),
+            "row_or_box": float(viol.double().mean()),
+            "row": float(row_viol.double().mean()),
+            "box": float(box_viol.double().mean()),
+            "facts_say": PEER_RESULTS["nominal_violation_fraction"],
+        },
+        "peers": PEER_RESULTS,
+    }
+
+
+# ------------------------------------------------------------------------- driver
+
+
+def run_benchmark(
+    out_path: str | Path = "benchmarks/latest.json",
+    *,
+    quick: bool = False,
+    progress: bool = True,
+    sizes: BenchmarkSizes | None = None,
+) -> dict:
+    """Run every section once, write the JSON and return it.
+
+    Args:
+        out_path: JSON file to write (parents are created).
+        quick: use :meth:`BenchmarkSizes.quick` of ``sizes`` (or of the defaults).
+        progress: print the section being measured.
+        sizes: problem sizes and repeats; default :class:`BenchmarkSizes`.
+
+    Returns:
+        The results dict (also written to ``out_path``).
+    """
+    sizes = BenchmarkSizes() if sizes is None else sizes
+    if quick:
+        sizes = sizes.quick()
+    out_path = Path(out_path)
+
+    def log(msg: str) -> None:
+        if progress:
+            print(f"[benchmark] {msg}", flush=True)
+
+    gen = torch.Generator().manual_seed(sizes.seed)
+    t0 = time.perf_counter()
+    results: dict = {
+        "machine": machine_info(),
+        "sizes": asdict(sizes),
+        "quick": bool(quick),
+        "dtype": "float64",
+        "timing": "median (p99 where given) of time.perf_counter, after warm-up, "
+        "under torch.no_grad() except QP backward",
+    }
+    with warnings.catch_warnings(record=True) as caught, torch.no_grad():
+        warnings.simplefilter("always")
+        panda, ctx = _section_panda(sizes, gen, log)
+        results["panda_filter"] = panda
+        results["qp_backends"] = _section_qp(sizes, gen, log)
+        results["closed_loop"] = _section_sim(sizes, ctx, log)
+        results["gp"] = _section_gp(sizes, ctx, gen, log)
+        results["peer_problem"] = _section_peer(sizes, gen, log)
+    counts: dict[str, int] = {}
+    for w in caught:
+        key = f"{w.category.__name__}: {str(w.message)[:120]}"
+        counts[key] = counts.get(key, 0) + 1
+    results["warnings"] = counts
+    results["total_wall_s"] = time.perf_counter() - t0
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(results, indent=2))
+    return results
+
+
+# -------------------------------------------------------------------------- table
+
+
+def _rate(v: float) -> str:
+    if v >= 1e6:
+        return f"{v / 1e6:.2f}M/s"
+    if v >= 1e3:
+        return f"{v / 1e3:.1f}k/s"
+    return f"{v:.0f}/s"
+
+
+def format_table(results: dict) -> str:
+    """A plain-text summary of :func:`run_benchmark`'s results."""
+    m = results["machine"]
+    lines = [
+        f"torchcbf {m['torchcbf']}  torch {m['torch']}  mujoco {m['mujoco']}  "
+        f"{m['cpu']} ({m['cores']} cores, {m['torch_threads']} threads)"
+        + ("  [quick]" if results.get("quick") else ""),
+        "",
+        "1. Panda GP-P-HOCBF filter (M = "
+        f"{results['panda_filter']['config']['gp_points']})",
+    ]
+    s1 = results["panda_filter"]["B1"]
+    f = s1["full_step"]
+    lines.append(
+        f"   B=1 full step      median {f['median_ms']:.3f} ms"
+        f"  p99 {f['p99_ms']:.3f} ms"
+        f"  ({f['n']} steps, QP active on {100 * s1['qp_active_fraction']:.0f}%)"
+    )
+    for k, v in s1["stages"].items():
+        lines.append(
+            f"   B=1 {k:<14} median {v['median_ms']:.3f} ms  p99 {v['p99_ms']:.3f} ms"
+        )
+    for B, v in results["panda_filter"]["batched"].items():
+        lines.append(
+            f"   B={B:<5} {_rate(v['states_per_s']):>10}  ({v['median_ms']:.2f} ms)"
+        )
+    lines += ["", "2. QP, one row + box, s=7 (median ms fwd / bwd)"]
+    lines.append(
+        f"   {'B':>5} {'exact':>17} {'qpth (torchcbf)':>19} {'qpth raw':>19}"
+        "  qpth/exact fwd, bwd"
+    )
+    for B, r in results["qp_backends"]["batches"].items():
+        cells = [
+            f"{r[k]['forward']['median_ms']:8.3f}/{r[k]['backward']['median_ms']:<8.3f}"
+            for k in ("exact", "qpth", "qpth_raw")
+        ]
+        lines.append(
+            f"   {B:>5} {cells[0]:>17} {cells[1]:>19} {cells[2]:>19}"
+            f"  {r['qpth_raw_over_exact_forward']:.1f}x, "
+            f"{r['qpth_raw_over_exact_backward']:.1f}x (raw)"
+        )
+    cl = results["closed_loop"]
+    lines += ["", f"3. Closed loop (MuJoCo + nominal + filter, {cl['horizon_s']} s)"]
+    for N, r in cl["envs"].items():
+        extra = (
+            f"  real-time factor {r['real_time_factor']:.3f}"
+            if "real_time_factor" in r
+            else ""
+        )
+        lines.append(
+            f"   N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
+            f"  ({r['ms_per_step']:.2f} ms/step){extra}"
+        )
+    lines += ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
+    lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
+    for n, r in results["gp"]["queries"].items():
+        cells = []
+        for w in ("mean", "mean_variance"):
+            a, g = r[w]["torchcbf"]["median_ms"], r[w]["gpytorch"]["median_ms"]
+            cells.append(
+                f"{a:8.3f} vs {g:8.3f} ({r[w]['gpytorch_over_torchcbf']:.0f}x)"
+            )
+        lines.append(f"   {n:>6} {cells[0]:>26} {cells[1]:>28}")
+    pp = results["peer_problem"]
+    lines += ["", "5. Shared 7-DOF peer problem, states/s"]
+    batches = list(pp["torchcbf"].keys())
+    lines.append(f"   {'':<52}" + "".join(f"{'B=' + b:>10}" for b in batches))
+    lines.append(
+        f"   {'torchcbf (this run): HOCBF + box QP':<52}"
+        + "".join(f"{_rate(pp['torchcbf'][b]['states_per_s']):>10}" for b in batches)
+    )
+    for row in pp["peers"]["rows"]:
+        lines.append(f"   {row['library']}: {row['what']}")
+        cells = []
+        for b in batches:
+            hi, lo = row["states_per_s"].get(b), row.get("range_low", {}).get(b)
+            cell = "-" if hi is None else _rate(hi)
+            if lo is not None:
+                cell = f"{_rate(lo)[:-2]}-{cell}"
+            cells.append(f"{cell:>10}")
+        lines.append(f"   {'':<52}" + "".join(cells))
+    lines.append("   (peer rows: " + pp["peers"]["note"] + ")")
+    nv = pp["nominal_violation"]
+    lines.append(
+        f"   nominal breaks row or box on {100 * nv['row_or_box']:.1f}% of "
+        f"{nv['states']} states (facts: {100 * nv['facts_say']:.0f}%)"
+    )
+    if results.get("warnings"):
+        lines.append("\nwarnings during the run:")
+        lines += [f"   {n} x {k}" for k, n in results["warnings"].items()]
+    lines.append(f"total wall time {results['total_wall_s']:.1f} s")
+    return "\n".join(lines)
