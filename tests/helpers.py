@@ -12,12 +12,16 @@ TOL = {
 }
 
 
-def assert_close(actual, expected, tol: str | float = "tight", *, rel: bool = False, msg=""):
+def assert_close(
+    actual, expected, tol: str | float = "tight", *, rel: bool = False, msg=""
+):
     """Assert ``max |actual - expected| <= tol`` (or relative to ``max |expected|``)."""
     actual = torch.as_tensor(actual, dtype=torch.float64)
     expected = torch.as_tensor(expected, dtype=torch.float64)
     atol = TOL[tol] if isinstance(tol, str) else float(tol)
-    assert actual.shape == expected.shape, f"shape {actual.shape} != {expected.shape} {msg}"
+    assert actual.shape == expected.shape, (
+        f"shape {actual.shape} != {expected.shape} {msg}"
+    )
     err = (actual - expected).abs().max().item() if actual.numel() else 0.0
     scale = max(expected.abs().max().item(), 1.0) if (rel and expected.numel()) else 1.0
     assert err <= atol * scale, f"max error {err:.3e} > {atol * scale:.3e} {msg}"

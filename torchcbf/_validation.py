@@ -10,9 +10,13 @@ from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
 def check_tensor(value, name: str) -> torch.Tensor:
     """Return ``value`` if it is a floating tensor, else raise naming ``name``."""
     if not isinstance(value, torch.Tensor):
-        raise TypeError(f"expected `{name}` to be a torch.Tensor, got {type(value).__name__}")
+        raise TypeError(
+            f"expected `{name}` to be a torch.Tensor, got {type(value).__name__}"
+        )
     if not value.is_floating_point():
-        raise TypeError(f"expected `{name}` to be a floating tensor, got dtype {value.dtype}")
+        raise TypeError(
+            f"expected `{name}` to be a floating tensor, got dtype {value.dtype}"
+        )
     return value
 
 
@@ -30,7 +34,9 @@ def check_finite(value: torch.Tensor, name: str) -> torch.Tensor:
     """Raise :class:`NonFiniteError` if ``value`` holds NaN or inf."""
     if not bool(torch.isfinite(value).all()):
         bad = int((~torch.isfinite(value)).sum())
-        raise NonFiniteError(f"`{name}` holds {bad} NaN/inf entries; expected finite values")
+        raise NonFiniteError(
+            f"`{name}` holds {bad} NaN/inf entries; expected finite values"
+        )
     return value
 
 

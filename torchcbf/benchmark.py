@@ -133,12 +133,14 @@ class BenchmarkSizes:
             raise ConfigurationError("expected `sim_horizon` and `budget_s` > 0")
 
     def quick(self) -> BenchmarkSizes:
-        """Fewer steps, a shorter closed loop without N = 256, less repetition."""
+        """Fewer steps, a shorter closed loop without N = 256, no QP batch above
+        256 (qpth takes seconds there), less repetition."""
         return replace(
             self,
             filter_steps=200,
             sim_envs=tuple(n for n in self.sim_envs if n <= 16),
             sim_horizon=0.05,
+            qp_batches=tuple(b for b in self.qp_batches if b <= 256),
             repeats=10,
             budget_s=0.3,
         )
@@ -159,8 +161,18 @@ def _times(fn: Callable[[], object], n: int, warmup: int) -> list[float]:
 
 
 def _adaptive(fn: Callable[[], object], sizes: BenchmarkSizes) -> list[float]:
-    """Warm up, then as many repeats as fit the budget (within the bounds)."""
-    first = _times(fn, 1, sizes.warmup)[0]
+    """Warm up, then as many repeats as fit the budget (within the bounds).
+
+    A warm-up call slower than the budget ends the warm-up (a second one would
+    only cost time), so slow rows get ``min_repeats`` timings.
+    """
+    first = 0.0
+    for _ in range(max(sizes.warmup, 1)):
+        t0 = time.perf_counter()
+        fn()
+        first = time.perf_counter() - t0
+        if first > sizes.budget_s:
+            break
     n = int(sizes.budget_s / max(first, 1e-9))
     n = max(sizes.min_repeats, min(sizes.repeats, n))
     return _times(fn, n, 0)
@@ -366,18 +378,15 @@ def _section_qp(sizes: BenchmarkSizes, gen, log) -> dict:
             log(f"qp: {name}, B = {B}")
             fwd = _adaptive(partial(solve, u_nom, A, b), sizes)
             leaves = [t.clone().requires_grad_(True) for t in (u_nom, A, b)]
-
-            def backward(s=solve, leaves=leaves):
-                with torch.enable_grad():
-                    loss = s(*leaves).sum()
-                t = time.perf_counter()
-                loss.backward()
-                return time.perf_counter() - t
-
-            for _ in range(sizes.warmup):
-                backward()
-            n_bwd = max(sizes.min_repeats, min(sizes.repeats, len(fwd)))
-            bwd = [backward() for _ in range(n_bwd)]
+            with torch.enable_grad():
+                loss = solve(*leaves).sum()
+            # the same graph, backward repeatedly: one (possibly slow) forward
+            bwd_fn = partial(loss.backward, retain_graph=True)
+            bwd = _times(
+                bwd_fn,
+                max(sizes.min_repeats, min(sizes.repeats, len(fwd))),
+                sizes.warmup,
+            )
             res[name] = {
                 "forward": _stats(fwd, batch=B),
                 "backward": _stats(bwd, batch=B),
@@ -394,8 +403,8 @@ def _section_qp(sizes: BenchmarkSizes, gen, log) -> dict:
         out[str(B)] = res
     return {
         "problems": "random one row + box ±10, s = 7, clipped nominal breaks the row",
-        "backward": "time of loss.backward() alone (loss = u.sum(), grads w.r.t. "
-        "u_nom, A, b), after an untimed forward with grad",
+        "backward": "time of loss.backward(retain_graph=True) alone (loss = u.sum(), "
+        "grads w.r.t. u_nom, A, b), repeated on one forward graph",
         "qpth": "torchcbf's qpth backend (feasibility split + KKT certificate)",
         "qpth_raw": "qpth.qp.QPFunction alone",
         "batches": out,
@@ -656,10 +665,10 @@ def format_table(results: dict) -> str:
     pp = results["peer_problem"]
     lines += ["", "5. Shared 7-DOF peer problem, states/s"]
     batches = list(pp["torchcbf"].keys())
-    lines.append(f"   {'':<52}" + "".join(f"{'B=' + b:>10}" for b in batches))
+    lines.append(f"   {'':<40}" + "".join(f"{'B=' + b:>15}" for b in batches))
     lines.append(
-        f"   {'torchcbf (this run): HOCBF + box QP':<52}"
-        + "".join(f"{_rate(pp['torchcbf'][b]['states_per_s']):>10}" for b in batches)
+        f"   {'torchcbf (this run): HOCBF + box QP':<40}"
+        + "".join(f"{_rate(pp['torchcbf'][b]['states_per_s']):>15}" for b in batches)
     )
     for row in pp["peers"]["rows"]:
         lines.append(f"   {row['library']}: {row['what']}")
@@ -669,8 +678,8 @@ def format_table(results: dict) -> str:
             cell = "-" if hi is None else _rate(hi)
             if lo is not None:
                 cell = f"{_rate(lo)[:-2]}-{cell}"
-            cells.append(f"{cell:>10}")
-        lines.append(f"   {'':<52}" + "".join(cells))
+            cells.append(f"{cell:>15}")
+        lines.append(f"   {'  (facts file)':<40}" + "".join(cells))
     lines.append("   (peer rows: " + pp["peers"]["note"] + ")")
     nv = pp["nominal_violation"]
     lines.append(

@@ -18,7 +18,9 @@ def _writable_dir(value: str) -> Path:
         probe.write_text("")
         probe.unlink()
     except OSError as e:
-        raise argparse.ArgumentTypeError(f"cannot write to output directory {value!r}: {e}")
+        raise argparse.ArgumentTypeError(
+            f"cannot write to output directory {value!r}: {e}"
+        ) from e
     return path
 
 
@@ -44,16 +46,35 @@ def build_parser() -> argparse.ArgumentParser:
         "write metrics.json plus fig1_trajectory.png, fig1_h.png, fig2_h_hstar.png and "
         "fig3_u2.png to --out.",
     )
-    rep.add_argument("--out", type=_writable_dir, required=True,
-                     help="output directory (created if missing)")
-    rep.add_argument("--quick", action="store_true",
-                     help="short run: 7 methods, 3 s horizon, 6 GP collection rollouts")
-    rep.add_argument("--seed", type=int, default=0,
-                     help="seed of the GP data (reference perturbations, noise); default 0")
-    rep.add_argument("--torque-scale", type=_positive_float, default=1.0,
-                     help="scale the Panda's torque limits (e.g. 0.3 for tighter bounds)")
-    rep.add_argument("--horizon", type=_positive_float, default=None,
-                     help="simulated seconds per method (default 4, or 3 with --quick)")
+    rep.add_argument(
+        "--out",
+        type=_writable_dir,
+        required=True,
+        help="output directory (created if missing)",
+    )
+    rep.add_argument(
+        "--quick",
+        action="store_true",
+        help="short run: 7 methods, 3 s horizon, 6 GP collection rollouts",
+    )
+    rep.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the GP data (reference perturbations, noise); default 0",
+    )
+    rep.add_argument(
+        "--torque-scale",
+        type=_positive_float,
+        default=1.0,
+        help="scale the Panda's torque limits (e.g. 0.3 for tighter bounds)",
+    )
+    rep.add_argument(
+        "--horizon",
+        type=_positive_float,
+        default=None,
+        help="simulated seconds per method (default 4, or 3 with --quick)",
+    )
     rep.add_argument("--no-progress", action="store_true", help="hide progress bars")
     return parser
 
@@ -70,7 +91,9 @@ def _reproduce(args) -> int:
     result = run_reproduction(config, args.out, progress=not args.no_progress)
     print(f"eta_bar^2 = {result['eta_bar_sq']:.4g}")
     for name, claim in result["claims"].items():
-        print(f"claim {name}: {'holds' if claim['holds'] else 'DOES NOT HOLD'} - {claim['detail']}")
+        print(
+            f"claim {name}: {'holds' if claim['holds'] else 'DOES NOT HOLD'} - {claim['detail']}"
+        )
     print(f"wrote {args.out / 'metrics.json'} and figures")
     return 0
 

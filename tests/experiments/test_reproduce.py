@@ -28,9 +28,16 @@ def test_outputs_written(result):
     on_disk = json.loads((out / "metrics.json").read_text())
     assert on_disk["eta_bar_sq"] == pytest.approx(metrics["eta_bar_sq"])
     for m in on_disk["methods"].values():
-        for key in ("min_h", "min_distance", "violation_steps", "infeasible_steps",
-                    "max_abs_torque", "max_torque_ratio", "tracking_rmse",
-                    "filter_ms_per_step"):
+        for key in (
+            "min_h",
+            "min_distance",
+            "violation_steps",
+            "infeasible_steps",
+            "max_abs_torque",
+            "max_torque_ratio",
+            "tracking_rmse",
+            "filter_ms_per_step",
+        ):
             assert key in m
     for key in ("torch", "mujoco", "torchcbf", "cpu"):
         assert key in on_disk["versions_and_machine"]

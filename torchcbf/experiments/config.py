@@ -56,7 +56,9 @@ def _default_methods() -> tuple[MethodSpec, ...]:
         MethodSpec("gp-rhocbf", "gp-rhocbf"),
         MethodSpec("issf-hocbf", "issf-hocbf"),
         MethodSpec("gp-p-hocbf lam=0", "gp-p-hocbf", lam=0.0, shrink_order=1),
-        MethodSpec("gp-p-hocbf lam=100 (as printed)", "gp-p-hocbf", lam=100.0, shrink_order=1),
+        MethodSpec(
+            "gp-p-hocbf lam=100 (as printed)", "gp-p-hocbf", lam=100.0, shrink_order=1
+        ),
         MethodSpec(
             "gp-p-hocbf lam=100 bounded eps_min=0.1",
             "gp-p-hocbf",
@@ -75,6 +77,23 @@ def _default_methods() -> tuple[MethodSpec, ...]:
         for lam in (0.0, 20.0, 40.0, 60.0, 80.0)
     ]
     return tuple(methods)
+
+
+def _default_exploration() -> tuple[MethodSpec, ...]:
+    """Filters that drive the second round of GP data collection."""
+    return (
+        MethodSpec("explore gp-p-hocbf lam=0", "gp-p-hocbf", lam=0.0, shrink_order=1),
+        MethodSpec(
+            "explore bounded",
+            "gp-p-hocbf",
+            lam=100.0,
+            shrink_order=1,
+            epsilon="bounded-exp",
+            eps_min=0.1,
+        ),
+        MethodSpec("explore gp-rhocbf", "gp-rhocbf"),
+        MethodSpec("explore s=0 lam=40", "gp-p-hocbf", lam=40.0, shrink_order=0),
+    )
 
 
 QUICK_LABELS = (
@@ -107,8 +126,24 @@ class FrankaScenario:
 
     obstacle_center: tuple[float, float, float] = (0.295, 0.038, 0.458)
     obstacle_radius: float = 0.02
-    q0: tuple[float, ...] = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, 3 * math.pi / 4, math.pi / 4)
-    q_mid: tuple[float, ...] = (0.0658, -1.1579, 0.0648, -2.7427, 0.0222, 2.0191, 0.7854)
+    q0: tuple[float, ...] = (
+        0.0,
+        -math.pi / 4,
+        0.0,
+        -3 * math.pi / 4,
+        0.0,
+        3 * math.pi / 4,
+        math.pi / 4,
+    )
+    q_mid: tuple[float, ...] = (
+        0.0658,
+        -1.1579,
+        0.0648,
+        -2.7427,
+        0.0222,
+        2.0191,
+        0.7854,
+    )
     overshoot: float = 1.5
     duration: float = 4.0
     horizon: float = 4.0
@@ -128,16 +163,29 @@ class FrankaScenario:
     collection_target_std: float = 0.1
     collection_overshoot_range: tuple[float, float] = (0.7, 1.6)
     collection_limit_margin: float = 0.01
+    collection_rounds: int = 2
+    exploration_methods: tuple[MethodSpec, ...] = field(
+        default_factory=_default_exploration
+    )
     seed: int = 0
     methods: tuple[MethodSpec, ...] = field(default_factory=_default_methods)
 
     def __post_init__(self) -> None:
         if len(self.q0) != 7 or len(self.q_mid) != 7:
             raise ConfigurationError("expected `q0` and `q_mid` of length 7")
-        for name in ("obstacle_radius", "duration", "horizon", "noise_bound", "lengthscale",
-                     "torque_scale", "eps0"):
+        for name in (
+            "obstacle_radius",
+            "duration",
+            "horizon",
+            "noise_bound",
+            "lengthscale",
+            "torque_scale",
+            "eps0",
+        ):
             if not getattr(self, name) > 0:
-                raise ConfigurationError(f"expected `{name}` > 0, got {getattr(self, name)}")
+                raise ConfigurationError(
+                    f"expected `{name}` > 0, got {getattr(self, name)}"
+                )
         if self.gp_points < 1:
             raise ConfigurationError(f"expected `gp_points` >= 1, got {self.gp_points}")
         labels = [m.label for m in self.methods]
@@ -147,4 +195,10 @@ class FrankaScenario:
     def quick(self, horizon: float = 3.0) -> FrankaScenario:
         """A short run: fewer methods and collection rollouts, ``horizon`` seconds."""
         keep = tuple(m for m in self.methods if m.label in QUICK_LABELS)
-        return replace(self, methods=keep, horizon=horizon, collection_envs=6)
+        return replace(
+            self,
+            methods=keep,
+            horizon=horizon,
+            collection_envs=6,
+            exploration_methods=self.exploration_methods[:2],
+        )

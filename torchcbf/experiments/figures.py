@@ -39,12 +39,14 @@ def _main_labels(labels: list[str]) -> list[str]:
 def trajectory_figure(t, ee, labels, center, radius, path: Path) -> None:
     """End-effector paths in the x–z and x–y planes with the obstacle."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
-    for ax, (i, j, names) in zip(axes, ((0, 2, "xz"), (0, 1, "xy"))):
+    for ax, (i, j, names) in zip(axes, ((0, 2, "xz"), (0, 1, "xy")), strict=True):
         for k, lab in enumerate(labels):
             if lab not in _main_labels(labels):
                 continue
             ax.plot(ee[:, k, i], ee[:, k, j], label=lab, **_style(lab))
-        ax.add_patch(plt.Circle((center[i], center[j]), radius, color="tab:red", alpha=0.35))
+        ax.add_patch(
+            plt.Circle((center[i], center[j]), radius, color="tab:red", alpha=0.35)
+        )
         ax.plot(center[i], center[j], "x", color="tab:red")
         ax.set_xlabel(f"{names[0]} (m)")
         ax.set_ylabel(f"{names[1]} (m)")
@@ -65,7 +67,7 @@ def h_figure(t, h, labels, path: Path) -> None:
     for k, lab in enumerate(labels):
         ax = axes[0] if lab in main else axes[1]
         ax.plot(t, h[:, k], label=lab, **(_style(lab) if lab in main else {"lw": 1.0}))
-    for ax, title in zip(axes, ("methods", "λ sweeps (shrink order s)")):
+    for ax, title in zip(axes, ("methods", "λ sweeps (shrink order s)"), strict=True):
         ax.axhline(0.0, color="k", lw=0.8)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("h(q) (m²)")
@@ -100,7 +102,9 @@ def h_hstar_figure(t, h, h_star, labels, chosen, path: Path) -> None:
     plt.close(fig)
 
 
-def torque_figure(t, u, u_unboxed, labels, limit, infeasible, path: Path, joint: int = 1) -> None:
+def torque_figure(
+    t, u, u_unboxed, labels, limit, infeasible, path: Path, joint: int = 1
+) -> None:
     """Joint-``joint+1`` torque per method with its bound; dots mark infeasible steps."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.4), sharey=False)
     main = _main_labels(labels)
@@ -109,18 +113,24 @@ def torque_figure(t, u, u_unboxed, labels, limit, infeasible, path: Path, joint:
             continue
         style = _style(lab)
         axes[0].plot(t, u[:, k, joint], label=lab, **style)
-        req = np.where(np.abs(u_unboxed[:, k, joint]) < 1e4, u_unboxed[:, k, joint], np.nan)
+        req = np.where(
+            np.abs(u_unboxed[:, k, joint]) < 1e4, u_unboxed[:, k, joint], np.nan
+        )
         axes[1].plot(t, req, label=lab, **style)
         bad = infeasible[:, k]
         if bad.any():
-            axes[0].plot(t[bad], u[bad, k, joint], ".", ms=2, color=style.get("color", "k"))
+            axes[0].plot(
+                t[bad], u[bad, k, joint], ".", ms=2, color=style.get("color", "k")
+            )
     for ax in axes:
         ax.axhline(limit, color="k", ls="--", lw=0.8)
         ax.axhline(-limit, color="k", ls="--", lw=0.8)
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"u{joint + 1} (Nm)")
         ax.grid(alpha=0.3)
-    axes[0].set_title(f"joint {joint + 1} torque from the QP (box enforced; dots: infeasible)")
+    axes[0].set_title(
+        f"joint {joint + 1} torque from the QP (box enforced; dots: infeasible)"
+    )
     axes[1].set_title("same QP without the torque box (what the row asks for)")
     axes[0].legend(fontsize=7)
     fig.tight_layout()

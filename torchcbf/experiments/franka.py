@@ -29,7 +29,12 @@ from torchcbf.barriers import (
 )
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 from torchcbf.filter import SafetyFilter
-from torchcbf.gp import DisturbanceDataset, DisturbanceGP, estimate_rkhs_bound, subsample
+from torchcbf.gp import (
+    DisturbanceDataset,
+    DisturbanceGP,
+    estimate_rkhs_bound,
+    subsample,
+)
 from torchcbf.gp.data import disturbance_targets
 from torchcbf.qp import solve_cbf_qp
 from torchcbf.robots import Panda
@@ -39,7 +44,9 @@ from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference, SimLog
 _REGION_STRIDE = 5
 
 
-def reference(config: FrankaScenario, q_target: torch.Tensor | None = None) -> QuinticReference:
+def reference(
+    config: FrankaScenario, q_target: torch.Tensor | None = None
+) -> QuinticReference:
     """The scenario's quintic reference (optionally with perturbed targets `(N, 7)`)."""
     q0 = torch.tensor(config.q0, dtype=torch.float64)
     q_mid = torch.tensor(config.q_mid, dtype=torch.float64)
@@ -68,23 +75,27 @@ class GPData:
     n_transitions: int
 
 
-def collect_gp_data(
-    config: FrankaScenario, panda: Panda, *, progress: bool = True
-) -> GPData:
-    """Roll out the uncompensated nominal with perturbed references, disturbance on.
+def _transitions_inside_limits(panda: Panda, log: SimLog, margin: float):
+    """Valid ``(x_k, u_k, x_{k+1})`` of ``log`` away from the joint limits.
 
-    Environment 0 follows the scenario reference; the others aim at
-    ``q_mid + N(0, collection_target_std²)`` with overshoots drawn uniformly from
-    ``collection_overshoot_range`` so the data cover the region around the task
-    path, including where a safety filter makes the arm back off. Targets are
-    ``y = (q'_{k+1} − q'_k)/dt − [f + g u]`` on the D-rows plus uniform noise in
-    ``[−σ_v, σ_v]``; ``M`` points are chosen by farthest-point sampling.
+    MuJoCo's joint-limit constraint forces act only beyond a limit; they are not
+    part of δ, so transitions that touch a limit are left out.
     """
+    x, u, x_next = log.transitions()
+    q_lo, q_hi = panda.q_min + margin, panda.q_max - margin
+    inside = ((x[:, :7] > q_lo) & (x[:, :7] < q_hi)).all(-1)
+    inside &= ((x_next[:, :7] > q_lo) & (x_next[:, :7] < q_hi)).all(-1)
+    return x[inside], u[inside], x_next[inside]
+
+
+def _nominal_rollouts(config: FrankaScenario, panda: Panda, progress: bool) -> SimLog:
     gen = torch.Generator().manual_seed(config.seed)
     n = config.collection_envs
     q0 = torch.tensor(config.q0, dtype=torch.float64)
     q_mid = torch.tensor(config.q_mid, dtype=torch.float64)
-    noise = config.collection_target_std * torch.randn(n, 7, generator=gen, dtype=torch.float64)
+    noise = config.collection_target_std * torch.randn(
+        n, 7, generator=gen, dtype=torch.float64
+    )
     noise[0] = 0.0
     lo, hi = config.collection_overshoot_range
     overshoot = lo + (hi - lo) * torch.rand(n, 1, generator=gen, dtype=torch.float64)
@@ -94,22 +105,64 @@ def collect_gp_data(
     ref = QuinticReference(q0, q_target, config.duration, overshoot=1.0)
     nominal = ComputedTorquePD(panda, ref, kp=config.kp, kd=config.kd)
     loop = MujocoLoop(panda, n, disturbance_scale=config.disturbance_scale)
-    log = loop.run(nominal, config.duration, progress=progress)
-    x, u, x_next = log.transitions()
-    # MuJoCo's joint-limit constraint forces act only beyond a limit; they are
-    # not part of δ, so transitions that touch a limit are left out.
-    q_lo = panda.q_min + config.collection_limit_margin
-    q_hi = panda.q_max - config.collection_limit_margin
-    inside = ((x[:, :7] > q_lo) & (x[:, :7] < q_hi)).all(-1)
-    inside &= ((x_next[:, :7] > q_lo) & (x_next[:, :7] < q_hi)).all(-1)
-    x, u, x_next = x[inside], u[inside], x_next[inside]
+    return loop.run(nominal, config.duration, q0=q0, progress=progress)
+
+
+def _dataset(config: FrankaScenario, panda: Panda, x, u, x_next, dt) -> GPData:
     data = disturbance_targets(
-        x, u, x_next, log.dt, panda, noise_bound=config.noise_bound, seed=config.seed
+        x, u, x_next, dt, panda, noise_bound=config.noise_bound, seed=config.seed
     )
-    xs, ys = subsample(data.x, data.y, config.gp_points, method="farthest", seed=config.seed)
+    xs, ys = subsample(
+        data.x, data.y, config.gp_points, method="farthest", seed=config.seed
+    )
     dataset = DisturbanceDataset(x=xs, y=ys, noise_bound=config.noise_bound)
-    region = x[::_REGION_STRIDE]
-    return GPData(dataset=dataset, region=region, n_transitions=int(x.shape[0]))
+    return GPData(
+        dataset=dataset, region=x[::_REGION_STRIDE], n_transitions=int(x.shape[0])
+    )
+
+
+def collect_gp_data(
+    config: FrankaScenario, panda: Panda, *, progress: bool = True
+) -> GPData:
+    """Episodic data collection in MuJoCo with the disturbance on.
+
+    Round 1: the uncompensated nominal tracks perturbed references
+    (environment 0 the scenario's; the others aim at ``q_mid + N(0, std²)``
+    with overshoots drawn from ``collection_overshoot_range``). Round 2 (when
+    ``collection_rounds >= 2``): a provisional GP from round 1 drives the
+    ``exploration_methods`` filters along the scenario, so the data also cover
+    where safety filters take the arm (backing off the obstacle). Targets are
+    ``y = (q'_{k+1} − q'_k)/dt − [f + g u]`` on the D-rows plus uniform noise in
+    ``[−σ_v, σ_v]``; ``M`` points are chosen by farthest-point sampling from
+    all rounds, and the operating region for ``η̄_D`` is every visited state
+    (every ``_REGION_STRIDE``-th).
+    """
+    margin = config.collection_limit_margin
+    log = _nominal_rollouts(config, panda, progress)
+    x, u, x_next = _transitions_inside_limits(panda, log, margin)
+    data = _dataset(config, panda, x, u, x_next, log.dt)
+    if config.collection_rounds >= 2 and config.exploration_methods:
+        gp = fit_gp(config, data.dataset)
+        eta_bar = gp.max_error_bound(data.region)
+        log2, _ = run_methods(
+            config,
+            panda,
+            gp,
+            eta_bar,
+            methods=config.exploration_methods,
+            horizon=config.duration,
+            progress=progress,
+        )
+        x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)
+        data = _dataset(
+            config,
+            panda,
+            torch.cat([x, x2]),
+            torch.cat([u, u2]),
+            torch.cat([x_next, xn2]),
+            log.dt,
+        )
+    return data
 
 
 def fit_gp(config: FrankaScenario, dataset: DisturbanceDataset) -> DisturbanceGP:
@@ -154,7 +207,12 @@ def build_filter(
         cbf = GPRHOCBF(h, panda, gp, alphas=alphas, eta_bar=eta_bar)
     elif spec.kind == "issf-hocbf":
         cbf = ISSfHOCBF(
-            h, panda, gp, alphas=alphas, eta_bar=eta_bar, epsilon=ConstantEpsilon(config.eps0)
+            h,
+            panda,
+            gp,
+            alphas=alphas,
+            eta_bar=eta_bar,
+            epsilon=ConstantEpsilon(config.eps0),
         )
     else:
         if spec.epsilon == "bounded-exp":
@@ -227,10 +285,13 @@ def run_methods(
     gp: DisturbanceGP,
     eta_bar: float,
     *,
+    methods=None,
+    horizon: float | None = None,
     progress: bool = True,
 ) -> tuple[SimLog, BatchedMethods]:
-    """Run every method of ``config.methods`` as one batch of environments."""
-    filters = [build_filter(m, config, panda, gp, eta_bar) for m in config.methods]
+    """Run ``methods`` (default ``config.methods``) as one batch of environments."""
+    methods = config.methods if methods is None else methods
+    filters = [build_filter(m, config, panda, gp, eta_bar) for m in methods]
     nominal = ComputedTorquePD(
         panda, reference(config), kp=config.kp, kd=config.kd, disturbance_model=gp
     )
@@ -239,7 +300,12 @@ def run_methods(
     loop = MujocoLoop(panda, len(filters), disturbance_scale=config.disturbance_scale)
     q0 = torch.tensor(config.q0, dtype=torch.float64)
     with torch.no_grad():
-        log = loop.run(controller, config.horizon, q0=q0, progress=progress)
+        log = loop.run(
+            controller,
+            config.horizon if horizon is None else horizon,
+            q0=q0,
+            progress=progress,
+        )
     return log, controller
 
 
@@ -265,8 +331,17 @@ def method_metrics(
     panda: Panda,
     log: SimLog,
     controller: BatchedMethods,
+    gp: DisturbanceGP,
+    eta_bar: float,
 ) -> dict:
-    """Per-method metrics from a :func:`run_methods` log."""
+    """Per-method metrics from a :func:`run_methods` log.
+
+    Besides safety, feasibility, torque and tracking numbers, each method gets
+    the GP check along its own run (every 10th state): the fraction where
+    ``‖μ − δ‖ > η(x)`` (the lemma's bound fails), where ``‖μ − δ‖ > η̄`` (the
+    constant the filter used is exceeded) and where ``η(x) > η̄`` (the state left
+    the region ``η̄_D`` was computed over).
+    """
     center = torch.tensor(config.obstacle_center, dtype=torch.float64)
     limits = panda.torque_limits * config.torque_scale
     ref = reference(config)
@@ -278,8 +353,14 @@ def method_metrics(
         infeasible_steps = int((~feasible).sum())
         u_req = log.extras["u_unboxed"][:, i]
         u_box = log.u_cmd[:, i]
-        first_infeasible = int(torch.nonzero(~feasible)[0, 0]) if infeasible_steps else None
+        first_infeasible = (
+            int(torch.nonzero(~feasible)[0, 0]) if infeasible_steps else None
+        )
         err = log.q[:, i] - q_d
+        valid = log.valid()[::10, i]
+        gp_check = gp_bound_check(
+            panda, gp, log.states()[::10, i][valid], config.disturbance_scale, eta_bar
+        )
         out[spec.label] = {
             "kind": spec.kind,
             "lam": spec.lam,
@@ -297,11 +378,18 @@ def method_metrics(
             "max_abs_torque_unboxed": [
                 _finite_or_none(float(v)) for v in u_req.abs().max(dim=0).values
             ],
-            "max_torque_ratio_unboxed": _finite_or_none(float((u_req.abs() / limits).max())),
+            "max_torque_ratio_unboxed": _finite_or_none(
+                float((u_req.abs() / limits).max())
+            ),
             "clipped_steps": int(log.clipped[:, i].any(dim=-1).sum()),
             "tracking_rmse": float(err.pow(2).mean().sqrt()),
             "diverged": bool(log.diverged[i]),
-            "filter_ms_per_step": 1e3 * controller.filter_seconds[i] / max(controller.calls, 1),
+            "filter_ms_per_step": 1e3
+            * controller.filter_seconds[i]
+            / max(controller.calls, 1),
+            "gp_bound_violation_fraction": gp_check["bound_violation_fraction"],
+            "gp_error_above_eta_bar_fraction": gp_check["eta_bar_violation_fraction"],
+            "outside_gp_region_fraction": gp_check["outside_region_fraction"],
         }
     return out
 

@@ -25,8 +25,12 @@ from torchcbf.experiments.franka import (
 )
 from torchcbf.robots import Panda
 
-SWEEP_S1 = ("gp-p-hocbf lam=0", "gp-p-hocbf s=1 lam=5", "gp-p-hocbf s=1 lam=10",
-            "gp-p-hocbf s=1 lam=15")
+SWEEP_S1 = (
+    "gp-p-hocbf lam=0",
+    "gp-p-hocbf s=1 lam=5",
+    "gp-p-hocbf s=1 lam=10",
+    "gp-p-hocbf s=1 lam=15",
+)
 SWEEP_S0 = tuple(f"gp-p-hocbf s=0 lam={lam}" for lam in (0, 20, 40, 60, 80))
 LAM0 = "gp-p-hocbf lam=0"
 PRINTED = "gp-p-hocbf lam=100 (as printed)"
@@ -77,18 +81,21 @@ def evaluate_claims(metrics: dict, gp_check: dict) -> dict:
     if LAM0 in metrics:
         m = metrics[LAM0]
         claims["2_gp_p_hocbf_lam0_safe"] = {
-            "holds": m["min_h"] >= 0 and m["violation_steps"] == 0 and m["infeasible_steps"] == 0,
+            "holds": m["min_h"] >= 0
+            and m["violation_steps"] == 0
+            and m["infeasible_steps"] == 0,
             "detail": f"min_h = {m['min_h']:.3e}, infeasible_steps = {m['infeasible_steps']}",
         }
     parts, holds = [], True
     for name, labels in (("s=1", SWEEP_S1), ("s=0", SWEEP_S0)):
         rows = [r for r in _sweep(metrics, labels) if r[2]]
         dists = [d for _, d, _ in rows]
-        mono = all(b <= a + 1e-6 for a, b in zip(dists, dists[1:]))
+        mono = all(b <= a + 1e-6 for a, b in zip(dists, dists[1:], strict=False))
         if len(rows) >= 2:
             holds &= mono
             parts.append(
-                f"{name}: " + ", ".join(f"{lab.split('lam=')[1]}→{d:.3f} m" for lab, d, _ in rows)
+                f"{name}: "
+                + ", ".join(f"{lab.split('lam=')[1]}→{d:.3f} m" for lab, d, _ in rows)
                 + (" (falls with λ)" if mono else " (NOT monotone)")
             )
     if BOUNDED in metrics and LAM0 in metrics:
@@ -110,7 +117,10 @@ def evaluate_claims(metrics: dict, gp_check: dict) -> dict:
             f"(first at step {p['first_infeasible_step']}), min_h = {p['min_h']:.3e}"
         )
     if parts:
-        claims["3_conservatism_tradeoff"] = {"holds": bool(holds), "detail": "; ".join(parts)}
+        claims["3_conservatism_tradeoff"] = {
+            "holds": bool(holds),
+            "detail": "; ".join(parts),
+        }
     if "gp-rhocbf" in metrics and LAM0 in metrics:
         r, z = metrics["gp-rhocbf"], metrics[LAM0]
         claims["4_rhocbf_infeasible_where_gp_p_hocbf_feasible"] = {
@@ -173,11 +183,13 @@ def run_reproduction(
     log, controller = run_methods(config, panda, gp, eta_bar, progress=progress)
     timings["simulation_seconds"] = time.perf_counter() - t0
 
-    metrics = method_metrics(config, panda, log, controller)
+    metrics = method_metrics(config, panda, log, controller, gp, eta_bar)
     stride = 10
     states = log.states()[::stride].reshape(-1, 14)
     valid = log.valid()[::stride].reshape(-1)
-    gp_check = gp_bound_check(panda, gp, states[valid], config.disturbance_scale, eta_bar)
+    gp_check = gp_bound_check(
+        panda, gp, states[valid], config.disturbance_scale, eta_bar
+    )
     claims = evaluate_claims(metrics, gp_check)
 
     labels = [m.label for m in config.methods]
@@ -185,15 +197,28 @@ def run_reproduction(
     center = np.array(config.obstacle_center)
     h = log.extras["h"].numpy()
     h_star = log.extras["h_star"].numpy()
-    figures.trajectory_figure(t, log.ee.numpy(), labels, center, config.obstacle_radius,
-                              out / "fig1_trajectory.png")
+    figures.trajectory_figure(
+        t,
+        log.ee.numpy(),
+        labels,
+        center,
+        config.obstacle_radius,
+        out / "fig1_trajectory.png",
+    )
     figures.h_figure(t, h, labels, out / "fig1_h.png")
     chosen = [lab for lab in (LAM0, BOUNDED) if lab in labels]
     figures.h_hstar_figure(t, h, h_star, labels, chosen, out / "fig2_h_hstar.png")
     limit = float(panda.torque_limits[1] * config.torque_scale)
     infeasible = log.extras["feasible"].numpy() < 0.5
-    figures.torque_figure(t, log.u_cmd.numpy(), log.extras["u_unboxed"].numpy(), labels,
-                          limit, infeasible, out / "fig3_u2.png")
+    figures.torque_figure(
+        t,
+        log.u_cmd.numpy(),
+        log.extras["u_unboxed"].numpy(),
+        labels,
+        limit,
+        infeasible,
+        out / "fig3_u2.png",
+    )
     timings["total_seconds"] = time.perf_counter() - start
 
     result = {
@@ -213,5 +238,7 @@ def run_reproduction(
         "versions_and_machine": machine_info(),
         "timings": timings,
     }
-    (out / "metrics.json").write_text(json.dumps(result, indent=2, default=_json_default))
+    (out / "metrics.json").write_text(
+        json.dumps(result, indent=2, default=_json_default)
+    )
     return result
