@@ -72,7 +72,9 @@ class SafetyFilter(nn.Module):
         super().__init__()
         constraints = list(constraints)
         if not constraints:
-            raise ConfigurationError("expected at least one constraint, got none")
+            raise ConfigurationError(
+                "expected at least one module in `constraints`, got none"
+            )
         for c in constraints:
             if not callable(getattr(c, "constraints", None)):
                 raise ConfigurationError(
@@ -81,7 +83,7 @@ class SafetyFilter(nn.Module):
                 )
         if backend not in BACKENDS:
             raise ConfigurationError(
-                f"unknown backend {backend!r}; choose one of {BACKENDS}"
+                f"unknown `backend` {backend!r}; choose one of {BACKENDS}"
             )
         self.constraint_modules = nn.ModuleList(constraints)
         lo = torch.as_tensor(u_min, dtype=torch.float64)

@@ -74,14 +74,19 @@ def normalise_rows(
 
 
 def _check_eta_bar(eta_bar) -> torch.Tensor:
+    """η̄ as a scalar tensor, or a `(...,)` tensor (one η̄ per batch element, e.g.
+    environments whose GPs differ), broadcast against the states' batch."""
     t = torch.as_tensor(eta_bar, dtype=torch.float64).detach().clone()
-    if t.numel() != 1:
+    if t.numel() == 0:
         raise ConfigurationError(
-            f"expected `eta_bar` a scalar (η̄, not squared), got shape {tuple(t.shape)}"
+            "expected `eta_bar` a scalar (η̄, not squared), got none"
         )
-    t = t.reshape(())
-    if not (bool(torch.isfinite(t)) and float(t) > 0.0):
-        raise ConfigurationError(f"expected `eta_bar` > 0 and finite, got {float(t)}")
+    if t.numel() == 1:
+        t = t.reshape(())
+    if not (bool(torch.isfinite(t).all()) and bool((t > 0.0).all())):
+        raise ConfigurationError(
+            f"expected `eta_bar` > 0 and finite, got {t.tolist() if t.dim() else float(t)}"
+        )
     return t
 
 
@@ -119,7 +124,7 @@ class ConstraintMethod(nn.Module):
         alphas = list(alphas)
         if not alphas:
             raise ConfigurationError(
-                "expected at least one alpha (relative degree m >= 1)"
+                "expected at least one alpha in `alphas` (relative degree m >= 1)"
             )
         self.alphas = nn.ModuleList(
             as_class_k(a, f"alphas[{i}]") for i, a in enumerate(alphas)
@@ -128,7 +133,7 @@ class ConstraintMethod(nn.Module):
         if rd is not None and rd != len(self.alphas):
             raise ConfigurationError(
                 f"barrier `{self.h.name}` has relative degree {rd}, but "
-                f"{len(self.alphas)} alphas were given (one per order, α_1..α_m)"
+                f"{len(self.alphas)} were given in `alphas` (one per order, α_1..α_m)"
             )
         self.validate = bool(validate)
         self.fast = True
@@ -276,7 +281,8 @@ class GPRHOCBF(ConstraintMethod):
 
     Args:
         gp: any object with ``mean(x)`` `(..., p)`.
-        eta_bar: ``η̄ > 0`` (the bound itself, not squared).
+        eta_bar: ``η̄ > 0`` (the bound itself, not squared); a float, or a `(...,)`
+            tensor of one ``η̄`` per batch element.
     """
 
     name = "gp-rhocbf"
@@ -340,7 +346,8 @@ class GPPHOCBF(ConstraintMethod):
     Args:
         gp: any object with ``mean(x)`` `(..., p)`.
         alphas: linear gains ``k_1..k_m`` (``α*_i = α_i``).
-        eta_bar: ``η̄ > 0`` (not squared).
+        eta_bar: ``η̄ > 0`` (not squared); a float, or a `(...,)` tensor of one
+            ``η̄`` per batch element.
         epsilon: an :class:`~torchcbf.barriers.Epsilon` (default ``ε ≡ 1``).
         shrink_order: ``s`` in ``0..m-1`` (default ``m-1``, the paper's QP).
 
@@ -475,7 +482,7 @@ def method_from_name(
     key = str(name).lower().replace("_", "-")
     if key not in METHOD_NAMES:
         raise ConfigurationError(
-            f"unknown constraint method {name!r}; expected one of "
+            f"unknown constraint method `name`={name!r}; expected one of "
             f"{', '.join(METHOD_NAMES)}"
         )
     if key == "hocbf":

@@ -21,12 +21,15 @@ class SphereBarrier(Barrier):
 
     Args:
         robot: exposes ``nq`` and ``ee_position(q)`` `(..., nq)` -> `(..., 3)`.
-        center: ``p_0``, 3 numbers or a `(3,)` tensor (stored as a buffer).
+        center: ``p_0``, 3 numbers or a `(3,)` tensor, or a `(..., 3)` tensor of
+            one centre per batch element (broadcast against ``x``'s leading
+            dims, e.g. `(N, 3)` for `(N, n)` states); stored as a buffer.
         radius: ``r > 0`` (a buffer).
         relative_degree: 2 for ``x = [q, q']`` with torque input.
 
     Raises:
-        ShapeError: ``center`` is not 3 numbers.
+        ShapeError: ``center`` is not `(..., 3)`.
+        NonFiniteError: ``center`` holds NaN/inf.
         ConfigurationError: ``radius`` is not > 0.
     """
 
@@ -36,8 +39,10 @@ class SphereBarrier(Barrier):
         )
         self.robot = robot
         c = torch.as_tensor(center, dtype=torch.float64).detach().clone()
-        if tuple(c.shape) != (3,):
-            raise ShapeError(f"expected `center` of shape (3,), got {tuple(c.shape)}")
+        if c.dim() < 1 or c.shape[-1] != 3:
+            raise ShapeError(
+                f"expected `center` of shape (3,) or (..., 3), got {tuple(c.shape)}"
+            )
         check_finite(c, "center")
         self.register_buffer("center", c)
         self.register_buffer(

@@ -82,6 +82,7 @@ def _default_methods() -> tuple[MethodSpec, ...]:
 def _default_exploration() -> tuple[MethodSpec, ...]:
     """Filters that drive the second round of GP data collection."""
     return (
+        MethodSpec("explore nominal", "nominal"),
         MethodSpec("explore gp-p-hocbf lam=0", "gp-p-hocbf", lam=0.0, shrink_order=1),
         MethodSpec(
             "explore bounded",
@@ -164,6 +165,7 @@ class FrankaScenario:
     collection_overshoot_range: tuple[float, float] = (0.7, 1.6)
     collection_limit_margin: float = 0.01
     collection_rounds: int = 2
+    region_radius: float = 0.05
     exploration_methods: tuple[MethodSpec, ...] = field(
         default_factory=_default_exploration
     )
@@ -200,5 +202,5 @@ class FrankaScenario:
             methods=keep,
             horizon=horizon,
             collection_envs=6,
-            exploration_methods=self.exploration_methods[:2],
+            exploration_methods=self.exploration_methods[:3],
         )

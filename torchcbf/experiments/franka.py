@@ -117,8 +117,27 @@ def _dataset(config: FrankaScenario, panda: Panda, x, u, x_next, dt) -> GPData:
     )
     dataset = DisturbanceDataset(x=xs, y=ys, noise_bound=config.noise_bound)
     return GPData(
-        dataset=dataset, region=x[::_REGION_STRIDE], n_transitions=int(x.shape[0])
+        dataset=dataset,
+        region=operating_region(x[::_REGION_STRIDE], config.region_radius, config.seed),
+        n_transitions=int(x.shape[0]),
     )
+
+
+def operating_region(states: torch.Tensor, radius: float, seed: int) -> torch.Tensor:
+    """Samples of the tube of ``radius`` around visited ``states`` `(K, n)`.
+
+    Returns the states plus, for each, two points on the sphere of ``radius``
+    around it (in state units, rad and rad/s). A closed-loop run with a new
+    filter never retraces the collection paths exactly; the tube is the
+    operating region over which ``η̄_D`` is taken, and every run reports how
+    often it left it (``η(x) > η̄``).
+    """
+    if radius <= 0:
+        return states
+    gen = torch.Generator().manual_seed(seed + 1)
+    d = torch.randn(2, *states.shape, generator=gen, dtype=states.dtype)
+    d = radius * d / d.norm(dim=-1, keepdim=True)
+    return torch.cat([states, (states + d).reshape(-1, states.shape[-1])])
 
 
 def collect_gp_data(
@@ -150,7 +169,7 @@ def collect_gp_data(
             gp,
             eta_bar,
             methods=config.exploration_methods,
-            horizon=config.duration,
+            horizon=config.horizon,
             progress=progress,
         )
         x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)

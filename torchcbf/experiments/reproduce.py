@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -157,15 +158,46 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run a block with ``torch.set_num_threads(n)``, restoring the old value.
+
+    The closed loop makes many small (B = 1) calls per step; on a shared
+    2-core machine one intra-op thread avoids spin-waiting and is about 3x
+    faster than two.
+    """
+    old = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def run_reproduction(
-    config: FrankaScenario, out_dir: str | Path, *, progress: bool = True
+    config: FrankaScenario,
+    out_dir: str | Path,
+    *,
+    progress: bool = True,
+    num_threads: int | None = 1,
 ) -> dict:
     """Run the pipeline and write ``metrics.json`` and the figures to ``out_dir``.
+
+    Args:
+        config: the scenario.
+        out_dir: output directory (created).
+        progress: show tqdm bars.
+        num_threads: torch intra-op threads during the run (``None``: leave as is).
 
     Returns:
         The metrics dictionary that was written.
     """
-    out = Path(out_dir)
+    with torch_threads(num_threads):
+        return _run_reproduction(config, Path(out_dir), progress)
+
+
+def _run_reproduction(config: FrankaScenario, out: Path, progress: bool) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     timings = {}

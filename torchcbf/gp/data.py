@@ -62,7 +62,7 @@ class DisturbanceDataset:
                 f"{self.x.shape[0]} and {self.y.shape[0]}"
             )
         if self.x.shape[0] == 0:
-            raise ShapeError("the dataset is empty: expected M >= 1 rows")
+            raise ShapeError("`x` is empty: a dataset needs M >= 1 rows")
         check_finite(self.x, "x")
         check_finite(self.y, "y")
         nb = float(self.noise_bound)
@@ -92,6 +92,11 @@ class DisturbanceDataset:
     def save(self, path: str | Path) -> None:
         """Write to ``.npz`` (numpy), else with ``torch.save`` (e.g. ``.pt``)."""
         path = Path(path)
+        if not path.parent.is_dir():
+            raise ConfigurationError(
+                f"cannot write `path` {str(path)!r}: {str(path.parent)!r} is not a "
+                "directory"
+            )
         meta = json.dumps(self.metadata)
         if path.suffix == ".npz":
             np.savez(

@@ -70,7 +70,7 @@ def _bound(value, name: str, s: int, ref: torch.Tensor) -> torch.Tensor:
 def _validate(u_nom, A, b, u_min, u_max, backend, slack_penalty):
     if backend not in BACKENDS:
         raise ConfigurationError(
-            f"unknown backend {backend!r}; choose one of {BACKENDS}"
+            f"unknown `backend` {backend!r}; choose one of {BACKENDS}"
         )
     check_positive(slack_penalty, "slack_penalty")
     check_tensor(u_nom, "u_nom")

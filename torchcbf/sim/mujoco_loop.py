@@ -228,7 +228,9 @@ class MujocoLoop:
         if ee_site is not None:
             self._site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, ee_site)
             if self._site_id < 0:
-                raise ModelError(f"the robot model has no site named {ee_site!r}")
+                raise ModelError(
+                    f"`robot.ee_site` {ee_site!r} is not a site of the robot model"
+                )
 
         # MuJoCo clamps ctrl to ctrlrange for ctrl-limited actuators (unless the
         # clampctrl flag is disabled).
