@@ -1,4 +1,4 @@
-"""Command line: ``torchcbf reproduce``."""
+"""Command line: ``torchcbf reproduce | evaluate | benchmark``."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from torchcbf.errors import TorchCBFError
+from torchcbf.errors import ConfigurationError, TorchCBFError
 
 
 def _writable_dir(value: str) -> Path:
@@ -76,6 +76,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulated seconds per method (default 4, or 3 with --quick)",
     )
     rep.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+    bench = sub.add_parser(
+        "benchmark",
+        help="time the filter, QP backends, closed loop, GP and the peer problem",
+        description="Measure, in one run on this machine: the Panda filter step "
+        "(B = 1 latency and batched throughput), exact QP vs qpth, closed-loop MuJoCo "
+        "throughput, the GP fast path vs GPyTorch, and the shared 7-DOF peer problem. "
+        "Writes JSON and prints a table.",
+    )
+    bench.add_argument(
+        "--out",
+        type=Path,
+        default=Path("benchmarks/latest.json"),
+        help="JSON file to write (default benchmarks/latest.json)",
+    )
+    bench.add_argument(
+        "--quick", action="store_true", help="fewer repetitions and smaller batches"
+    )
+    bench.add_argument(
+        "--no-progress", action="store_true", help="do not print section names"
+    )
     return parser
 
 
@@ -98,12 +119,27 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _benchmark(args) -> int:
+    from torchcbf.benchmark import format_table, run_benchmark
+
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigurationError(f"cannot write `--out` {str(args.out)!r}: {e}") from e
+    results = run_benchmark(args.out, quick=args.quick, progress=not args.no_progress)
+    print(format_table(results))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         if args.command == "reproduce":
             return _reproduce(args)
+        if args.command == "benchmark":
+            return _benchmark(args)
     except TorchCBFError as e:
         print(f"torchcbf: error: {e}", file=sys.stderr)
         return 2

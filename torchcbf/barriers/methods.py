@@ -74,19 +74,20 @@ def normalise_rows(
 
 
 def _check_eta_bar(eta_bar) -> torch.Tensor:
-    """η̄ as a scalar tensor, or a `(...,)` tensor (one η̄ per batch element, e.g.
-    environments whose GPs differ), broadcast against the states' batch."""
+    """η̄ as a scalar tensor; a `(...,)` torch.Tensor gives one η̄ per batch element
+    (e.g. environments whose GPs differ), broadcast against the states' batch."""
+    per_element = isinstance(eta_bar, torch.Tensor) and eta_bar.dim() >= 1
     t = torch.as_tensor(eta_bar, dtype=torch.float64).detach().clone()
-    if t.numel() == 0:
+    if t.numel() != 1 and not (per_element and t.numel() > 0):
         raise ConfigurationError(
-            "expected `eta_bar` a scalar (η̄, not squared), got none"
+            f"expected `eta_bar` a scalar (η̄, not squared) or a tensor of one η̄ "
+            f"per batch element, got shape {tuple(t.shape)}"
         )
-    if t.numel() == 1:
+    if t.numel() == 1 and not per_element:
         t = t.reshape(())
     if not (bool(torch.isfinite(t).all()) and bool((t > 0.0).all())):
-        raise ConfigurationError(
-            f"expected `eta_bar` > 0 and finite, got {t.tolist() if t.dim() else float(t)}"
-        )
+        got = t.tolist() if t.dim() else float(t)
+        raise ConfigurationError(f"expected `eta_bar` > 0 and finite, got {got}")
     return t
 
 
@@ -282,7 +283,7 @@ class GPRHOCBF(ConstraintMethod):
     Args:
         gp: any object with ``mean(x)`` `(..., p)`.
         eta_bar: ``η̄ > 0`` (the bound itself, not squared); a float, or a `(...,)`
-            tensor of one ``η̄`` per batch element.
+            torch.Tensor of one ``η̄`` per batch element.
     """
 
     name = "gp-rhocbf"
@@ -346,8 +347,8 @@ class GPPHOCBF(ConstraintMethod):
     Args:
         gp: any object with ``mean(x)`` `(..., p)`.
         alphas: linear gains ``k_1..k_m`` (``α*_i = α_i``).
-        eta_bar: ``η̄ > 0`` (not squared); a float, or a `(...,)` tensor of one
-            ``η̄`` per batch element.
+        eta_bar: ``η̄ > 0`` (not squared); a float, or a `(...,)` torch.Tensor of
+            one ``η̄`` per batch element.
         epsilon: an :class:`~torchcbf.barriers.Epsilon` (default ``ε ≡ 1``).
         shrink_order: ``s`` in ``0..m-1`` (default ``m-1``, the paper's QP).
 

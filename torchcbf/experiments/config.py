@@ -122,7 +122,14 @@ class FrankaScenario:
     obstacle centre; the nominal is computed-torque PD ``M(q)(q̈_d − K_p e −
     K_d ė − μ(x)) + C q' + G`` with the GP mean ``μ`` as compensation; the RKHS
     bound ``B`` is the data-driven estimate times ``rkhs_safety_factor`` unless
-    ``rkhs_bound`` is given.
+    ``rkhs_bound`` is given; GP data come from ``collection_rounds`` episodes
+    (round 1: the uncompensated nominal on ``collection_envs`` perturbed
+    references; round 2: the ``exploration_methods`` filters driven by a
+    provisional GP), leaving out transitions within ``collection_limit_margin``
+    of a joint limit (MuJoCo's limit forces are not part of δ); the operating
+    region for ``η̄_D`` is the tube of ``region_radius`` (rad, rad/s) around every
+    visited state. ``torque_scale`` scales the Panda's torque limits (claim 4
+    with tighter bounds).
     """
 
     obstacle_center: tuple[float, float, float] = (0.295, 0.038, 0.458)
@@ -164,7 +171,7 @@ class FrankaScenario:
     collection_target_std: float = 0.1
     collection_overshoot_range: tuple[float, float] = (0.7, 1.6)
     collection_limit_margin: float = 0.01
-    collection_rounds: int = 2
+    collection_rounds: int = 3
     region_radius: float = 0.05
     exploration_methods: tuple[MethodSpec, ...] = field(
         default_factory=_default_exploration

@@ -197,7 +197,11 @@ class _GPModel:
 
 def _collect_transitions(scenario: FrankaScenario, panda: Panda, progress: bool):
     """The transitions of :func:`~torchcbf.experiments.franka.collect_gp_data`
-    (both rounds), kept so several GPs can be drawn from them."""
+    (both rounds), kept so several GPs can be drawn from them.
+
+    Mirrors ``collect_gp_data`` step by step (it returns only the subsampled
+    dataset); keep the two in sync.
+    """
     margin = scenario.collection_limit_margin
     log = _nominal_rollouts(scenario, panda, progress)
     x, u, xn = _transitions_inside_limits(panda, log, margin)
@@ -211,7 +215,7 @@ def _collect_transitions(scenario: FrankaScenario, panda: Panda, progress: bool)
             gp,
             eta_bar,
             methods=scenario.exploration_methods,
-            horizon=scenario.duration,
+            horizon=scenario.horizon,
             progress=progress,
         )
         x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)
@@ -606,6 +610,14 @@ def run_evaluation(
     fault_episodes: Sequence[int] = (),
 ) -> dict:
     """Monte-Carlo evaluation; writes ``evaluation.json`` and ``min_h.png``.
+
+    Cost, measured on the 2-core development machine: ≈ 65 ms per 1 ms control
+    step at 1000 episodes (≈ 30 ms MuJoCo stepping, ≈ 23 ms filter, the rest
+    nominal and GP mean), i.e. ≈ 3.3 min per method per 1000 episodes at the
+    default 3 s horizon: ≈ 13 min for the 4 default methods, plus the GP data
+    collection (≈ 4 min, once: cached in ``out_dir/gp_transitions.pt`` and
+    reused while the scenario and seed are unchanged). Cost scales linearly in
+    ``episodes`` and ``horizon``; 250 episodes take ≈ 3.5 min.
 
     The JSON is rewritten after the GPs and after every method (``status``
     ``"running"``, then ``"complete"``; ``"interrupted"`` on Ctrl-C, keeping the

@@ -148,19 +148,20 @@ def collect_gp_data(
     Round 1: the uncompensated nominal tracks perturbed references
     (environment 0 the scenario's; the others aim at ``q_mid + N(0, std²)``
     with overshoots drawn from ``collection_overshoot_range``). Round 2 (when
-    ``collection_rounds >= 2``): a provisional GP from round 1 drives the
+    ``collection_rounds >= 2``): a provisional GP from the data so far drives the
     ``exploration_methods`` filters along the scenario, so the data also cover
     where safety filters take the arm (backing off the obstacle). Targets are
     ``y = (q'_{k+1} − q'_k)/dt − [f + g u]`` on the D-rows plus uniform noise in
-    ``[−σ_v, σ_v]``; ``M`` points are chosen by farthest-point sampling from
-    all rounds, and the operating region for ``η̄_D`` is every visited state
+    ``[−σ_v, σ_v]``; later rounds repeat round 2 with the GP of all data so far
+    (a filter with a larger η̄ backs off further). ``M`` points are chosen by
+    farthest-point sampling from all rounds, and the operating region for ``η̄_D`` is every visited state
     (every ``_REGION_STRIDE``-th).
     """
     margin = config.collection_limit_margin
     log = _nominal_rollouts(config, panda, progress)
     x, u, x_next = _transitions_inside_limits(panda, log, margin)
     data = _dataset(config, panda, x, u, x_next, log.dt)
-    if config.collection_rounds >= 2 and config.exploration_methods:
+    for _ in range(1, config.collection_rounds if config.exploration_methods else 1):
         gp = fit_gp(config, data.dataset)
         eta_bar = gp.max_error_bound(data.region)
         log2, _ = run_methods(
@@ -173,14 +174,8 @@ def collect_gp_data(
             progress=progress,
         )
         x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)
-        data = _dataset(
-            config,
-            panda,
-            torch.cat([x, x2]),
-            torch.cat([u, u2]),
-            torch.cat([x_next, xn2]),
-            log.dt,
-        )
+        x, u, x_next = torch.cat([x, x2]), torch.cat([u, u2]), torch.cat([x_next, xn2])
+        data = _dataset(config, panda, x, u, x_next, log.dt)
     return data
 
 
