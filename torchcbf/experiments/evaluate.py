@@ -58,12 +58,10 @@ from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 from torchcbf.experiments.franka import (
     _dataset,
-    _nominal_rollouts,
-    _transitions_inside_limits,
+    collect_transitions,
     fit_gp,
     progress_bar,
     reference,
-    run_methods,
     true_disturbance,
 )
 from torchcbf.filter import SafetyFilter
@@ -195,34 +193,6 @@ class _GPModel:
     rkhs_bound: list
 
 
-def _collect_transitions(scenario: FrankaScenario, panda: Panda, progress: bool):
-    """The transitions of :func:`~torchcbf.experiments.franka.collect_gp_data`
-    (both rounds), kept so several GPs can be drawn from them.
-
-    Mirrors ``collect_gp_data`` step by step (it returns only the subsampled
-    dataset); keep the two in sync.
-    """
-    margin = scenario.collection_limit_margin
-    log = _nominal_rollouts(scenario, panda, progress)
-    x, u, xn = _transitions_inside_limits(panda, log, margin)
-    if scenario.collection_rounds >= 2 and scenario.exploration_methods:
-        data = _dataset(scenario, panda, x, u, xn, log.dt)
-        gp = fit_gp(scenario, data.dataset)
-        eta_bar = gp.max_error_bound(data.region)
-        log2, _ = run_methods(
-            scenario,
-            panda,
-            gp,
-            eta_bar,
-            methods=scenario.exploration_methods,
-            horizon=scenario.horizon,
-            progress=progress,
-        )
-        x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)
-        x, u, xn = torch.cat([x, x2]), torch.cat([u, u2]), torch.cat([xn, xn2])
-    return x, u, xn, log.dt
-
-
 def _fit_gps(
     scenario, panda, n_gps: int, seed: int, progress: bool, cache: Path | None
 ) -> tuple[list[_GPModel], bool]:
@@ -240,7 +210,7 @@ def _fit_gps(
     if hit:
         x, u, xn, dt = saved["x"], saved["u"], saved["x_next"], float(saved["dt"])
     else:
-        x, u, xn, dt = _collect_transitions(base, panda, progress)
+        x, u, xn, dt = collect_transitions(base, panda, progress=progress)
         if cache is not None:
             torch.save({"key": key, "x": x, "u": u, "x_next": xn, "dt": dt}, cache)
     models = []

@@ -140,9 +140,9 @@ def operating_region(states: torch.Tensor, radius: float, seed: int) -> torch.Te
     return torch.cat([states, (states + d).reshape(-1, states.shape[-1])])
 
 
-def collect_gp_data(
+def collect_transitions(
     config: FrankaScenario, panda: Panda, *, progress: bool = True
-) -> GPData:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
     """Episodic data collection in MuJoCo with the disturbance on.
 
     Round 1: the uncompensated nominal tracks perturbed references
@@ -154,14 +154,18 @@ def collect_gp_data(
     ``y = (q'_{k+1} − q'_k)/dt − [f + g u]`` on the D-rows plus uniform noise in
     ``[−σ_v, σ_v]``; later rounds repeat round 2 with the GP of all data so far
     (a filter with a larger η̄ backs off further). ``M`` points are chosen by
-    farthest-point sampling from all rounds, and the operating region for ``η̄_D`` is every visited state
-    (every ``_REGION_STRIDE``-th).
+    farthest-point sampling from all rounds; the operating region for
+    ``η̄_D`` is the tube around every visited state (see :func:`operating_region`).
+
+    Returns:
+        ``x_k`` `(K, 14)`, ``u_k`` `(K, 7)`, ``x_{k+1}`` `(K, 14)` of every round
+        (away from the joint limits), and ``dt``.
     """
     margin = config.collection_limit_margin
     log = _nominal_rollouts(config, panda, progress)
     x, u, x_next = _transitions_inside_limits(panda, log, margin)
-    data = _dataset(config, panda, x, u, x_next, log.dt)
     for _ in range(1, config.collection_rounds if config.exploration_methods else 1):
+        data = _dataset(config, panda, x, u, x_next, log.dt)
         gp = fit_gp(config, data.dataset)
         eta_bar = gp.max_error_bound(data.region)
         log2, _ = run_methods(
@@ -175,8 +179,15 @@ def collect_gp_data(
         )
         x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)
         x, u, x_next = torch.cat([x, x2]), torch.cat([u, u2]), torch.cat([x_next, xn2])
-        data = _dataset(config, panda, x, u, x_next, log.dt)
-    return data
+    return x, u, x_next, log.dt
+
+
+def collect_gp_data(
+    config: FrankaScenario, panda: Panda, *, progress: bool = True
+) -> GPData:
+    """The GP dataset and operating region from :func:`collect_transitions`."""
+    x, u, x_next, dt = collect_transitions(config, panda, progress=progress)
+    return _dataset(config, panda, x, u, x_next, dt)
 
 
 def fit_gp(config: FrankaScenario, dataset: DisturbanceDataset) -> DisturbanceGP:
