@@ -36,21 +36,31 @@ def _main_labels(labels: list[str]) -> list[str]:
     return [lab for lab in labels if " s=" not in lab]
 
 
-def trajectory_figure(t, ee, labels, center, radius, path: Path) -> None:
-    """End-effector paths in the x–z and x–y planes with the obstacle."""
+def trajectory_figure(t, ee, labels, center, radius, path: Path, hidden=()) -> None:
+    """End-effector paths in the x–z and x–y planes with the obstacle.
+
+    The axes are fitted to the methods not in ``hidden`` (runs that were
+    infeasible throughout and flail over the workspace are drawn, but clipped).
+    """
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    shown = [k for k, lab in enumerate(labels) if lab in _main_labels(labels)]
+    fit = [k for k in shown if labels[k] not in hidden]
     for ax, (i, j, names) in zip(axes, ((0, 2, "xz"), (0, 1, "xy")), strict=True):
-        for k, lab in enumerate(labels):
-            if lab not in _main_labels(labels):
-                continue
-            ax.plot(ee[:, k, i], ee[:, k, j], label=lab, **_style(lab))
+        for k in shown:
+            lab = labels[k] + (" (infeasible; clipped)" if labels[k] in hidden else "")
+            ax.plot(ee[:, k, i], ee[:, k, j], label=lab, **_style(labels[k]))
         ax.add_patch(
             plt.Circle((center[i], center[j]), radius, color="tab:red", alpha=0.35)
         )
         ax.plot(center[i], center[j], "x", color="tab:red")
+        pts = ee[:, fit][..., [i, j]].reshape(-1, 2)
+        lo, hi = pts.min(0), pts.max(0)
+        pad = 0.1 * (hi - lo).max() + 0.01
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
         ax.set_xlabel(f"{names[0]} (m)")
         ax.set_ylabel(f"{names[1]} (m)")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.grid(alpha=0.3)
     axes[0].set_title("TCP path, x–z plane")
     axes[1].set_title("TCP path, x–y plane (obstacle r = 2 cm)")
@@ -105,34 +115,40 @@ def h_hstar_figure(t, h, h_star, labels, chosen, path: Path) -> None:
 def torque_figure(
     t, u, u_unboxed, labels, limit, infeasible, path: Path, joint: int = 1
 ) -> None:
-    """Joint-``joint+1`` torque per method with its bound; dots mark infeasible steps."""
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4), sharey=False)
+    """Joint-``joint+1`` torque per method with its bound (the paper's Fig. 3).
+
+    Panels: the QP's torque (box enforced) for methods feasible most of the
+    time; the same QP without the box (what the barrier row asks for); methods
+    infeasible on most steps, whose relaxed solution is a bang-bang corner of
+    the torque box (dots mark infeasible steps).
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.4))
     main = _main_labels(labels)
     for k, lab in enumerate(labels):
         if lab not in main:
             continue
         style = _style(lab)
-        axes[0].plot(t, u[:, k, joint], label=lab, **style)
-        req = np.where(
-            np.abs(u_unboxed[:, k, joint]) < 1e4, u_unboxed[:, k, joint], np.nan
-        )
-        axes[1].plot(t, req, label=lab, **style)
         bad = infeasible[:, k]
+        if bad.mean() > 0.5:
+            axes[2].plot(t, u[:, k, joint], label=lab, **{**style, "lw": 0.6})
+            axes[2].plot(t[bad], u[bad, k, joint], ".", ms=1.5, color="tab:red")
+            continue
+        axes[0].plot(t, u[:, k, joint], label=lab, **style)
         if bad.any():
-            axes[0].plot(
-                t[bad], u[bad, k, joint], ".", ms=2, color=style.get("color", "k")
-            )
+            axes[0].plot(t[bad], u[bad, k, joint], ".", ms=2, color="tab:red")
+        req = u_unboxed[:, k, joint]
+        axes[1].plot(t, np.where(np.abs(req) < 1e4, req, np.nan), label=lab, **style)
     for ax in axes:
         ax.axhline(limit, color="k", ls="--", lw=0.8)
         ax.axhline(-limit, color="k", ls="--", lw=0.8)
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"u{joint + 1} (Nm)")
         ax.grid(alpha=0.3)
-    axes[0].set_title(
-        f"joint {joint + 1} torque from the QP (box enforced; dots: infeasible)"
-    )
-    axes[1].set_title("same QP without the torque box (what the row asks for)")
+    axes[0].set_title(f"joint {joint + 1} torque, box enforced (dashed: ±limit)")
+    axes[1].set_title("same QP without the torque box")
+    axes[2].set_title("infeasible on most steps (relaxed QP)")
     axes[0].legend(fontsize=7)
+    axes[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

@@ -229,6 +229,8 @@ def _run_reproduction(config: FrankaScenario, out: Path, progress: bool) -> dict
     center = np.array(config.obstacle_center)
     h = log.extras["h"].numpy()
     h_star = log.extras["h_star"].numpy()
+    infeasible = log.extras["feasible"].numpy() < 0.5
+    hidden = [lab for k, lab in enumerate(labels) if infeasible[:, k].mean() > 0.5]
     figures.trajectory_figure(
         t,
         log.ee.numpy(),
@@ -236,12 +238,12 @@ def _run_reproduction(config: FrankaScenario, out: Path, progress: bool) -> dict
         center,
         config.obstacle_radius,
         out / "fig1_trajectory.png",
+        hidden=hidden,
     )
     figures.h_figure(t, h, labels, out / "fig1_h.png")
     chosen = [lab for lab in (LAM0, BOUNDED) if lab in labels]
     figures.h_hstar_figure(t, h, h_star, labels, chosen, out / "fig2_h_hstar.png")
     limit = float(panda.torque_limits[1] * config.torque_scale)
-    infeasible = log.extras["feasible"].numpy() < 0.5
     figures.torque_figure(
         t,
         log.u_cmd.numpy(),
