@@ -5,7 +5,7 @@ import pytest
 from torchcbf.cli import main
 
 
-@pytest.mark.parametrize("command", ["reproduce", "benchmark"])
+@pytest.mark.parametrize("command", ["reproduce", "evaluate", "benchmark"])
 def test_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
@@ -29,3 +29,10 @@ def test_bad_torque_scale(tmp_path, capsys):
         main(["reproduce", "--out", str(tmp_path), "--torque-scale", "-1"])
     assert exc.value.code == 2
     assert "torque-scale" in capsys.readouterr().err
+
+
+def test_evaluate_rejects_zero_episodes(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "--out", str(tmp_path), "--episodes", "0"])
+    assert exc.value.code == 2
+    assert "--episodes" in capsys.readouterr().err

@@ -31,6 +31,13 @@ def _positive_float(value: str) -> float:
     return v
 
 
+def _positive_int(value: str) -> int:
+    v = int(value)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="torchcbf",
@@ -77,6 +84,48 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
+    ev = sub.add_parser(
+        "evaluate",
+        help="Monte-Carlo safety evaluation over randomised episodes",
+        description="Randomise the obstacle centre, the disturbance scale, q(0) and "
+        "the GP noise draw; run each method over all episodes as one batch; write "
+        "evaluation.json (safety rate with a 95%% Wilson interval, worst min_h, "
+        "infeasible-step rate, clearance, tracking, GP bound checks) and min_h.png. "
+        "Results are rewritten after each method, so an interrupted run keeps them.",
+    )
+    ev.add_argument(
+        "--out",
+        type=_writable_dir,
+        required=True,
+        help="output directory (created if missing)",
+    )
+    ev.add_argument(
+        "--episodes",
+        type=_positive_int,
+        default=1000,
+        help="episodes per method (default 1000; about 3-4 min per method on 2 cores)",
+    )
+    ev.add_argument(
+        "--methods",
+        default=None,
+        help="comma-separated method names (default: hocbf, gp-p-hocbf "
+        "lam=0, bounded eps lam=100, gp-rhocbf)",
+    )
+    ev.add_argument(
+        "--horizon",
+        type=_positive_float,
+        default=3.0,
+        help="simulated seconds per episode (default 3, past the obstacle)",
+    )
+    ev.add_argument(
+        "--gp-seeds",
+        type=_positive_int,
+        default=4,
+        help="number of GPs (noise draws); episodes are split among them",
+    )
+    ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
+    ev.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
     bench = sub.add_parser(
         "benchmark",
         help="time the filter, QP backends, closed loop, GP and the peer problem",
@@ -119,6 +168,25 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    from torchcbf.experiments.evaluate import run_evaluation, summary_table
+    from torchcbf.experiments.reproduce import torch_threads
+
+    with torch_threads(1):
+        result = run_evaluation(
+            args.out,
+            episodes=args.episodes,
+            methods=args.methods,
+            seed=args.seed,
+            horizon=args.horizon,
+            gp_seeds=args.gp_seeds,
+            progress=not args.no_progress,
+        )
+    print(summary_table(result))
+    print(f"wrote {args.out / 'evaluation.json'} and {args.out / 'min_h.png'}")
+    return 0
+
+
 def _benchmark(args) -> int:
     from torchcbf.benchmark import format_table, run_benchmark
 
@@ -138,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "reproduce":
             return _reproduce(args)
+        if args.command == "evaluate":
+            return _evaluate(args)
         if args.command == "benchmark":
             return _benchmark(args)
     except TorchCBFError as e:
