@@ -67,3 +67,28 @@ def test_report_caught(capsys):
     # not a check: prints how many qpth answers the KKT check caught above
     with capsys.disabled():
         print(f"\nqpth answers caught by the KKT check (caught, solved): {CAUGHT}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("r", [1, 3])
+def test_qpth_5000_problems_against_references(r, capsys):
+    # The full-size study (not in the default run: the 3-row reference
+    # is a per-problem dual solve). Run with `pytest -m slow`.
+    u_nom, A, b, _ = random_problems(5000, r, seed=21 + r)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
+    exact = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
+    if r == 1:
+        ref = ref_one_row(u_nom, A[:, 0], b[:, 0])
+    else:
+        ref, ok = ref_rows(u_nom, A, b)
+        assert bool(ok.all())
+    with capsys.disabled():
+        print(
+            f"\n{r} row(s), 5000 problems: qpth answers caught by the KKT check "
+            f"{rep.stats['n_check_failed']} of {rep.stats['n_qpth']} solved; "
+            f"max |qpth - ref| = {(sol.u - ref).abs().max():.2e}, "
+            f"max |exact - ref| = {(exact.u - ref).abs().max():.2e}"
+        )
+    assert bool(rep.reliable.all()) and bool(sol.feasible.all())
+    assert_close(sol.u, ref, 1e-6)
+    assert_close(exact.u, ref, 1e-9)
