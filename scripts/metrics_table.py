@@ -33,7 +33,9 @@ def main(path: str) -> None:
         )
     print()
     for name, c in r["claims"].items():
-        print(f"- **{name}**: {'holds' if c['holds'] else 'does NOT hold'}. {c['detail']}")
+        print(
+            f"- **{name}**: {'holds' if c['holds'] else 'does NOT hold'}. {c['detail']}"
+        )
 
 
 if __name__ == "__main__":

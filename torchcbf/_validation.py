@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
@@ -46,3 +48,16 @@ def check_positive(value: float, name: str) -> float:
     if not (v > 0.0 and v < float("inf")):
         raise ConfigurationError(f"expected `{name}` > 0 and finite, got {value}")
     return v
+
+
+def ensure_writable_dir(path, name: str) -> Path:
+    """Create directory ``path`` if needed and check it can be written."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".torchcbf_write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ConfigurationError(f"cannot write to `{name}` {str(path)!r}: {e}") from e
+    return path

@@ -7,21 +7,15 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from torchcbf._validation import ensure_writable_dir
 from torchcbf.errors import ConfigurationError, TorchCBFError
 
 
 def _writable_dir(value: str) -> Path:
-    path = Path(value)
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".torchcbf_write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise argparse.ArgumentTypeError(
-            f"cannot write to output directory {value!r}: {e}"
-        ) from e
-    return path
+        return ensure_writable_dir(value, "--out")
+    except ConfigurationError as e:
+        raise argparse.ArgumentTypeError(f"output directory: {e}") from e
 
 
 def _positive_float(value: str) -> float:

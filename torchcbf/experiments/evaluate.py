@@ -47,17 +47,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchcbf.barriers import (
-    BoundedExpEpsilon,
-    ConstantEpsilon,
-    ExpEpsilon,
-    SphereBarrier,
-    method_from_name,
-)
+from torchcbf._validation import ensure_writable_dir
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 from torchcbf.experiments.franka import (
     _dataset,
+    build_filter,
     collect_transitions,
     fit_gp,
     progress_bar,
@@ -240,27 +235,7 @@ class _GivenMean:
 
 
 def _make_filter(spec, scenario, panda, gp, eta_bar, center) -> SafetyFilter | None:
-    if spec.kind == "nominal":
-        return None
-    h = SphereBarrier(panda, center, scenario.obstacle_radius)
-    if spec.kind == "issf-hocbf":
-        eps = ConstantEpsilon(scenario.eps0)
-    elif spec.epsilon == "bounded-exp":
-        eps = BoundedExpEpsilon(scenario.eps0, spec.lam, spec.eps_min)
-    else:
-        eps = ExpEpsilon(scenario.eps0, spec.lam)
-    cbf = method_from_name(
-        spec.kind,
-        h,
-        panda,
-        gp,
-        alphas=scenario.alphas,
-        eta_bar=eta_bar,
-        epsilon=eps,
-        shrink_order=1 if spec.shrink_order is None else spec.shrink_order,
-    )
-    limits = panda.torque_limits * scenario.torque_scale
-    return SafetyFilter([cbf], u_min=-limits, u_max=limits, warn_infeasible=False)
+    return build_filter(spec, scenario, panda, gp, eta_bar, center=center)
 
 
 class EvaluationController:
@@ -492,15 +467,7 @@ def _finite_or_none(v: float):
 
 
 def _writable(out_dir) -> Path:
-    path = Path(out_dir)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".torchcbf_write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise ConfigurationError(f"cannot write to `out_dir` {str(path)!r}: {e}") from e
-    return path
+    return ensure_writable_dir(out_dir, "out_dir")
 
 
 def _write_json(path: Path, result: dict) -> None:

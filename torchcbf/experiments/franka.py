@@ -17,15 +17,11 @@ import torch
 from tqdm.auto import tqdm
 
 from torchcbf.barriers import (
-    GPHOCBF,
-    GPPHOCBF,
-    GPRHOCBF,
-    HOCBF,
     BoundedExpEpsilon,
     ConstantEpsilon,
     ExpEpsilon,
-    ISSfHOCBF,
     SphereBarrier,
+    method_from_name,
 )
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 from torchcbf.filter import SafetyFilter
@@ -216,43 +212,42 @@ def build_filter(
     spec: MethodSpec,
     config: FrankaScenario,
     panda: Panda,
-    gp: DisturbanceGP,
-    eta_bar: float,
+    gp,
+    eta_bar: float | torch.Tensor,
+    *,
+    center: torch.Tensor | None = None,
 ) -> SafetyFilter | None:
-    """The safety filter of one method (``None`` for the unfiltered nominal)."""
+    """The safety filter of one method (``None`` for the unfiltered nominal).
+
+    Args:
+        spec: the method.
+        config: scenario (obstacle, gains, ε_0, torque limits).
+        panda: the robot.
+        gp: anything with ``mean(x)``.
+        eta_bar: η̄, a float or one per environment `(N,)`.
+        center: obstacle centre `(3,)` or one per environment `(N, 3)`;
+            default ``config.obstacle_center``.
+    """
     if spec.kind == "nominal":
         return None
-    h = SphereBarrier(panda, config.obstacle_center, config.obstacle_radius)
-    alphas = config.alphas
-    if spec.kind == "hocbf":
-        cbf = HOCBF(h, panda, alphas=alphas)
-    elif spec.kind == "gp-hocbf":
-        cbf = GPHOCBF(h, panda, gp, alphas=alphas)
-    elif spec.kind == "gp-rhocbf":
-        cbf = GPRHOCBF(h, panda, gp, alphas=alphas, eta_bar=eta_bar)
-    elif spec.kind == "issf-hocbf":
-        cbf = ISSfHOCBF(
-            h,
-            panda,
-            gp,
-            alphas=alphas,
-            eta_bar=eta_bar,
-            epsilon=ConstantEpsilon(config.eps0),
-        )
+    center = config.obstacle_center if center is None else center
+    h = SphereBarrier(panda, center, config.obstacle_radius)
+    if spec.kind == "issf-hocbf":
+        eps = ConstantEpsilon(config.eps0)
+    elif spec.epsilon == "bounded-exp":
+        eps = BoundedExpEpsilon(config.eps0, spec.lam, spec.eps_min)
     else:
-        if spec.epsilon == "bounded-exp":
-            eps = BoundedExpEpsilon(config.eps0, spec.lam, spec.eps_min)
-        else:
-            eps = ExpEpsilon(config.eps0, spec.lam)
-        cbf = GPPHOCBF(
-            h,
-            panda,
-            gp,
-            alphas=alphas,
-            eta_bar=eta_bar,
-            epsilon=eps,
-            shrink_order=1 if spec.shrink_order is None else spec.shrink_order,
-        )
+        eps = ExpEpsilon(config.eps0, spec.lam)
+    cbf = method_from_name(
+        spec.kind,
+        h,
+        panda,
+        gp,
+        alphas=config.alphas,
+        eta_bar=eta_bar,
+        epsilon=eps,
+        shrink_order=1 if spec.shrink_order is None else spec.shrink_order,
+    )
     limits = panda.torque_limits * config.torque_scale
     return SafetyFilter([cbf], u_min=-limits, u_max=limits, warn_infeasible=False)
 
