@@ -64,8 +64,9 @@ def trajectory_figure(t, ee, labels, center, radius, path: Path, hidden=()) -> N
         ax.grid(alpha=0.3)
     axes[0].set_title("TCP path, x–z plane")
     axes[1].set_title("TCP path, x–y plane (obstacle r = 2 cm)")
-    axes[1].legend(fontsize=7, loc="best")
-    fig.tight_layout()
+    handles, names = axes[1].get_legend_handles_labels()
+    fig.legend(handles, names, fontsize=7, loc="lower center", ncol=4, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
