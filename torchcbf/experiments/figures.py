@@ -71,24 +71,34 @@ def trajectory_figure(t, ee, labels, center, radius, path: Path, hidden=()) -> N
     plt.close(fig)
 
 
-def h_figure(t, h, labels, path: Path) -> None:
-    """``h(q(t))`` per method, with ``h = 0``; sweeps in a second panel."""
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
+def h_figure(t, h, labels, path: Path, hidden=()) -> None:
+    """``h(q(t))`` per method with ``h = 0``: overview, zoom on 0, λ sweeps.
+
+    The y-range of the overview is fitted to the methods not in ``hidden``
+    (runs infeasible throughout that flail away from the obstacle).
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.4))
     main = _main_labels(labels)
     for k, lab in enumerate(labels):
-        ax = axes[0] if lab in main else axes[1]
-        ax.plot(t, h[:, k], label=lab, **(_style(lab) if lab in main else {"lw": 1.0}))
-    for ax, title in zip(axes, ("methods", "λ sweeps (shrink order s)"), strict=True):
+        if lab in main:
+            for ax in axes[:2]:
+                ax.plot(t, h[:, k], label=lab, **_style(lab))
+        else:
+            axes[2].plot(t, h[:, k], label=lab, lw=1.0)
+    titles = ("methods", "zoom on h = 0", "λ sweeps (shrink order s)")
+    for ax, title in zip(axes, titles, strict=True):
         ax.axhline(0.0, color="k", lw=0.8)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("h(q) (m²)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    # Zoom so that the crossing of h = 0 is visible.
-    lo = min(float(np.nanmin(h)), -0.002)
-    for ax in axes:
-        ax.set_ylim(lo * 1.3, float(np.nanmax(h)) * 1.05)
+    fit = [k for k, lab in enumerate(labels) if lab not in hidden]
+    top = float(np.nanmax(h[:, fit]))
+    lo = min(float(np.nanmin(h)), -1e-4)
+    axes[0].set_ylim(lo - 0.05 * top, 1.1 * top)
+    axes[1].set_ylim(3 * lo, 0.01)
+    axes[0].legend(fontsize=7)
+    axes[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

@@ -240,7 +240,7 @@ def _run_reproduction(config: FrankaScenario, out: Path, progress: bool) -> dict
         out / "fig1_trajectory.png",
         hidden=hidden,
     )
-    figures.h_figure(t, h, labels, out / "fig1_h.png")
+    figures.h_figure(t, h, labels, out / "fig1_h.png", hidden=hidden)
     chosen = [lab for lab in (LAM0, BOUNDED) if lab in labels]
     figures.h_hstar_figure(t, h, h_star, labels, chosen, out / "fig2_h_hstar.png")
     limit = float(panda.torque_limits[1] * config.torque_scale)
