@@ -56,3 +56,15 @@ class StubGP:
 
 def stub_mean(x):
     return 0.3 * torch.sin(x[..., 0]) + 0.2 * x[..., 1]
+
+
+def random_panda_states(panda, n: int, seed: int) -> torch.Tensor:
+    """`(n, 14)` Panda states: q inside the middle 80 % of each joint range,
+    q' ~ N(0, 0.5²)."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = panda.q_min, panda.q_max
+    q = lo + (hi - lo) * (
+        0.1 + 0.8 * torch.rand(n, 7, generator=g, dtype=torch.float64)
+    )
+    qd = 0.5 * torch.randn(n, 7, generator=g, dtype=torch.float64)
+    return torch.cat([q, qd], -1)

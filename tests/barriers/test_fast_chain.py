@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from barrier_toys import DoubleIntegrator2D
+from barrier_toys import DoubleIntegrator2D, random_panda_states
 from helpers import assert_close
 
 import torchcbf.barriers as tb
@@ -64,13 +64,7 @@ def panda():
 
 @pytest.fixture(scope="module")
 def panda_states(panda):
-    g = torch.Generator().manual_seed(11)
-    lo, hi = panda.q_min, panda.q_max
-    q = lo + (hi - lo) * (
-        0.1 + 0.8 * torch.rand(N_STATES, 7, generator=g, dtype=torch.float64)
-    )
-    qd = 0.5 * torch.randn(N_STATES, 7, generator=g, dtype=torch.float64)
-    return torch.cat([q, qd], -1)
+    return random_panda_states(panda, N_STATES, seed=11)
 
 
 @pytest.fixture(scope="module")
