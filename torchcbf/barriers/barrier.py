@@ -59,6 +59,17 @@ class Barrier(nn.Module):
             raise NotImplementedError(f"{type(self).__name__} defines no barrier")
         return self.fn(x)
 
+    def analytic_applies(self, system) -> bool:
+        """Whether :meth:`analytic_terms` holds for ``system``'s
+        ``second_order_terms`` (default: no analytic derivatives)."""
+        return False
+
+    def analytic_terms(self, terms, q: torch.Tensor, qd: torch.Tensor):
+        """``(h, ∇_q h, ∂ḣ/∂q)`` with ``ḣ = ∇_q h·q'``: `(...,)`, `(..., nq)`,
+        `(..., nq)`, from ``system.second_order_terms(x)`` (the analytic chain).
+        Only called when :meth:`analytic_applies`."""
+        raise NotImplementedError(f"{type(self).__name__} has no analytic terms")
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``h(x)``: `(..., n)` -> `(...,)`; raises :class:`ShapeError` otherwise."""
         check_tensor(x, "x")

@@ -12,6 +12,14 @@ Fast path (``m = 2``, ``h`` of ``q`` only, ``x = [q, q']`` with ``f = [q'; a]``,
 ``g = [0; B]``, ``D = [0; I]``): ``ψ_1 = ∇_q h·q' + α_1(h)``,
 ``a = [∂ψ_1/∂q, ∇_q h]``, ``L_f ψ_1 = a_q·q' + ∇_q h·a``, ``L_g ψ_1 = ∇_q h B``,
 ``a_D = ∇_q h``: autograd runs over the kinematics only, never the dynamics.
+
+Analytic path (the same structure, no autograd over the robot): when the system
+provides ``second_order_terms(x)`` (drift acceleration, ``B`` and site
+kinematics from one pass, e.g. :meth:`~torchcbf.robots.Panda.second_order_terms`)
+and the barrier ``analytic_terms`` (``h``, ``∇_q h`` and ``∂ḣ/∂q`` with
+``ḣ = ∇_q h·q'``), then with ``ψ*_1 = F(h, ḣ)``:
+``a_q = F_h ∇_q h + F_ḣ ∂ḣ/∂q``, ``a_q' = F_ḣ ∇_q h``. Unshrunk, ``F = ḣ + α_1(h)``;
+shrunk at order 0, ``F = (1 − γ'(h)) ḣ + α_1(h − γ(h))``.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from torchcbf.errors import ConfigurationError, RelativeDegreeError
 __all__ = [
     "ChainResult",
     "ChainShrink",
+    "analytic_chain_applies",
     "check_fast_structure",
     "fast_chain_applies",
     "hocbf_chain",
@@ -112,6 +121,73 @@ def fast_chain_applies(h, system, m: int, shrink: ChainShrink | None = None) -> 
         and isinstance(nq, int)
         and not isinstance(nq, bool)
         and (shrink is None or shrink.order == 0)
+    )
+
+
+def analytic_chain_applies(
+    h, system, m: int, shrink: ChainShrink | None = None
+) -> bool:
+    """Whether :func:`hocbf_chain` can take the analytic path: the fast path applies,
+    ``system`` has ``second_order_terms`` and ``h.analytic_applies(system)``."""
+    applies = getattr(h, "analytic_applies", None)
+    return (
+        fast_chain_applies(h, system, m, shrink)
+        and callable(getattr(system, "second_order_terms", None))
+        and callable(applies)
+        and bool(applies(system))
+    )
+
+
+def _derivative(fn, s: torch.Tensor, create_graph: bool) -> torch.Tensor:
+    """``d fn/ds`` of an elementwise ``fn`` by autograd (graph kept if asked)."""
+    with torch.enable_grad():
+        keep = create_graph and s.requires_grad
+        s_ = s if keep else s.detach().requires_grad_(True)
+        y = fn(s_)
+        if not y.requires_grad:
+            return torch.zeros_like(s)
+        (d,) = torch.autograd.grad(
+            y.sum(), s_, create_graph=create_graph, allow_unused=True
+        )
+    return torch.zeros_like(s) if d is None else d
+
+
+def _analytic_chain(h, system, alphas, x, shrink, disturbance, create_graph):
+    """The analytic path of :func:`hocbf_chain` (see the module docstring)."""
+    nq = int(system.nq)
+    ctx = torch.enable_grad() if create_graph else torch.no_grad()
+    with ctx:
+        xx = x if create_graph else x.detach()
+        q, qd = xx[..., :nq], xx[..., nq:]
+        terms = system.second_order_terms(xx)
+        psi0, dh, dhd = h.analytic_terms(terms, q, qd)
+        hd = (dh * qd).sum(-1)
+        alpha = alphas[0]
+        psi1 = hd + alpha(psi0)
+        if shrink is None:
+            star0, star1 = psi0, psi1
+            a_qd = dh
+            a_q = alpha.derivative(psi0).unsqueeze(-1) * dh + dhd
+        else:  # order 0: ψ*_1 = (1 − γ'(h)) ḣ + α_1(h − γ(h))
+            g1 = shrink.gamma_derivative(psi0)
+            g2 = _derivative(shrink.gamma_derivative, psi0, create_graph)
+            star0 = psi0 - shrink.gamma(psi0)
+            star1 = (1.0 - g1) * hd + alpha(star0)
+            F_h = alpha.derivative(star0) * (1.0 - g1) - g2 * hd
+            a_qd = (1.0 - g1).unsqueeze(-1) * dh
+            a_q = F_h.unsqueeze(-1) * dh + (1.0 - g1).unsqueeze(-1) * dhd
+        acc = terms.acc.to(x.dtype)
+        lie_f = (a_q * qd).sum(-1) + (a_qd * acc).sum(-1)
+        lie_g = _row_times(a_qd, terms.B.to(x.dtype))
+        a = torch.cat([a_q, a_qd], -1)
+    return ChainResult(
+        torch.stack([psi0, psi1], -1),
+        torch.stack([star0, star1], -1),
+        star1,
+        a,
+        lie_f,
+        lie_g,
+        a_qd if disturbance else None,
     )
 
 
@@ -216,6 +292,7 @@ def hocbf_chain(
     check: bool = False,
     name: str = "h",
     fast: bool = True,
+    analytic: bool = True,
 ) -> ChainResult:
     """Build ``ψ_0..ψ_{m-1}`` and the top-order row quantities by autograd.
 
@@ -233,6 +310,9 @@ def hocbf_chain(
         fast: take the second-order, position-only path when
             :func:`fast_chain_applies` and ``check`` is off; ``False`` forces the
             generic path (the reference).
+        analytic: within the fast path, use the analytic derivatives when
+            :func:`analytic_chain_applies` (no autograd over the robot);
+            ``False`` keeps autograd over the kinematics.
 
     Returns:
         :class:`ChainResult`.
@@ -243,9 +323,12 @@ def hocbf_chain(
     m = len(alphas)
     s = None if shrink is None else shrink.order
     if fast and not check and fast_chain_applies(h, system, m, shrink):
-        out = _second_order_chain(
-            h, system, alphas, x, shrink, disturbance, create_graph
+        path = (
+            _analytic_chain
+            if analytic and analytic_chain_applies(h, system, m, shrink)
+            else _second_order_chain
         )
+        out = path(h, system, alphas, x, shrink, disturbance, create_graph)
         if not create_graph:
             out = ChainResult(*(None if t is None else t.detach() for t in out))
         return out

@@ -107,6 +107,10 @@ class ConstraintMethod(nn.Module):
             (``m = 2``, ``h.position_only``, ``system.second_order``; checked on
             the first validated call, which runs the generic path); set ``False``
             to force the generic autograd chain.
+        analytic: within the fast path, use the analytic derivatives where the
+            barrier and the system provide them (``analytic_terms``,
+            ``second_order_terms``); set ``False`` to keep autograd over the
+            kinematics.
 
     Raises:
         ConfigurationError: bad ``alphas`` or a length that contradicts
@@ -138,6 +142,7 @@ class ConstraintMethod(nn.Module):
             )
         self.validate = bool(validate)
         self.fast = True
+        self.analytic = True
         self._checked = False
 
     @property
@@ -162,6 +167,7 @@ class ConstraintMethod(nn.Module):
             check=check,
             name=self.h.name,
             fast=self.fast,
+            analytic=self.analytic,
         )
 
     def _mean(self, x, graph, grad_D):

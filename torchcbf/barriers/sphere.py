@@ -55,6 +55,23 @@ class SphereBarrier(Barrier):
         d = self.robot.ee_position(q) - self.center.to(dtype=x.dtype, device=x.device)
         return (d * d).sum(-1) - self.radius.to(dtype=x.dtype, device=x.device) ** 2
 
+    def analytic_applies(self, system) -> bool:
+        """The analytic chain applies on the robot this barrier was built on."""
+        return system is self.robot
+
+    def analytic_terms(self, terms, q, qd):
+        """With ``d = p − p_0``: ``∇_q h = 2 Jᵀ d``,
+        ``∂ḣ/∂q_k = 2 J_k·(J q') + 2 d·∂(J q')/∂q_k``."""
+        ee = terms.ee
+        d = ee.p - self.center.to(dtype=q.dtype, device=q.device)
+        r = self.radius.to(dtype=q.dtype, device=q.device)
+        h = (d * d).sum(-1) - r * r
+        dh = 2.0 * (ee.J * d.unsqueeze(-2)).sum(-1)
+        dhd = 2.0 * (
+            (ee.J * ee.v.unsqueeze(-2)).sum(-1) + (ee.dv_dq * d.unsqueeze(-2)).sum(-1)
+        )
+        return h, dh, dhd
+
 
 class JointLimitBarrier(Barrier):
     """``h(x) = limit - q_i`` (``upper=True``) or ``q_i - limit``; relative degree 2.
@@ -79,6 +96,18 @@ class JointLimitBarrier(Barrier):
         qi = x[..., self.joint]
         lim = self.limit.to(dtype=x.dtype, device=x.device)
         return lim - qi if self.upper else qi - lim
+
+    def analytic_applies(self, system) -> bool:
+        """Any second-order system with this joint."""
+        nq = getattr(system, "nq", None)
+        return isinstance(nq, int) and self.joint < nq
+
+    def analytic_terms(self, terms, q, qd):
+        """``∇_q h = ∓e_i``, ``∂ḣ/∂q = 0``."""
+        h = self.barrier(q)
+        dh = torch.zeros_like(q)
+        dh[..., self.joint] = -1.0 if self.upper else 1.0
+        return h, dh, torch.zeros_like(q)
 
 
 def joint_limit_barriers(robot, *, margin: float = 0.0) -> list[JointLimitBarrier]:

@@ -11,6 +11,8 @@ and ``qfrc_bias``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import mujoco
 import numpy as np
 import torch
@@ -151,6 +153,31 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     }
 
 
+class SiteTerms(NamedTuple):
+    """Kinematics of a site, per joint ``k`` (rows follow the joints).
+
+    Attributes:
+        p: `(..., 3)` world position ``p(q)``.
+        J: `(..., nv, 3)` ``∂p/∂q_k`` (the transposed translational Jacobian;
+            zero for joints after the site's link).
+        v: `(..., 3)` site velocity ``J q'``.
+        dv_dq: `(..., nv, 3)` ``∂(J q')/∂q_k``, so ``Σ_k dv_dq_k q'_k = J' q'``.
+    """
+
+    p: torch.Tensor
+    J: torch.Tensor
+    v: torch.Tensor
+    dv_dq: torch.Tensor
+
+
+class DynamicsTerms(NamedTuple):
+    """``M(q)``, ``C(q, q') q' + G(q)`` and a site's kinematics from one pass."""
+
+    mass_matrix: torch.Tensor
+    bias: torch.Tensor
+    site: SiteTerms | None
+
+
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.linalg.cross(a, b, dim=-1)
 
@@ -253,8 +280,9 @@ class RigidBodyDynamics(nn.Module):
         p = torch.stack([x.expand(*batch, 3) for x in ps], dim=-2)
         return R, p
 
-    def _spatial(self, q: torch.Tensor, c: dict) -> tuple[torch.Tensor, ...]:
-        """Joint motion subspaces and link inertias, world coordinates at the origin."""
+    def _spatial(self, q: torch.Tensor, c: dict, frames: bool = False):
+        """Joint motion subspaces and link inertias, world coordinates at the origin
+        (and the link frames ``R``, ``p`` when ``frames``)."""
         R, p = self.forward_kinematics(q, _consts=c)
         z = _matvec(R, c["_axis"])  # joint axes (..., nv, 3)
         o = p + _matvec(R, c["_anchor"])  # points on the axes
@@ -266,6 +294,8 @@ class RigidBodyDynamics(nn.Module):
         cc = (com * com).sum(-1)[..., None, None]
         eye = torch.eye(3, dtype=q.dtype, device=q.device)
         I_O = Ic + m[:, None, None] * (cc * eye - com.unsqueeze(-1) * com.unsqueeze(-2))
+        if frames:
+            return (z, v, m, h, I_O), (R, p)
         return z, v, m, h, I_O
 
     def _mass_matrix(self, z, v, m, h, I_O, c) -> torch.Tensor:
@@ -333,6 +363,52 @@ class RigidBodyDynamics(nn.Module):
         z, v, m, h, I_O = self._spatial(q, c)
         return self._mass_matrix(z, v, m, h, I_O, c), self._bias(z, v, m, h, I_O, qd, c)
 
+    def terms(
+        self,
+        q: torch.Tensor,
+        qd: torch.Tensor,
+        site: tuple[int, torch.Tensor] | None = None,
+    ) -> DynamicsTerms:
+        """``M``, ``C q' + G`` and, for ``site = (link, offset)``, the site's
+        :class:`SiteTerms`, all from one forward-kinematics pass.
+
+        The site terms are analytic: with ``J_k = z_k × (p − o_k)`` (joint axis
+        ``z_k`` through ``o_k``), ``∂J_j/∂q_k = z_k × J_j`` for ``k ≤ j`` and
+        ``z_j × J_k`` for ``k > j``, so
+        ``∂(J q')/∂q_k = z_k × Σ_{j≥k} J_j q'_j + (Σ_{j<k} z_j q'_j) × J_k``.
+
+        Args:
+            q, qd: `(..., nv)` joint angles and velocities (broadcast).
+            site: the site's link index and its `(3,)` offset in that link's
+                frame (e.g. ``SitePosition.link``, ``SitePosition.offset``).
+
+        Returns:
+            :class:`DynamicsTerms` (``site`` ``None`` when not asked for).
+        """
+        q, qd = torch.broadcast_tensors(q, qd)
+        c = self._consts(q)
+        sp, (R, p) = self._spatial(q, c, frames=True)
+        M = self._mass_matrix(*sp, c)
+        bias = self._bias(*sp, qd, c)
+        if site is None:
+            return DynamicsTerms(M, bias, None)
+        link, offset = site
+        z, v = sp[0], sp[1]
+        offset = offset.to(dtype=q.dtype, device=q.device)
+        ps = p[..., link, :] + _matvec(R[..., link, :, :], offset)
+        J = v + _cross(z, ps.unsqueeze(-2).expand_as(z))
+        if link + 1 < self.nv:
+            J = torch.cat(
+                [J[..., : link + 1, :], torch.zeros_like(J[..., link + 1 :, :])], -2
+            )
+        Jqd = J * qd[..., None]
+        vs = Jqd.sum(-2)
+        after = vs.unsqueeze(-2) - (Jqd.cumsum(-2) - Jqd)  # Σ_{j≥k} J_j q'_j
+        zqd = z * qd[..., None]
+        w_before = zqd.cumsum(-2) - zqd  # Σ_{j<k} z_j q'_j
+        dv_dq = _cross(z, after) + _cross(w_before, J)
+        return DynamicsTerms(M, bias, SiteTerms(ps, J, vs, dv_dq))
+
 
 class SitePosition(nn.Module):
     """World position ``p(q)`` of a site fixed to a link of a serial hinge chain.
@@ -366,7 +442,9 @@ class SitePosition(nn.Module):
         r = R_b @ np.asarray(model.site_pos[sid], dtype=np.float64) + p_b
         self.site = site
         self.nv = int(model.nv)
+        self.link = link  # the link the site is fixed to
         self.n_links = link + 1  # joints that move the site
+        self.register_buffer("offset", torch.as_tensor(r, dtype=torch.float64))
         # slots 0..link: the joints; slot link+1: the site offset; then identities
         n_slots = 1 << max(1, int(np.ceil(np.log2(self.n_links + 1))))
         C = np.tile(np.eye(4), (n_slots, 1, 1))

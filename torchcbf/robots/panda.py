@@ -14,6 +14,7 @@ of the same model (checked against a pytorch-kinematics chain of the same file).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -22,7 +23,7 @@ import pytorch_kinematics.transforms as pk_tf
 import torch
 
 from torchcbf._validation import check_finite, check_last_dim
-from torchcbf.dynamics.rigid_body import RigidBodyDynamics, SitePosition
+from torchcbf.dynamics.rigid_body import RigidBodyDynamics, SitePosition, SiteTerms
 from torchcbf.errors import ModelError, ShapeError
 from torchcbf.systems.control_affine import ControlAffineSystem
 
@@ -76,6 +77,20 @@ def _build_kinematic_chain(path: Path, model: mujoco.MjModel) -> pk.Chain:
     root = chain.find_frame(model.body(0).name)
     visit(root)
     return pk.Chain(root, dtype=f64)
+
+
+class SecondOrderTerms(NamedTuple):
+    """Everything the analytic barrier chain needs at ``x``, from one pass.
+
+    Attributes:
+        acc: `(..., 7)` drift acceleration ``−M^{-1}(C q' + G)``.
+        B: `(..., 7, 7)` input gain ``M^{-1}``.
+        ee: the end-effector site's :class:`~torchcbf.dynamics.SiteTerms`.
+    """
+
+    acc: torch.Tensor
+    B: torch.Tensor
+    ee: SiteTerms
 
 
 class Panda(ControlAffineSystem):
@@ -140,6 +155,7 @@ class Panda(ControlAffineSystem):
         self._chain = _build_kinematic_chain(self.mjcf_path, model)
         self._ee_index = int(self._chain.frame_to_idx[ee_site])
         self._ee = SitePosition(model, ee_site)
+        self._terms_cache: tuple | None = None
 
         f64 = torch.float64
         limited = np.asarray(model.jnt_limited, dtype=bool)
@@ -215,6 +231,41 @@ class Panda(ControlAffineSystem):
         f = torch.cat([qd, sol[..., 0]], dim=-1)
         g = torch.cat([torch.zeros_like(M), sol[..., 1:]], dim=-2)
         return f, g
+
+    def second_order_terms(self, x: torch.Tensor) -> SecondOrderTerms:
+        """``f``, ``g`` and the end-effector kinematics from one kinematics pass.
+
+        The drift acceleration, ``M^{-1}`` and the ee site's position, Jacobian and
+        ``∂(J q')/∂q`` (:meth:`RigidBodyDynamics.terms`), for the analytic chain
+        of position-only barriers. When ``x`` does not require grad, the result
+        for the last ``x`` object is reused while ``x`` is unchanged (several
+        constraints of one filter call share one pass).
+
+        Args:
+            x: `(..., 14)` states.
+
+        Returns:
+            :class:`SecondOrderTerms`.
+        """
+        cache = self._terms_cache
+        if (
+            cache is not None
+            and cache[0] is x
+            and cache[1] == x._version
+            and not x.requires_grad
+        ):
+            return cache[2]
+        q, qd = self.split_state(x)
+        ee = self._ee
+        t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
+        M = t.mass_matrix
+        eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
+        sol = torch.cholesky_solve(
+            torch.cat([-t.bias.unsqueeze(-1), eye], dim=-1), self._cholesky(M)
+        )
+        out = SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site)
+        self._terms_cache = None if x.requires_grad else (x, x._version, out)
+        return out
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Drift ``[q'; −M^{-1}(C q' + G)]``: `(..., 14)` -> `(..., 14)`."""
