@@ -1,0 +1,178 @@
+"""The analytic chain (site kinematics from one pass) against autograd and MuJoCo."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from barrier_toys import random_panda_states
+from helpers import assert_close
+from test_fast_chain import CENTER, ETA, RADIUS, PandaGP, _barriers, _methods
+
+import torchcbf.barriers as tb
+from torchcbf.barriers.chain import analytic_chain_applies
+from torchcbf.classk import Linear
+
+robots = pytest.importorskip("torchcbf.robots")
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return robots.Panda()
+
+
+@pytest.fixture(scope="module")
+def states(panda):
+    return random_panda_states(panda, 64, seed=5)
+
+
+def _site_terms(panda, x):
+    ee = panda._ee
+    return panda.rigid_body.terms(x[..., :7], x[..., 7:], (ee.link, ee.offset))
+
+
+def test_site_terms_match_autograd(panda, states):
+    t = _site_terms(panda, states)
+    q, qd = states[:, :7], states[:, 7:]
+    fk = panda._ee  # the site FK without input checks (vmap cannot branch)
+    J = torch.func.vmap(torch.func.jacrev(fk))(q)  # (B, 3, 7)
+
+    def velocity(qq, qqd):
+        return torch.func.jacrev(fk)(qq) @ qqd
+
+    dv = torch.func.vmap(torch.func.jacrev(velocity))(q, qd)  # (B, 3, 7)
+    assert_close(t.site.p, panda.ee_position(q), 1e-14)
+    assert_close(t.site.J, J.transpose(-1, -2), 1e-13)
+    assert_close(t.site.v, (J @ qd.unsqueeze(-1)).squeeze(-1), 1e-13)
+    assert_close(t.site.dv_dq, dv.transpose(-1, -2), 1e-12)
+    M, bias = panda.rigid_body.mass_matrix_and_bias(q, qd)
+    assert_close(t.mass_matrix, M, "exact")
+    assert_close(t.bias, bias, "exact")
+
+
+def test_site_terms_match_mujoco(panda, states):
+    """J from ``mj_jacSite``, ``J' q'`` from ``mj_jacDot`` (independent reference)."""
+    model = panda.model
+    data = mujoco.MjData(model)
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+    t = _site_terms(panda, states)
+    for i in range(16):
+        data.qpos[:] = states[i, :7].numpy()
+        data.qvel[:] = states[i, 7:].numpy()
+        mujoco.mj_forward(model, data)
+        jacp = np.zeros((3, model.nv))
+        mujoco.mj_jacSite(model, data, jacp, None, sid)
+        jdot = np.zeros((3, model.nv))
+        point = data.site_xpos[sid].copy().reshape(3, 1)
+        mujoco.mj_jacDot(model, data, jdot, None, point, int(model.site_bodyid[sid]))
+        assert_close(t.site.p[i], data.site_xpos[sid], 1e-14)
+        assert_close(t.site.J[i].T, jacp, 1e-13)
+        jdot_qd = (t.site.dv_dq[i] * states[i, 7:, None]).sum(0)
+        assert_close(jdot_qd, jdot @ data.qvel, 1e-12)
+
+
+def _compare_paths(m, x):
+    """Rows of the analytic, the autograd fast and the generic path agree."""
+    m.constraints(x[:1])  # validated first call
+    out = {}
+    for key, fast, analytic in (
+        ("generic", False, False),
+        ("autograd", True, False),
+        ("analytic", True, True),
+    ):
+        m.fast, m.analytic = fast, analytic
+        out[key] = m.constraints(x)
+    m.fast, m.analytic = True, True
+    A0, b0, d0 = out["generic"]
+    for key in ("autograd", "analytic"):
+        A, b, d = out[key]
+        assert_close(A, A0, "tight", msg=key)
+        assert_close(b, b0, "tight", rel=True, msg=key)
+        for name in d0:
+            assert_close(d[name], d0[name], "tight", rel=True, msg=f"{key} {name}")
+
+
+@pytest.mark.parametrize("barrier", ["sphere", "joint"])
+def test_analytic_rows_equal_reference(panda, states, barrier):
+    h = _barriers(panda)[barrier]
+    for name, m in _methods(h, panda, PandaGP()).items():
+        assert analytic_chain_applies(m.h, m.system, m.relative_degree), name
+        _compare_paths(m, states)
+
+
+def test_chain_result_analytic_equals_generic(panda, states):
+    """Every ChainResult field, ``grad`` included, with and without a shrink."""
+    h = _barriers(panda)["sphere"]
+    alphas = (Linear(5.0), Linear(10.0))
+    shrink = tb.ChainShrink(
+        0, lambda p: 0.3 * torch.tanh(p), lambda p: 0.3 / p.cosh() ** 2
+    )
+    for sh in (None, shrink):
+        ref = tb.hocbf_chain(h, panda, alphas, states, shrink=sh, fast=False)
+        got = tb.hocbf_chain(h, panda, alphas, states, shrink=sh)
+        for a, b in zip(got, ref, strict=True):
+            assert_close(a, b, "tight", rel=True)
+
+
+@pytest.mark.parametrize("s", [0, 1])
+def test_analytic_gradients_equal_autograd(panda, states, s):
+    m = tb.GPPHOCBF(
+        _barriers(panda)["sphere"],
+        panda,
+        PandaGP(),
+        (5.0, 10.0),
+        ETA,
+        tb.ExpEpsilon(1.0, 1.0),
+        s,
+    )
+    m.constraints(states[:1])
+    x = states[:2].clone().requires_grad_(True)
+
+    def rows(y):
+        A, b, _ = m.constraints(y)
+        return A, b
+
+    assert torch.autograd.gradcheck(rows, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
+    xs = states[:8].clone().requires_grad_(True)
+    grads = []
+    for analytic in (True, False):
+        m.analytic = analytic
+        A, b, _ = m.constraints(xs)
+        grads.append(torch.autograd.grad((A.sum(-1) + b).sum(), xs)[0])
+    m.analytic = True
+    assert_close(grads[0], grads[1], "tight", rel=True)
+
+
+def test_other_robot_falls_back(panda, states):
+    """A sphere on another Panda instance cannot use this one's site terms."""
+    other = robots.Panda()
+    h = tb.SphereBarrier(other, CENTER, RADIUS)
+    assert not analytic_chain_applies(h, panda, 2)
+    assert analytic_chain_applies(h, other, 2)
+    m = tb.HOCBF(h, panda, (5.0, 10.0))
+    ref = tb.HOCBF(tb.SphereBarrier(panda, CENTER, RADIUS), panda, (5.0, 10.0))
+    A, b, _ = m.constraints(states)
+    A0, b0, _ = ref.constraints(states)
+    assert_close(A, A0, "tight")
+    assert_close(b, b0, "tight", rel=True)
+
+
+def test_terms_cache_follows_the_state(panda, states):
+    """The shared pass is reused for the same tensor only while it is unchanged."""
+    x = states[:4].clone()
+    t1 = panda.second_order_terms(x)
+    assert panda.second_order_terms(x) is t1
+    x[:, 7:] += 0.1  # in place: version changes
+    t2 = panda.second_order_terms(x)
+    assert t2 is not t1
+    fresh = robots.Panda().second_order_terms(x.clone())
+    for a, b in zip(t2.ee, fresh.ee, strict=True):
+        assert_close(a, b, "exact")
+    assert_close(t2.acc, fresh.acc, "exact")
+    y = x.clone()
+    assert panda.second_order_terms(y) is not t2
+    # f and g agree with the shared pass
+    f, g = panda.dynamics_terms(x)
+    assert_close(t2.acc, f[:, 7:], 1e-12, rel=True)
+    assert_close(t2.B, g[:, 7:], 1e-12, rel=True)
