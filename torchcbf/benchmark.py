@@ -256,11 +256,19 @@ def _qpth_raw(u_nom, A, b, lo, hi):
 
 
 class Arm7(tc.ControlAffineSystem):  # n = 14, s = 7 (SPEC §8, verbatim)
+    # x = [q, q'], f = [q'; 0], g = [0; I]: declared, so the chain differentiates
+    # the kinematics only (checked on the filter's first, validated call)
+    second_order = True
+    nq = 7
+
     def f(self, x):
         return torch.cat([x[..., 7:], torch.zeros_like(x[..., 7:])], -1)
 
     def g(self, x):
         return torch.cat([torch.zeros(7, 7), torch.eye(7)]).expand(*x.shape[:-1], 14, 7)
+
+    def D(self, x):  # no disturbance in this problem; the declared second-order map
+        return self.g(x)
 
 
 def _peer_problem(n: int, gen: torch.Generator):
@@ -271,7 +279,9 @@ def _peer_problem(n: int, gen: torch.Generator):
         )
 
     p0 = torch.tensor([1.2, 0.0, 0.0], dtype=F64)
-    h = tc.Barrier(lambda x: ((p(x[..., :7]) - p0) ** 2).sum(-1) - 0.4**2)
+    h = tc.Barrier(
+        lambda x: ((p(x[..., :7]) - p0) ** 2).sum(-1) - 0.4**2, position_only=True
+    )
     filt = tc.SafetyFilter(
         [tc.HOCBF(h, Arm7(), alphas=(1.0, 1.0))], u_min=-10.0, u_max=10.0
     )
@@ -347,7 +357,11 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         log(f"panda filter: B = {B}")
         x = _panda_states(panda, B, gen)
         u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
-        batched[str(B)] = _stats(_adaptive(partial(filt, x, u), sizes), batch=B)
+        # a fresh state tensor per call, as in a control loop: the robot reuses
+        # its kinematics pass for the very same unchanged tensor
+        batched[str(B)] = _stats(
+            _adaptive(lambda x=x, u=u: filt(x.clone(), u), sizes), batch=B
+        )
     config = {
         "gp_points": sizes.gp_points,
         "gp_rkhs_bound": RKHS_BOUND,
@@ -514,7 +528,8 @@ def _section_peer(sizes: BenchmarkSizes, gen, log) -> dict:
             out[str(B)] = _stats(_adaptive(partial(filt, x, u), sizes), batch=B)
     return {
         "problem": "facts/peer_benchmark.md: Arm7 (f = [qd, 0], g = [0; I7]), "
-        "tc.Barrier h = |p(q) - p0|² - r², tc.HOCBF alphas (1, 1), "
+        "tc.Barrier h = |p(q) - p0|² - r² (position_only=True; Arm7 declares "
+        "second_order, nq = 7), tc.HOCBF alphas (1, 1), "
         "tc.SafetyFilter box ±10, "
         "u_nom = 5 (q_des - q) + 2 (qd_des - qd), samples U[-1, 1]",
         "torchcbf": out,

@@ -86,11 +86,15 @@ class SecondOrderTerms(NamedTuple):
         acc: `(..., 7)` drift acceleration ``−M^{-1}(C q' + G)``.
         B: `(..., 7, 7)` input gain ``M^{-1}``.
         ee: the end-effector site's :class:`~torchcbf.dynamics.SiteTerms`.
+        mass_matrix: `(..., 7, 7)` ``M(q)``.
+        bias: `(..., 7)` ``C(q, q') q' + G(q)``.
     """
 
     acc: torch.Tensor
     B: torch.Tensor
     ee: SiteTerms
+    mass_matrix: torch.Tensor
+    bias: torch.Tensor
 
 
 class Panda(ControlAffineSystem):
@@ -232,21 +236,32 @@ class Panda(ControlAffineSystem):
         g = torch.cat([torch.zeros_like(M), sol[..., 1:]], dim=-2)
         return f, g
 
-    def second_order_terms(self, x: torch.Tensor) -> SecondOrderTerms:
+    def second_order_terms(
+        self, x: torch.Tensor, *, validate: bool | None = None
+    ) -> SecondOrderTerms:
         """``f``, ``g`` and the end-effector kinematics from one kinematics pass.
 
-        The drift acceleration, ``M^{-1}`` and the ee site's position, Jacobian and
-        ``∂(J q')/∂q`` (:meth:`RigidBodyDynamics.terms`), for the analytic chain
-        of position-only barriers. When ``x`` does not require grad, the result
-        for the last ``x`` object is reused while ``x`` is unchanged (several
-        constraints of one filter call share one pass).
+        The drift acceleration, ``M^{-1}``, ``M``, ``C q' + G`` and the ee site's
+        position, Jacobian and ``∂(J q')/∂q`` (:meth:`RigidBodyDynamics.terms`),
+        for the analytic chain of position-only barriers. When ``x`` does not
+        require grad, the result for the last ``x`` object is reused while ``x``
+        is unchanged (several constraints of one filter call, and a nominal
+        controller called on the same ``x`` before it, share one pass); the
+        input checks run on every call.
 
         Args:
             x: `(..., 14)` states.
+            validate: check shape and finiteness of ``x`` (default
+                ``validate_inputs``); ``False`` lets a non-finite state give NaN
+                in its own batch element.
 
         Returns:
             :class:`SecondOrderTerms`.
         """
+        check = self.validate_inputs if validate is None else bool(validate)
+        if check:
+            check_last_dim(x, 14, "x")
+            check_finite(x, "x")
         cache = self._terms_cache
         if (
             cache is not None
@@ -255,15 +270,19 @@ class Panda(ControlAffineSystem):
             and not x.requires_grad
         ):
             return cache[2]
-        q, qd = self.split_state(x)
+        q, qd = x[..., :7], x[..., 7:]
         ee = self._ee
         t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
         M = t.mass_matrix
         eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
-        sol = torch.cholesky_solve(
-            torch.cat([-t.bias.unsqueeze(-1), eye], dim=-1), self._cholesky(M)
-        )
-        out = SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site)
+        L, info = torch.linalg.cholesky_ex(M)
+        if check and bool((info != 0).any()):
+            raise ModelError(
+                f"the mass matrix is not positive definite at {int((info != 0).sum())} "
+                "state(s); check the model's inertias and armature"
+            )
+        sol = torch.cholesky_solve(torch.cat([-t.bias.unsqueeze(-1), eye], dim=-1), L)
+        out = SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site, M, t.bias)
         self._terms_cache = None if x.requires_grad else (x, x._version, out)
         return out
 

@@ -81,12 +81,19 @@ class ComputedTorquePD:
                 f"callable, got {type(disturbance_model).__name__}"
             )
         self.disturbance_model = disturbance_model
-        # One pass for M and C q' + G where the robot offers it (Panda.rigid_body).
+        # One pass for M and C q' + G where the robot offers it: the shared pass
+        # of Panda.second_order_terms (a safety filter on the same x reuses it),
+        # else Panda.rigid_body's fused M and bias.
+        self._terms = getattr(robot, "second_order_terms", None)
         self._fused = getattr(robot, "mass_matrix_and_bias", None) or getattr(
             getattr(robot, "rigid_body", None), "mass_matrix_and_bias", None
         )
 
-    def _mass_matrix_and_bias(self, q, qd) -> tuple[torch.Tensor, torch.Tensor]:
+    def _mass_matrix_and_bias(self, x) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._terms is not None:
+            t = self._terms(x, validate=False)  # NaN stays in its own row
+            return t.mass_matrix, t.bias
+        q, qd = x[..., : self.nq], x[..., self.nq :]
         if self._fused is not None:
             return self._fused(q, qd)
         return self.robot.mass_matrix(q), self.robot.bias(q, qd)
@@ -119,6 +126,5 @@ class ComputedTorquePD:
             `(..., nq)` joint torques.
         """
         a = self.acceleration(t, x)
-        q, qd = x[..., : self.nq], x[..., self.nq :]
-        M, bias = self._mass_matrix_and_bias(q, qd)
+        M, bias = self._mass_matrix_and_bias(x)
         return (M.to(x) @ a.unsqueeze(-1)).squeeze(-1) + bias.to(x)
