@@ -176,3 +176,30 @@ def test_terms_cache_follows_the_state(panda, states):
     f, g = panda.dynamics_terms(x)
     assert_close(t2.acc, f[:, 7:], 1e-12, rel=True)
     assert_close(t2.B, g[:, 7:], 1e-12, rel=True)
+
+
+def test_one_kinematics_pass_per_control_step(panda, states, monkeypatch):
+    """Nominal and every constraint of the filter share one pass at the same x."""
+    from torchcbf.filter import SafetyFilter
+    from torchcbf.sim import ComputedTorquePD, QuinticReference
+
+    lim = panda.torque_limits
+    filt = SafetyFilter(
+        [
+            tb.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA),
+            tb.HOCBF(_barriers(panda)["joint"], panda, (5.0, 10.0)),
+        ],
+        u_min=-lim,
+        u_max=lim,
+    )
+    nominal = ComputedTorquePD(panda, QuinticReference(), disturbance_model=PandaGP())
+    filt(states[:4], nominal(0.0, states[:4]))  # validated first calls
+    calls = []
+    terms = panda.rigid_body.terms
+    monkeypatch.setattr(
+        panda.rigid_body, "terms", lambda *a, **k: calls.append(1) or terms(*a, **k)
+    )
+    x = states[4:12].clone()
+    with torch.no_grad():
+        filt(x, nominal(0.0, x))
+    assert len(calls) == 1

@@ -157,7 +157,7 @@ def _analytic_chain(h, system, alphas, x, shrink, disturbance, create_graph):
     nq = int(system.nq)
     ctx = torch.enable_grad() if create_graph else torch.no_grad()
     with ctx:
-        xx = x if create_graph else x.detach()
+        xx = x if (create_graph or not x.requires_grad) else x.detach()
         q, qd = xx[..., :nq], xx[..., nq:]
         terms = system.second_order_terms(xx)
         psi0, dh, dhd = h.analytic_terms(terms, q, qd)
