@@ -403,7 +403,11 @@ class GPPHOCBF(ConstraintMethod):
         """
         logs = [a.log_k for a in self.alphas[order:]]
         eta = self.eta_bar
-        cacheable = not (eta.requires_grad or any(t.requires_grad for t in logs))
+        cacheable = not (
+            torch.compiler.is_compiling()
+            or eta.requires_grad
+            or any(t.requires_grad for t in logs)
+        )
         key = (
             order,
             like.dtype,
