@@ -71,8 +71,32 @@ def test_posterior_matches_plain_cholesky_and_gpytorch(lengthscale):
     assert_close(mean_g, mean, "tight")
     assert_close(var_g, var, "tight")
     m2, v2 = gp.posterior(xq)
-    assert_close(m2, mean, "exact")
+    assert_close(m2, mean, "tight")  # the direct formula; mean() factorises
     assert_close(v2, var, "exact")
+
+
+@pytest.mark.parametrize("lengthscale", [1.0, 0.4])
+def test_factorised_mean_equals_direct_formula(lengthscale):
+    """``mean`` on ≥ 64 queries takes e^{-|x_c|²/2} e^{x_c·z_c} α_w; it equals the
+    squared-distance kernel (and its gradient) and falls back far from the data."""
+    x, y = _data()
+    gp = DisturbanceGP(x, y, lengthscale=lengthscale, noise_bound=SIGMA)
+    xq = _queries(x, n=300).requires_grad_(True)  # 10 far rows take the direct formula
+    assert gp._factorised_mean(xq.detach()) is not None
+    direct = gp._kernel_vector(xq) @ gp._alpha
+    mean = gp.mean(xq)
+    assert_close(mean, direct, 1e-12, rel=True)
+    w = torch.randn(mean.shape, generator=torch.Generator().manual_seed(4), dtype=F64)
+    (g1,) = torch.autograd.grad((mean * w).sum(), xq)
+    (g2,) = torch.autograd.grad((direct * w).sum(), xq)
+    assert_close(g1, g2, 1e-12, rel=True)
+    far = 200.0 * torch.ones(64, x.shape[1], dtype=F64)
+    assert gp._factorised_mean(far) is None
+    mixed = torch.cat([far[:8], xq.detach()[:100]])
+    for q in (far, mixed):
+        mean_ref, _, _ = _plain_gp(x, y, q, lengthscale, SIGMA)
+        assert torch.isfinite(gp.mean(q)).all()
+        assert_close(gp.mean(q), mean_ref, "tight")
 
 
 def test_variance_range_and_training_points():

@@ -286,7 +286,18 @@ class DisturbanceGP(nn.Module):
         self.gpytorch_model.eval()
         self.likelihood.eval()
 
-        for name in ("_zs", "_zs_sq", "_chol", "_alpha", "_quad", "_beta"):
+        for name in (
+            "_zs",
+            "_zs_sq",
+            "_chol",
+            "_alpha",
+            "_quad",
+            "_beta",
+            "_zc",
+            "_zc_norm",
+            "_centre",
+            "_alpha_w",
+        ):
             self.register_buffer(name, None)
         self._jitter = 0.0
         if fit:
@@ -328,6 +339,14 @@ class DisturbanceGP(nn.Module):
             self._zs_sq = (zs * zs).sum(-1)
             self._chol = L
             self._alpha = torch.cholesky_solve(self.train_y, L)
+            # factorised mean: k(x, z) = e^{-|x-c|²/2} e^{(x-c)·(z-c)} e^{-|z-c|²/2}
+            centre = zs.mean(0)
+            zc = zs - centre
+            self._centre, self._zc = centre, zc
+            self._zc_norm = zc.norm(dim=-1).max()
+            self._alpha_w = torch.exp(-0.5 * (zc * zc).sum(-1)).unsqueeze(-1) * (
+                self._alpha
+            )
             self._quad = (W * W).sum(0)
             self._beta = None
             if self.rkhs_bound is not None:
@@ -421,8 +440,42 @@ class DisturbanceGP(nn.Module):
             ShapeError: ``x`` is not `... x d`.
         """
         xf, batch = self._flat(x)
-        mu = self._kernel_vector(xf) @ self._alpha
+        mu = None if torch.compiler.is_compiling() else self._factorised_mean(xf)
+        if mu is None:
+            mu = self._kernel_vector(xf) @ self._alpha
         return mu.reshape(*batch, self.output_dim).to(x.dtype)
+
+    # Largest exponent the factorised mean may meet: e^{±300} is far from the
+    # float64 range (e^{±709}) and loses no more than the direct formula.
+    _FACTORISED_EXPONENT = 300.0
+
+    def _factorised_mean(self, xf: torch.Tensor) -> torch.Tensor | None:
+        """``μ = e^{-|x_c|²/2} · (e^{x_c Z_cᵀ} α_w)`` with ``x_c = x/l − c``: one
+        exponential over the `N x M` matrix instead of the squared distances.
+
+        Queries far from the training data (an exponent beyond ±300) take the
+        direct formula row by row; ``None`` for float32 or small batches (the
+        direct formula is as fast there).
+        """
+        if xf.dtype != torch.float64 or xf.shape[0] < 64:
+            return None
+        xc = xf / self._lengthscale - self._centre
+        sq = (xc * xc).sum(-1)
+        limit = self._FACTORISED_EXPONENT
+        ok = (0.5 * sq < limit) & (sq.sqrt() * self._zc_norm < limit)
+        if not bool(ok.any()):
+            return None
+        all_ok = bool(ok.all())
+        if not all_ok:  # far rows computed on a harmless point, then replaced
+            xc = torch.where(ok.unsqueeze(-1), xc, torch.zeros_like(xc))
+            sq = torch.where(ok, sq, torch.zeros_like(sq))
+        mu = torch.exp(-0.5 * sq).unsqueeze(-1) * (
+            torch.exp(xc @ self._zc.mT) @ self._alpha_w
+        )
+        if not all_ok:
+            far = ~ok
+            mu = mu.index_put((far,), self._kernel_vector(xf[far]) @ self._alpha)
+        return mu
 
     def variance(self, x: torch.Tensor) -> torch.Tensor:
         """Posterior variances ``σ_i²(x)`` (equal for all ``i``); O(M²) per state.
