@@ -236,6 +236,13 @@ class RigidBodyDynamics(nn.Module):
         buf("_inertia_com", data["inertia_com"])
         buf("_armature", np.diag(data["armature"]))
         buf("_base_acc", -data["gravity"])
+        basis = [
+            j
+            for j in range(3)
+            if np.array_equal(axis, np.tile(np.eye(3)[j], (self.nv, 1)))
+        ]
+        self._basis_axis = basis[0] if basis else None
+        self._zero_anchors = not np.any(anchor)
         upper = np.triu(np.ones((self.nv, self.nv), dtype=bool))
         self.register_buffer("_upper", torch.as_tensor(upper))
 
@@ -284,8 +291,11 @@ class RigidBodyDynamics(nn.Module):
         """Joint motion subspaces and link inertias, world coordinates at the origin
         (and the link frames ``R``, ``p`` when ``frames``)."""
         R, p = self.forward_kinematics(q, _consts=c)
-        z = _matvec(R, c["_axis"])  # joint axes (..., nv, 3)
-        o = p + _matvec(R, c["_anchor"])  # points on the axes
+        # joint axes (..., nv, 3) and points on them; a shared basis axis and
+        # anchors at the link origins (the Panda) are a column and the origins
+        j = self._basis_axis
+        z = R[..., :, j] if j is not None else _matvec(R, c["_axis"])
+        o = p if self._zero_anchors else p + _matvec(R, c["_anchor"])
         v = _cross(o, z)  # linear part of the unit joint twist at the origin
         com = p + _matvec(R, c["_com"])
         m = c["_mass"]
