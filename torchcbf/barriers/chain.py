@@ -139,7 +139,10 @@ def analytic_chain_applies(
 
 
 def _derivative(fn, s: torch.Tensor, create_graph: bool) -> torch.Tensor:
-    """``d fn/ds`` of an elementwise ``fn`` by autograd (graph kept if asked)."""
+    """``d fn/ds`` of an elementwise ``fn`` by autograd (graph kept if asked);
+    forward mode (``torch.func.jvp`` with unit tangents) under ``torch.compile``."""
+    if torch.compiler.is_compiling():
+        return torch.func.jvp(fn, (s,), (torch.ones_like(s),))[1]
     with torch.enable_grad():
         keep = create_graph and s.requires_grad
         s_ = s if keep else s.detach().requires_grad_(True)

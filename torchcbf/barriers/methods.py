@@ -144,6 +144,7 @@ class ConstraintMethod(nn.Module):
         self.fast = True
         self.analytic = True
         self._checked = False
+        self._compiled = None
 
     @property
     def relative_degree(self) -> int:
@@ -187,7 +188,7 @@ class ConstraintMethod(nn.Module):
         mu = self._mean(x, graph, chain.grad_D)
         return chain.lie_f + (chain.grad_D * mu).sum(-1)
 
-    def _rows(self, x, graph, check):
+    def _rows(self, x, graph, check, sink=None):
         """Return unnormalised ``A`` `(..., s)`, ``b`` `(...,)`, ``psi``, ``psi_star``,
         ``h_star``."""
         raise NotImplementedError
@@ -229,10 +230,19 @@ class ConstraintMethod(nn.Module):
             ):
                 check_fast_structure(self.h, self.system, x, self.h.name)
         graph = self._needs_graph(x)
-        A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
-        if check:
-            self._checked = True
-        A, b = normalise_rows(A, b)
+        compiled = self._compiled
+        if compiled is not None and not check and not graph:
+            if getattr(self.system, "validate_inputs", False):
+                check_finite(x, "x")  # the compiled graph skips the robot's checks
+            sink: list = []
+            A, b, psi, psi_star, h_star = compiled(x, sink)
+            for bad, value in sink:
+                self._raise_gamma(bad, value)
+        else:
+            A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
+            if check:
+                self._checked = True
+            A, b = normalise_rows(A, b)
         diag = {
             "psi": psi.detach(),
             "psi_star": psi_star.detach(),
@@ -244,6 +254,31 @@ class ConstraintMethod(nn.Module):
     def forward(self, x: torch.Tensor):
         """Same as :meth:`constraints`."""
         return self.constraints(x)
+
+    def compile(self, **options) -> ConstraintMethod:
+        """Run the hot path through ``torch.compile`` (CPU: generated C++ loops).
+
+        The hot path is every call after the validated first one that keeps no
+        graph (no grad needed); calls that validate or need gradients stay
+        eager. The compiled rows equal the eager ones to rounding (tested to
+        1e-10). Compiling takes tens of seconds on first use and again for each
+        new batch shape unless ``dynamic=True``; it needs a C++ compiler.
+
+        Args:
+            options: passed to ``torch.compile`` (e.g. ``dynamic=True``);
+                ``fullgraph`` defaults to ``True``.
+
+        Returns:
+            ``self``.
+        """
+        options.setdefault("fullgraph", True)
+        self._compiled = torch.compile(self._hot_rows, **options)
+        return self
+
+    def _hot_rows(self, x: torch.Tensor, sink: list):
+        A, b, psi, psi_star, h_star = self._rows(x, False, False, sink)
+        A, b = normalise_rows(A, b)
+        return A, b, psi, psi_star, h_star
 
 
 class HOCBF(ConstraintMethod):
@@ -258,7 +293,7 @@ class HOCBF(ConstraintMethod):
     def __init__(self, h, system, alphas, *, validate: bool = True) -> None:
         super().__init__(h, system, alphas, validate=validate)
 
-    def _rows(self, x, graph, check):
+    def _rows(self, x, graph, check, sink=None):
         c = self._chain(x, graph, check)
         b = -(c.lie_f + self.alphas[-1](c.phi))
         return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
@@ -277,7 +312,7 @@ class GPHOCBF(ConstraintMethod):
         super().__init__(h, system, alphas, validate=validate)
         self.gp = gp
 
-    def _rows(self, x, graph, check):
+    def _rows(self, x, graph, check, sink=None):
         c = self._chain(x, graph, check)
         b = -(self._drift(c, x, graph) + self.alphas[-1](c.phi))
         return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
@@ -299,7 +334,7 @@ class GPRHOCBF(ConstraintMethod):
         self.gp = gp
         self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
 
-    def _rows(self, x, graph, check):
+    def _rows(self, x, graph, check, sink=None):
         c = self._chain(x, graph, check)
         robust = torch.linalg.vector_norm(c.grad_D, dim=-1) * self.eta_bar.to(x.dtype)
         b = -(self._drift(c, x, graph) - robust + self.alphas[-1](c.phi))
@@ -331,7 +366,7 @@ class ISSfHOCBF(ConstraintMethod):
             self.eta_bar = None
         self.epsilon = as_epsilon(epsilon)
 
-    def _rows(self, x, graph, check):
+    def _rows(self, x, graph, check, sink=None):
         c = self._chain(x, graph, check)
         log_eps = self.epsilon.log_value(c.phi)
         lo = torch.clamp(log_eps, max=0.0)  # the row is multiplied by min(ε, 1)
@@ -428,15 +463,22 @@ class GPPHOCBF(ConstraintMethod):
             cache[key] = ((eta, *logs), out)
         return out
 
-    def _check_gamma(self, K, log_eps, dlog_eps) -> None:
+    def _check_gamma(self, K, log_eps, dlog_eps, sink=None) -> None:
         # ∂γ/∂ψ = K ε r with r = d log ε/dψ; only r > 0 can reach 1
         with torch.no_grad():
             r = dlog_eps.detach()
             pos = r > 0
             lg = torch.log(torch.where(pos, K.detach() * r, torch.ones_like(r)))
-            bad = pos & (lg + log_eps.detach() >= 0)
+            value = lg + log_eps.detach()
+            bad = pos & (value >= 0)
+        if sink is not None:  # compiled: raised after the graph has run
+            sink.append((bad, value))
+            return
+        self._raise_gamma(bad, value)
+
+    def _raise_gamma(self, bad, value) -> None:
         if bool(bad.any()):
-            worst = float((lg + log_eps.detach())[bad].max().exp())
+            worst = float(value[bad].max().exp())
             s = self.shrink_order
             raise ConfigurationError(
                 f"`epsilon` makes the shrunk function decrease: ∂γ_{s + 1}/∂ψ_{s} = "
@@ -448,7 +490,7 @@ class GPPHOCBF(ConstraintMethod):
         K0 = self.shrink_gain(0, psi0)
         return psi0 - K0 * self.epsilon.value(psi0)
 
-    def _rows(self, x, graph, check):
+    def _rows(self, x, graph, check, sink=None):
         m, s = self.relative_degree, self.shrink_order
         km = self.alphas[-1].gain(x)
         K = self.shrink_gain(s, x)
@@ -458,7 +500,7 @@ class GPPHOCBF(ConstraintMethod):
             psi = c.phi
             L, r = eps.log_value(psi), eps.log_derivative(psi)
             if self.validate:
-                self._check_gamma(K, L, r)
+                self._check_gamma(K, L, r, sink)
             absL = L.abs()
             # the row times e^{-|log ε|}: every term stays O(1) as ε → 0 or ∞
             p1 = torch.exp(-absL) - K * r * torch.exp(L - absL)
@@ -482,7 +524,7 @@ class GPPHOCBF(ConstraintMethod):
         psi_s = c.psi[..., s]
         L = eps.log_value(psi_s)
         if self.validate:
-            self._check_gamma(K, L, eps.log_derivative(psi_s))
+            self._check_gamma(K, L, eps.log_derivative(psi_s), sink)
         lo = torch.clamp(L, max=0.0)  # the row times min(ε, 1)
         penalty = torch.exp(lo - L) * c.grad_D.pow(2).sum(-1)
         scale = torch.exp(lo)

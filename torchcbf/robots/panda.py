@@ -258,13 +258,16 @@ class Panda(ControlAffineSystem):
         Returns:
             :class:`SecondOrderTerms`.
         """
+        compiling = torch.compiler.is_compiling()
         check = self.validate_inputs if validate is None else bool(validate)
+        check = check and not compiling  # compiled callers check x beforehand
         if check:
             check_last_dim(x, 14, "x")
             check_finite(x, "x")
         cache = self._terms_cache
         if (
-            cache is not None
+            not compiling
+            and cache is not None
             and cache[0] is x
             and cache[1] == x._version
             and not x.requires_grad
@@ -283,7 +286,8 @@ class Panda(ControlAffineSystem):
             )
         sol = torch.cholesky_solve(torch.cat([-t.bias.unsqueeze(-1), eye], dim=-1), L)
         out = SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site, M, t.bias)
-        self._terms_cache = None if x.requires_grad else (x, x._version, out)
+        if not compiling:
+            self._terms_cache = None if x.requires_grad else (x, x._version, out)
         return out
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
