@@ -28,7 +28,7 @@ import torch
 
 import torchcbf as tc
 from torchcbf.errors import ConfigurationError
-from torchcbf.experiments.reproduce import machine_info
+from torchcbf.experiments.reproduce import machine_info, torch_threads
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
 from torchcbf.sim.trajectory import PANDA_Q0, PANDA_Q_MID
 
@@ -115,6 +115,7 @@ class BenchmarkSizes:
     budget_s: float = 1.0
     warmup: int = 2
     seed: int = 0
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         for name in ("filter_steps", "gp_points", "repeats", "min_repeats"):
@@ -134,7 +135,7 @@ class BenchmarkSizes:
 
     def quick(self) -> BenchmarkSizes:
         """Fewer steps, a shorter closed loop without N = 256, no QP batch above
-        256 (qpth takes seconds there), less repetition."""
+        256 (qpth takes seconds there), less repetition, no torch.compile."""
         return replace(
             self,
             filter_steps=200,
@@ -143,6 +144,7 @@ class BenchmarkSizes:
             qp_batches=tuple(b for b in self.qp_batches if b <= 256),
             repeats=10,
             budget_s=0.3,
+            compiled=False,
         )
 
 
@@ -372,8 +374,56 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         "states": "q0 + s (q_mid - q0) + N(0, 0.05²), s ~ U[0, 1.5]; qd ~ N(0, 0.3²)",
         "u_nom": "U[-0.5, 0.5] × torque limits",
     }
+    with torch_threads(1):
+        single["full_step_1_thread"] = _stats(
+            per_step(lambda i: filt(xs[i : i + 1], us[i : i + 1])), p99=True
+        )
     section = {"config": config, "B1": single, "batched": batched}
-    return section, {"panda": panda, "gp": gp, "filter": filt, "cbf": cbf}
+    ctx = {"panda": panda, "gp": gp, "filter": filt, "cbf": cbf}
+    if sizes.compiled:
+        log("panda filter, compiled rows: B = 1 and batched (compiles first)")
+        cbf_c = tc.GPPHOCBF(
+            h,
+            panda,
+            gp,
+            alphas=ALPHAS,
+            eta_bar=ETA_BAR,
+            epsilon=tc.ExpEpsilon(eps0=1.0, lam=0.0),
+        )
+        filt_c = tc.SafetyFilter([cbf_c], u_min=-lim, u_max=lim)
+        filt_c(xs[:1], us[:1])  # the validated eager first call
+        cbf_c.compile(dynamic=True)
+        compile_s = {}
+        t0 = time.perf_counter()
+        filt_c(xs[:1], us[:1])
+        compile_s["B1"] = time.perf_counter() - t0
+        comp = {
+            "B1": _stats(
+                per_step(lambda i: filt_c(xs[i : i + 1], us[i : i + 1])), p99=True
+            )
+        }
+        with torch_threads(1):
+            comp["B1_1_thread"] = _stats(
+                per_step(lambda i: filt_c(xs[i : i + 1], us[i : i + 1])), p99=True
+            )
+        comp["batched"] = {}
+        for B in sizes.filter_batches:
+            x = _panda_states(panda, B, gen)
+            u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
+            t0 = time.perf_counter()
+            filt_c(x.clone(), u)
+            compile_s.setdefault("batched_first_call", time.perf_counter() - t0)
+            comp["batched"][str(B)] = _stats(
+                _adaptive(lambda x=x, u=u: filt_c(x.clone(), u), sizes), batch=B
+            )
+        comp["compile_seconds"] = compile_s
+        comp["note"] = (
+            "cbf.compile(dynamic=True): torch.compile of the constraint rows "
+            "(kinematics, dynamics, GP mean, chain); the QP stays eager"
+        )
+        section["compiled"] = comp
+        ctx["filter_compiled"] = filt_c
+    return section, ctx
 
 
 def _section_qp(sizes: BenchmarkSizes, gen, log) -> dict:
@@ -432,13 +482,11 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
     def controller(t, x):
         return filt(x, nominal(t, x))[0]
 
-    out = {}
-    for N in sizes.sim_envs:
-        log(f"closed loop: N = {N}")
+    def measure(ctrl, N: int) -> dict:
         loop = MujocoLoop(panda, N, disturbance_scale=DISTURBANCE_SCALE)
-        loop.run(controller, 5 * loop.dt, progress=False)  # warm-up
+        loop.run(ctrl, 5 * loop.dt, progress=False)  # warm-up
         t0 = time.perf_counter()
-        res = loop.run(controller, sizes.sim_horizon, progress=False)
+        res = loop.run(ctrl, sizes.sim_horizon, progress=False)
         wall = time.perf_counter() - t0
         T = res.n_steps
         row = {
@@ -449,13 +497,29 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
         }
         if N == 1:
             row["real_time_factor"] = T * loop.dt / wall
-        out[str(N)] = row
-    return {
+        return row
+
+    out = {}
+    for N in sizes.sim_envs:
+        log(f"closed loop: N = {N}")
+        out[str(N)] = measure(controller, N)
+    section = {
         "horizon_s": sizes.sim_horizon,
         "controller": "ComputedTorquePD(QuinticReference(), GP mean) -> SafetyFilter "
         "on the whole batch; MuJoCo dt = 1 ms, disturbance 0.2 (C q' + G)",
         "envs": out,
     }
+    filt_c = ctx.get("filter_compiled")
+    if filt_c is not None:
+
+        def compiled_controller(t, x):
+            return filt_c(x, nominal(t, x))[0]
+
+        section["envs_compiled"] = {}
+        for N in sizes.sim_envs:
+            log(f"closed loop, compiled rows: N = {N}")
+            section["envs_compiled"][str(N)] = measure(compiled_controller, N)
+    return section
 
 
 def _section_gp(sizes: BenchmarkSizes, ctx, gen, log) -> dict:
@@ -636,10 +700,26 @@ def format_table(results: dict) -> str:
         lines.append(
             f"   B=1 {k:<14} median {v['median_ms']:.3f} ms  p99 {v['p99_ms']:.3f} ms"
         )
+    f1 = s1.get("full_step_1_thread")
+    if f1:
+        lines.append(f"   B=1 full step, 1 thread  median {f1['median_ms']:.3f} ms")
     for B, v in results["panda_filter"]["batched"].items():
         lines.append(
             f"   B={B:<5} {_rate(v['states_per_s']):>10}  ({v['median_ms']:.2f} ms)"
         )
+    comp = results["panda_filter"].get("compiled")
+    if comp:
+        c1, c1t = comp["B1"], comp["B1_1_thread"]
+        lines.append(
+            f"   compiled rows: B=1 median {c1['median_ms']:.3f} ms "
+            f"(1 thread {c1t['median_ms']:.3f} ms), compile "
+            + ", ".join(f"{k} {v:.0f} s" for k, v in comp["compile_seconds"].items())
+        )
+        for B, v in comp["batched"].items():
+            lines.append(
+                f"   compiled B={B:<5} {_rate(v['states_per_s']):>10}"
+                f"  ({v['median_ms']:.2f} ms)"
+            )
     lines += ["", "2. QP, one row + box, s=7 (median ms fwd / bwd)"]
     lines.append(
         f"   {'B':>5} {'exact':>17} {'qpth (torchcbf)':>19} {'qpth raw':>19}"
@@ -666,6 +746,11 @@ def format_table(results: dict) -> str:
         lines.append(
             f"   N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
             f"  ({r['ms_per_step']:.2f} ms/step){extra}"
+        )
+    for N, r in cl.get("envs_compiled", {}).items():
+        lines.append(
+            f"   compiled N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
+            f"  ({r['ms_per_step']:.2f} ms/step)"
         )
     lines += ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
     lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
