@@ -81,11 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser(
         "evaluate",
         help="Monte-Carlo safety evaluation over randomised episodes",
-        description="Randomise the obstacle centre, the disturbance scale, q(0) and "
-        "the GP noise draw; run each method over all episodes as one batch; write "
-        "evaluation.json (safety rate with a 95%% Wilson interval, worst min_h, "
-        "infeasible-step rate, clearance, tracking, GP bound checks) and min_h.png. "
-        "Results are rewritten after each method, so an interrupted run keeps them.",
+        description="Split the episodes into GP groups, each with its own "
+        "disturbance scale (spread over 0.1-0.3), its own GP data collection at that "
+        "scale and its own eta_bar; randomise the obstacle centre and q(0); run each "
+        "method over all episodes as one batch; write evaluation.json (safety rate "
+        "with a 95%% Wilson interval, worst min_h, infeasible-step rate, clearance, "
+        "tracking, GP bound checks) and min_h.png. Results are rewritten after each "
+        "method, so an interrupted run keeps them.",
     )
     ev.add_argument(
         "--out",
@@ -97,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes",
         type=_positive_int,
         default=1000,
-        help="episodes per method (default 1000; about 3-4 min per method on 2 cores)",
+        help="episodes per method (default 1000; about 2-3 min per method on 2 cores, "
+        "plus about 1.5 min of GP fits and, once, 2.7 min of GP data collection)",
     )
     ev.add_argument(
         "--methods",
@@ -115,7 +118,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--gp-seeds",
         type=_positive_int,
         default=4,
-        help="number of GPs (noise draws); episodes are split among them",
+        help="number of GP groups, each with its own disturbance scale, data "
+        "collection and noise draw; episodes are split among them (default 4)",
+    )
+    ev.add_argument(
+        "--scale-mode",
+        choices=("per-gp", "independent"),
+        default="per-gp",
+        help="per-gp (default): every episode runs at its GP's training scale; "
+        "independent: the stress test, scales drawn regardless of the GP's",
+    )
+    ev.add_argument(
+        "--collection-variations",
+        type=_positive_int,
+        default=8,
+        help="obstacle / q(0) draws each GP collection explores (default 8)",
+    )
+    ev.add_argument(
+        "--stepper",
+        choices=("auto", "rollout", "loop"),
+        default="auto",
+        help="MuJoCo stepping: threaded mujoco.rollout, a loop over MjData, or "
+        "auto (rollout for large batches; default)",
     )
     ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
     ev.add_argument("--no-progress", action="store_true", help="hide progress bars")
@@ -163,7 +187,11 @@ def _reproduce(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from torchcbf.experiments.evaluate import run_evaluation, summary_table
+    from torchcbf.experiments.evaluate import (
+        Randomisation,
+        run_evaluation,
+        summary_table,
+    )
     from torchcbf.experiments.reproduce import torch_threads
 
     with torch_threads(1):
@@ -175,7 +203,12 @@ def _evaluate(args) -> int:
             horizon=args.horizon,
             gp_seeds=args.gp_seeds,
             progress=not args.no_progress,
+            randomisation=Randomisation(scale_mode=args.scale_mode),
+            collection_variations=args.collection_variations,
+            stepper=args.stepper,
         )
+    if result["settings"]["scale_mode"] == "independent":
+        print("STRESS TEST: episode scales independent of the GPs' training scales")
     print(summary_table(result))
     print(f"wrote {args.out / 'evaluation.json'} and {args.out / 'min_h.png'}")
     return 0

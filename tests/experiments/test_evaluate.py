@@ -1,6 +1,7 @@
-"""Monte-Carlo evaluation on a tiny setting: JSON structure, the Wilson interval,
-fault handling (a NaN-diverged environment is reported, the others continue),
-and that an interrupted run keeps the finished methods."""
+"""Monte-Carlo evaluation on a tiny setting: JSON structure, per-GP scales (each
+GP group's collection and episodes run at its own scale), the GP-bound counting,
+the Wilson interval, fault handling (a NaN-diverged environment is reported,
+the others continue), and that an interrupted run keeps the finished methods."""
 
 from __future__ import annotations
 
@@ -11,44 +12,62 @@ from dataclasses import replace
 import pytest
 import torch
 
+from torchcbf.errors import ConfigurationError
 from torchcbf.experiments import evaluate as ev
 from torchcbf.experiments.config import FrankaScenario
 from torchcbf.robots import Panda
+from torchcbf.sim import SimLog
 
 EPISODES = 8
 FAULT = 3
 HORIZON = 0.3
+GROUPS = 2
 # Small GP data (one collection round, 2 rollouts, 60 points): seconds, not minutes.
 SCENARIO = replace(
     FrankaScenario(), collection_rounds=1, collection_envs=2, gp_points=60
 )
 
 
+class RecordingLoop(ev.MujocoLoop):
+    """MujocoLoop that records the disturbance scales it is built with."""
+
+    scales: list = []
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        RecordingLoop.scales.append(self.disturbance_scale.clone())
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("evaluate")
-    result = ev.run_evaluation(
-        out,
-        episodes=EPISODES,
-        horizon=HORIZON,
-        gp_seeds=1,
-        scenario=SCENARIO,
-        progress=False,
-        fault_episodes=[FAULT],
-    )
-    return out, result
+    RecordingLoop.scales = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ev, "MujocoLoop", RecordingLoop)
+        result = ev.run_evaluation(
+            out,
+            episodes=EPISODES,
+            horizon=HORIZON,
+            gp_seeds=GROUPS,
+            scenario=SCENARIO,
+            progress=False,
+            fault_episodes=[FAULT],
+        )
+    return out, result, list(RecordingLoop.scales)
 
 
 def test_json_structure(run):
-    out, result = run
+    out, result, _ = run
     on_disk = json.loads((out / "evaluation.json").read_text())
     assert on_disk["status"] == "complete"
     assert (out / "min_h.png").stat().st_size > 5_000
     assert list(on_disk["methods"]) == list(ev.DEFAULT_METHODS)
     assert on_disk["settings"]["episodes"] == EPISODES
     assert on_disk["settings"]["dt"] == pytest.approx(1e-3)
-    (gp,) = on_disk["gps"]
-    assert gp["episodes"] == EPISODES and gp["eta_bar"] > 0
+    assert on_disk["settings"]["scale_mode"] == "per-gp"
+    assert len(on_disk["gps"]) == GROUPS
+    for gp in on_disk["gps"]:
+        assert gp["episodes"] == EPISODES // GROUPS and gp["eta_bar"] > 0
     for m in on_disk["methods"].values():
         for key in (
             "safety_rate",
@@ -59,6 +78,8 @@ def test_json_structure(run):
             "mean_tracking_rmse",
             "gp_bound_violation_fraction",
             "gp_error_above_eta_bar_fraction",
+            "max_gp_error_over_eta",
+            "max_gp_error_over_eta_bar",
             "outside_gp_region_fraction",
             "unsafe_with_gp_bound_held",
             "unsafe_with_gp_bound_violated",
@@ -96,8 +117,162 @@ def test_wilson_interval_by_hand():
     assert ev.wilson_interval(0, 0) == (0.0, 1.0)
 
 
+def test_each_gp_group_has_its_own_scale(run):
+    """Group g's collection and its episodes run at c_g; the GP was trained on
+    data at that scale only (one cached collection per group, keyed on it)."""
+    out, result, loop_scales = run
+    c = ev.gp_scales(GROUPS, ev.Randomisation())
+    assert c.tolist() == pytest.approx([0.1, 0.3])
+    assert [gp["disturbance_scale"] for gp in result["gps"]] == pytest.approx(c)
+    assert [gp["seed"] for gp in result["gps"]] == [0, 1]
+    # The collection: round 1 of both groups in one batch, each at its scale.
+    n1 = SCENARIO.collection_envs
+    assert torch.equal(loop_scales[0], c.repeat_interleave(n1))
+    group = torch.arange(EPISODES) * GROUPS // EPISODES
+    # Then one loop per method, every episode at its group's scale.
+    assert len(loop_scales) == 1 + len(ev.DEFAULT_METHODS)
+    for scales in loop_scales[1:]:
+        assert torch.equal(scales, c[group])
+    for m in result["methods"].values():
+        per = m["per_episode"]
+        assert per["gp_group"] == group.tolist()
+        assert per["disturbance_scale"] == per["gp_training_scale"] == c[group].tolist()
+    caches = sorted(out.glob("gp_transitions_*.pt"))
+    assert len(caches) == GROUPS
+    keys = [json.loads(torch.load(p, weights_only=True)["key"]) for p in caches]
+    assert sorted(k["scenario"]["disturbance_scale"] for k in keys) == pytest.approx(c)
+
+
+def test_independent_scale_mode_is_the_stress_test():
+    per_gp = ev.draw_episodes(400, 4, SCENARIO, ev.Randomisation(), seed=3)
+    stress = ev.draw_episodes(
+        400, 4, SCENARIO, ev.Randomisation(scale_mode="independent"), seed=3
+    )
+    c = ev.gp_scales(4, ev.Randomisation())
+    assert torch.equal(per_gp.scale, c[per_gp.group])
+    assert torch.equal(stress.gp_scale, per_gp.scale)
+    # Same obstacles and starts (common random numbers), scales drawn freely.
+    assert torch.equal(stress.center, per_gp.center)
+    assert torch.equal(stress.q0, per_gp.q0)
+    assert ((stress.scale >= 0.1) & (stress.scale <= 0.3)).all()
+    assert (stress.scale != stress.gp_scale).all()
+    assert ev.gp_scales(1, ev.Randomisation()).tolist() == pytest.approx([0.2])
+    with pytest.raises(ConfigurationError, match="scale_mode"):
+        ev.Randomisation(scale_mode="jitter")
+
+
+class FixedErrorGP:
+    """μ = δ + 0.5 e_1 (error 0.5 everywhere); η(x) = 0.4 where q_1 < 0, else 0.6."""
+
+    def __init__(self, panda, scale):
+        self.panda, self.scale = panda, scale
+
+    def mean(self, x):
+        mu = ev.true_disturbance(self.panda, x, self.scale).clone()
+        mu[..., 0] += 0.5
+        return mu
+
+    def error_bound(self, x):
+        return torch.where(x[..., 0] < 0, 0.4, 0.6).to(x.dtype)
+
+
+def test_gp_bound_counting_by_hand():
+    """Episode 0 (η = 0.4 < 0.5): the pointwise bound fails at every checked
+    state, η̄ = 0.55 holds. Episode 1 (η = 0.6): the bound holds, but it is
+    outside the region (η > η̄)."""
+    panda = Panda()
+    T, stride = 3 * ev.GP_CHECK_STRIDE, ev.GP_CHECK_STRIDE
+    f64 = torch.float64
+    q = torch.tensor(SCENARIO.q0, dtype=f64).repeat(T, 2, 1)
+    q[:, 0, 0], q[:, 1, 0] = -0.1, 0.1
+    qd = 0.1 * torch.ones(T, 2, 7, dtype=f64)
+    eps = ev.Episodes(
+        center=torch.zeros(2, 3, dtype=f64),
+        scale=torch.tensor([0.2, 0.2], dtype=f64),
+        q0=q[0],
+        group=torch.zeros(2, dtype=torch.int64),
+        gp_scale=torch.tensor([0.2, 0.2], dtype=f64),
+    )
+    log = SimLog(
+        t=torch.arange(T, dtype=f64) * 1e-3,
+        q=q,
+        qd=qd,
+        u_cmd=torch.zeros(T, 2, 7, dtype=f64),
+        u_applied=torch.zeros(T, 2, 7, dtype=f64),
+        clipped=torch.zeros(T, 2, 7, dtype=torch.bool),
+        ee=torch.ones(T, 2, 3, dtype=f64),
+        diverged=torch.zeros(2, dtype=torch.bool),
+        diverged_step=torch.full((2,), -1),
+        final_q=q[-1],
+        final_qd=qd[-1],
+        dt=1e-3,
+        disturbance_scale=eps.scale,
+        extras={
+            "feasible": torch.ones(T, 2, dtype=f64),
+            "h_star": torch.zeros(T, 2, dtype=f64),
+        },
+    )
+
+    class Ctrl:
+        fault = torch.zeros(2, dtype=torch.int64)
+        filter_seconds, step = 0.0, T
+
+    gps = [(FixedErrorGP(panda, 0.2), 0.55)]
+    spec = ev.EVALUATION_METHODS["gp-rhocbf"]
+    m = ev._method_result(spec, SCENARIO, panda, log, Ctrl(), eps, gps, 0.0)
+    per = m["per_episode"]
+    k = T // stride
+    assert per["gp_states_checked"] == [k, k]
+    assert per["gp_bound_violated_states"] == [k, 0]
+    assert per["gp_error_above_eta_bar_states"] == [0, 0]
+    assert per["outside_gp_region_states"] == [0, k]
+    assert per["max_gp_error_over_eta"] == pytest.approx([0.5 / 0.4, 0.5 / 0.6])
+    assert per["max_gp_error_over_eta_bar"] == pytest.approx([0.5 / 0.55] * 2)
+    assert m["gp_bound_violation_fraction"] == pytest.approx(0.5)
+    assert m["gp_error_above_eta_bar_fraction"] == 0.0
+    assert m["outside_gp_region_fraction"] == pytest.approx(0.5)
+    assert m["episodes_gp_bound_violated"] == 1 and m["gp_bound_held_episodes"] == 2
+
+
+def test_collection_explores_randomised_obstacles(monkeypatch):
+    """Exploration rounds run every exploration method over obstacle / q(0)
+    draws (variation 0 the scenario's), each group at its own scale and GP."""
+    seen = []
+
+    class Recording(ev.EvaluationController):
+        def __init__(self, panda, scenario, spec, gps, episodes, **kw):
+            seen.append((list(spec), [e for _, e in gps], episodes))
+            super().__init__(panda, scenario, spec, gps, episodes, **kw)
+
+    monkeypatch.setattr(ev, "EvaluationController", Recording)
+    sc = replace(SCENARIO, collection_rounds=2, duration=0.05)
+    configs = [ev._group_config(sc, c, s) for c, s in ((0.1, 0), (0.3, 1))]
+    data = ev.collect_group_transitions(
+        configs,
+        Panda(),
+        ev.Randomisation(),
+        horizon=0.02,
+        variations=3,
+        progress=False,
+    )
+    ((specs, eta_bars, eps),) = seen
+    n_m = len(sc.exploration_methods)
+    assert specs == list(sc.exploration_methods) and len(eta_bars) == 2
+    assert len(eps) == 2 * n_m * 3
+    assert eps.scale.tolist() == [0.1] * (n_m * 3) + [0.3] * (n_m * 3)
+    assert eps.method.tolist() == [j for j in range(n_m) for _ in range(3)] * 2
+    c0 = torch.tensor(sc.obstacle_center, dtype=torch.float64)
+    assert torch.equal(eps.center[0], c0)  # variation 0: the scenario
+    assert (eps.center[1] - c0).abs().max() > 1e-4  # the others: drawn
+    assert not torch.equal(eps.center[:3], eps.center[3 * n_m : 3 * n_m + 3])
+    # Round 1 (2 envs x 50 steps) plus exploration (5 x 3 envs x 20 steps).
+    for x, u, x_next, dt in data:
+        assert x.shape[0] == 2 * 50 + n_m * 3 * 20 and dt == pytest.approx(1e-3)
+        assert u.shape == (x.shape[0], 7) and x_next.shape == x.shape
+
+
 def test_nan_env_reported_others_continue(run):
-    _, result = run
+    _, result, _ = run
     fault_step = round(HORIZON / 2 / 1e-3)
     for m in result["methods"].values():
         assert m["diverged_episodes"] == 1
@@ -145,7 +320,7 @@ def test_filter_never_sees_nan_rows():
 
 
 def test_interrupt_keeps_finished_methods(run, monkeypatch):
-    out, _ = run  # same directory: the GP transitions come from its cache
+    out, _, _ = run  # same directory: the GP transitions come from its cache
     calls = {"n": 0}
     original = ev.MujocoLoop.run
 
@@ -161,7 +336,7 @@ def test_interrupt_keeps_finished_methods(run, monkeypatch):
             out,
             episodes=4,
             horizon=0.05,
-            gp_seeds=1,
+            gp_seeds=GROUPS,
             scenario=SCENARIO,
             methods="hocbf,gp-rhocbf",
             progress=False,
@@ -170,3 +345,27 @@ def test_interrupt_keeps_finished_methods(run, monkeypatch):
     assert on_disk["status"] == "interrupted"
     assert list(on_disk["methods"]) == ["hocbf"]
     assert on_disk["timings"]["gp_transitions_cached"] is True
+
+
+def test_rollout_stepper_gives_the_same_evaluation(run):
+    """The evaluation with the rollout stepper equals the fixture's (the loop
+    stepper at 8 environments) to 1e-10, the injected fault included."""
+    out, result, _ = run
+    again = ev.run_evaluation(
+        out,
+        episodes=EPISODES,
+        horizon=HORIZON,
+        gp_seeds=GROUPS,
+        scenario=SCENARIO,
+        methods="gp-rhocbf",
+        progress=False,
+        fault_episodes=[FAULT],
+        stepper="rollout",
+    )
+    assert result["settings"]["stepper"] == "loop"
+    assert again["settings"]["stepper"] == "rollout"
+    assert again["timings"]["gp_transitions_cached"] is True
+    a, b = result["methods"]["gp-rhocbf"], again["methods"]["gp-rhocbf"]
+    assert b["faults"] == a["faults"]
+    for key in ("min_h", "min_distance", "max_gp_error_over_eta"):
+        assert b["per_episode"][key] == pytest.approx(a["per_episode"][key], abs=1e-10)

@@ -1,6 +1,9 @@
-"""MujocoLoop mechanics on a throwaway 2-link arm, checked against plain mj_step."""
+"""MujocoLoop mechanics on a throwaway 2-link arm, checked against plain mj_step;
+the rollout stepper against the per-environment loop (2-link arm and Panda)."""
 
 from __future__ import annotations
+
+import math
 
 import mujoco
 import numpy as np
@@ -10,9 +13,27 @@ from arm2 import Arm2, arm2_model
 from helpers import assert_close
 
 from torchcbf.errors import ConfigurationError, ModelError, NumericalWarning, ShapeError
+from torchcbf.robots import Panda
 from torchcbf.sim import MujocoLoop, SimLog
+from torchcbf.sim.mujoco_loop import ROLLOUT_MIN_ENVS
 
 Q0 = torch.tensor([[0.3, -0.5], [0.1, 0.2], [-0.4, 0.9]], dtype=torch.float64)
+STEPPERS = ["loop", "rollout"]
+
+
+class Arm2Rollout(Arm2):
+    """The stub plus ``ee_position`` from MuJoCo's own kinematics: with its
+    MuJoCo ``bias`` the rollout stepper must equal the loop bit for bit."""
+
+    def ee_position(self, q):
+        site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, self.ee_site)
+        d = self._data
+        out = []
+        for qi in q.detach().reshape(-1, self.nq).numpy():
+            d.qpos[:] = qi
+            mujoco.mj_kinematics(self.model, d)
+            out.append(d.site_xpos[site].copy())
+        return torch.as_tensor(np.array(out)).reshape(*q.shape[:-1], 3)
 
 
 def sine_controller(t, x):
@@ -147,8 +168,9 @@ def test_dt_override_copies_model():
     assert MujocoLoop(robot).dt == 0.002
 
 
-def test_nan_controller_marks_only_that_env():
-    robot = Arm2()
+@pytest.mark.parametrize("stepper", STEPPERS)
+def test_nan_controller_marks_only_that_env(stepper):
+    robot = Arm2Rollout()
 
     def ctrl(t, x, bad_env=None):
         u = sine_controller(t, x)
@@ -156,11 +178,14 @@ def test_nan_controller_marks_only_that_env():
             u[bad_env, 0] = float("nan")
         return u
 
-    clean = MujocoLoop(robot, n_envs=3).run(ctrl, 0.04, q0=Q0, progress=False)
+    clean = MujocoLoop(robot, n_envs=3, stepper=stepper).run(
+        ctrl, 0.04, q0=Q0, progress=False
+    )
     with pytest.warns(NumericalWarning, match="1 of 3"):
-        log = MujocoLoop(robot, n_envs=3).run(
+        log = MujocoLoop(robot, n_envs=3, stepper=stepper).run(
             lambda t, x: ctrl(t, x, bad_env=1), 0.04, q0=Q0, progress=False
         )
+    assert log.stepper == stepper
     assert log.diverged.tolist() == [False, True, False]
     assert log.diverged_step.tolist() == [-1, 5, -1]
     for i in (0, 2):
@@ -177,8 +202,9 @@ def test_nan_controller_marks_only_that_env():
     assert x.shape[0] == 20 * 2 + 5 and torch.isfinite(x).all()
 
 
+@pytest.mark.parametrize("stepper", STEPPERS)
 @pytest.mark.parametrize("torque", [1e9, 1e12])  # bad qacc; bad ctrl
-def test_unstable_state_marks_env_diverged(torque, tmp_path, monkeypatch):
+def test_unstable_state_marks_env_diverged(torque, stepper, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT on its warnings
     model = arm2_model(limits=("", ""))  # no ctrl limits: a huge torque blows up
 
@@ -188,11 +214,12 @@ def test_unstable_state_marks_env_diverged(torque, tmp_path, monkeypatch):
             u[2] = torque
         return u
 
+    loop = MujocoLoop(Arm2Rollout(model), n_envs=3, stepper=stepper)
     with pytest.warns(NumericalWarning):
-        log = MujocoLoop(Arm2(model), n_envs=3).run(ctrl, 0.02, q0=Q0, progress=False)
+        log = loop.run(ctrl, 0.02, q0=Q0, progress=False)
     assert log.diverged.tolist() == [False, False, True]
     k = int(log.diverged_step[2])
-    assert 0 < k < 10
+    assert k == 3  # the first step with t > 0.005
     assert torch.isfinite(log.states()).all()
     assert_close(log.states()[k:, 2], log.states()[k, 2].expand(10 - k, 4), "exact")
     assert (log.u_applied[k:, 2] == 0).all()
@@ -247,3 +274,99 @@ def test_bad_inputs():
             0.01,
             progress=False,
         )
+
+
+# ------------------------------------------------------------- rollout stepper
+def clipping_controller(t, x):
+    """State-dependent, and beyond both ctrlranges (±20, ±5) on env 1."""
+    u = sine_controller(t, x)
+    u[1] = u[1] * 12.0
+    return u
+
+
+@pytest.mark.parametrize("integrator", ["Euler", "implicitfast", "RK4"])
+def test_rollout_equals_loop_bit_for_bit(integrator):
+    """With MuJoCo's own bias and site position the two steppers agree exactly."""
+    model = arm2_model(integrator=integrator)
+    scales = torch.tensor([0.0, 0.3, -0.5], dtype=torch.float64)
+    qd0 = torch.tensor([0.5, -1.0], dtype=torch.float64)
+    logs = {}
+    for stepper in STEPPERS:
+        loop = MujocoLoop(
+            Arm2Rollout(model), n_envs=3, disturbance_scale=scales, stepper=stepper
+        )
+        logs[stepper] = loop.run(
+            clipping_controller, 0.4, q0=Q0, qd0=qd0, progress=False
+        )
+        assert logs[stepper].stepper == stepper
+    a, b = logs["loop"], logs["rollout"]
+    assert a.clipped[:, 1].any() and not a.clipped[:, 0].any()
+    for name in ("q", "qd", "u_applied", "ee", "final_q", "final_qd"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert torch.equal(a.clipped, b.clipped)
+
+
+def panda_pd(panda, target):
+    def ctrl(t, x):
+        q, qd = x[:, :7], x[:, 7:]
+        u = 400.0 * (target - q) - 20.0 * qd + panda.bias(q, qd)
+        u[1] = u[1] + 200.0 * math.sin(20.0 * t)  # beyond the torque limits
+        return u
+
+    return ctrl
+
+
+def test_rollout_equals_loop_panda():
+    """Panda, 300 steps, per-env disturbance scales, clipping, one env pressed
+    into a joint limit: the rollout stepper (torch bias and kinematics) agrees
+    with the per-environment loop (MuJoCo's qfrc_bias and site_xpos) to 1e-10."""
+    panda = Panda()
+    g = torch.Generator().manual_seed(0)
+    q0 = torch.tensor(panda.model.key_qpos[0], dtype=torch.float64)
+    q0 = q0 + 0.05 * torch.randn(4, 7, generator=g, dtype=torch.float64)
+    target = q0.clone()
+    target[3, 0] = panda.q_max[0] + 0.3  # through the limit of joint 1
+    scales = torch.tensor([0.0, 0.1, 0.2, 0.3], dtype=torch.float64)
+    logs = {}
+    for stepper in STEPPERS:
+        loop = MujocoLoop(panda, 4, disturbance_scale=scales, stepper=stepper)
+        logs[stepper] = loop.run(panda_pd(panda, target), 0.3, q0=q0, progress=False)
+    a, b = logs["loop"], logs["rollout"]
+    assert a.clipped[:, 1].any() and not a.clipped[:, 0].any()
+    assert a.q[:, 3, 0].max() > panda.q_max[0]  # the limit constraint was active
+    assert_close(b.states(), a.states(), "tight")
+    assert_close(b.final_state(), a.final_state(), "tight")
+    assert_close(b.ee, a.ee, "tight")
+    assert_close(b.u_applied, a.u_applied, "tight")
+    assert torch.equal(a.clipped, b.clipped)
+
+
+def test_rollout_data_hold_final_state():
+    model = arm2_model()
+    loop = MujocoLoop(Arm2Rollout(model), n_envs=3, stepper="rollout")
+    log = loop.run(sine_controller, 0.02, q0=Q0, progress=False)
+    for i in range(3):
+        assert_close(loop.data[i].qpos, log.final_q[i], "exact")
+        assert_close(loop.data[i].qvel, log.final_qd[i], "exact")
+        assert_close(loop.data[i].ctrl, log.u_cmd[-1, i], "exact")
+
+
+def test_stepper_selection():
+    n = ROLLOUT_MIN_ENVS
+    assert MujocoLoop(Arm2Rollout(), n_envs=n).stepper == "rollout"
+    assert MujocoLoop(Arm2Rollout(), n_envs=n - 1).stepper == "loop"
+    assert MujocoLoop(Arm2Rollout(), n_envs=n, stepper="loop").stepper == "loop"
+    assert MujocoLoop(Arm2Rollout(), n_envs=1, stepper="rollout").stepper == "rollout"
+    # The plain stub has no ee_position: auto keeps the loop, rollout refuses.
+    assert MujocoLoop(Arm2(), n_envs=n).stepper == "loop"
+    with pytest.raises(ConfigurationError, match="ee_position"):
+        MujocoLoop(Arm2(), n_envs=2, stepper="rollout")
+    # Without an end effector and without a disturbance it needs neither.
+    bare = Arm2(ee_site=None)
+    loop = MujocoLoop(bare, n_envs=2, disturbance=False, stepper="rollout")
+    log = loop.run(sine_controller, 0.01, q0=Q0[:2], progress=False)
+    assert (log.ee == 0).all()
+    with pytest.raises(ConfigurationError, match="stepper"):
+        MujocoLoop(Arm2(), stepper="fast")
+    with pytest.raises(ConfigurationError, match="threads"):
+        MujocoLoop(Arm2(), threads=0)

@@ -84,7 +84,14 @@ def _transitions_inside_limits(panda: Panda, log: SimLog, margin: float):
     return x[inside], u[inside], x_next[inside]
 
 
-def _nominal_rollouts(config: FrankaScenario, panda: Panda, progress: bool) -> SimLog:
+def collection_targets(config: FrankaScenario) -> torch.Tensor:
+    """Targets of the round-1 collection references `(collection_envs, 7)`.
+
+    Environment 0 gets the scenario's reference; the others aim at
+    ``q_mid + N(0, std²)`` with overshoots drawn from
+    ``collection_overshoot_range`` (seeded by ``config.seed``), each overshoot
+    folded into its target: ``q0 + a s (q_t − q0)`` becomes a plain move (a = 1).
+    """
     gen = torch.Generator().manual_seed(config.seed)
     n = config.collection_envs
     q0 = torch.tensor(config.q0, dtype=torch.float64)
@@ -96,8 +103,13 @@ def _nominal_rollouts(config: FrankaScenario, panda: Panda, progress: bool) -> S
     lo, hi = config.collection_overshoot_range
     overshoot = lo + (hi - lo) * torch.rand(n, 1, generator=gen, dtype=torch.float64)
     overshoot[0] = config.overshoot
-    # Fold each overshoot into its target: q0 + a s (q_t − q0) with a = 1.
-    q_target = q0 + overshoot * (q_mid + noise - q0)
+    return q0 + overshoot * (q_mid + noise - q0)
+
+
+def _nominal_rollouts(config: FrankaScenario, panda: Panda, progress: bool) -> SimLog:
+    n = config.collection_envs
+    q0 = torch.tensor(config.q0, dtype=torch.float64)
+    q_target = collection_targets(config)
     ref = QuinticReference(q0, q_target, config.duration, overshoot=1.0)
     nominal = ComputedTorquePD(panda, ref, kp=config.kp, kd=config.kd)
     loop = MujocoLoop(panda, n, disturbance_scale=config.disturbance_scale)

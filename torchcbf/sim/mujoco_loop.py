@@ -1,24 +1,42 @@
 """Batched closed-loop MuJoCo simulation with a state-dependent disturbance.
 
-Each of ``N`` environments owns one ``MjData``; per step ``k`` the loop reads
+Each of ``N`` environments is one MuJoCo state; per step ``k`` the loop reads
 ``x_k = (q_k, q'_k)`` of all environments as one `(N, 2 nq)` tensor, asks the
 controller for ``u_k``, applies ``ctrl = u_k`` (MuJoCo clips to ``ctrlrange``)
-and the disturbance ``qfrc_applied = -scale · qfrc_bias(x_k)``, i.e.
-``τ_d = scale · (C(q, q') q' + G(q))`` evaluated at the current state, and
-advances one timestep.
+and the disturbance ``qfrc_applied = -scale · (C(q, q') q' + G(q))`` evaluated
+at ``x_k`` (``τ_d = scale · qfrc_bias(x_k)``), and advances one timestep.
 
-The step is split as ``mj_step2`` / ``mj_step1``: ``mj_step1`` runs the
-position and velocity stages at ``x_k`` (kinematics, ``site_xpos``,
-``qfrc_bias``), the loop then sets ``ctrl`` and ``qfrc_applied`` and
-``mj_step2`` finishes the step. For the Euler and implicit integrators this is
-exactly ``mj_forward`` + set + ``mj_step`` at half the cost; RK4 (which
-``mj_step2`` does not support) falls back to ``mj_step`` + ``mj_forward``.
+Two steppers give the same trajectories (on the Panda within 1e-14 over
+hundreds of steps, joint limits and clipping included; bit for bit when the
+robot's ``bias`` and ``ee_position`` are MuJoCo's own):
+
+- ``"loop"``: one ``MjData`` per environment, a Python loop over them. The
+  step is split as ``mj_step2`` / ``mj_step1``: ``mj_step1`` runs the position
+  and velocity stages at ``x_k`` (kinematics, ``site_xpos``, ``qfrc_bias``),
+  the loop sets ``ctrl`` and ``qfrc_applied`` from them and ``mj_step2``
+  finishes the step. For the Euler and implicit integrators this is exactly
+  ``mj_forward`` + set + ``mj_step`` at half the cost; RK4 (which ``mj_step2``
+  does not support) falls back to ``mj_step`` + ``mj_forward``.
+- ``"rollout"``: all live environments in one ``mujoco.rollout`` call per step
+  (``nstep = 1``, ``ctrl`` and ``qfrc_applied`` as the control vector), on a
+  thread pool that steps without the GIL. ``qfrc_bias(x_k)`` is not available
+  before the step there, so the disturbance uses the robot's batched
+  ``bias(q, q')`` (torchcbf's rigid-body dynamics: equal to ``qfrc_bias`` to
+  7e-14) and the end effector its ``ee_position(q)`` (equal to ``site_xpos``
+  to 1e-15), one batched call each per step.
+
+Divergence: an environment whose command is non-finite or beyond MuJoCo's
+``mjMAXVAL`` (1e10), or whose step is unstable (a bad state or acceleration,
+on which MuJoCo warns and resets the data), is frozen at ``x_k`` and reported.
+The loop stepper sees MuJoCo's warning counters; the rollout stepper checks
+the state it gets back and holds MuJoCo's clock at 1 s, which a reset sets to
+0 (no model this loop accepts reads the clock: plugins are refused).
 """
 
 from __future__ import annotations
 
 import copy
-import math
+import os
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +44,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 import torch
+from mujoco import rollout as mj_rollout
 from tqdm.auto import tqdm
 
 from torchcbf._validation import check_positive
@@ -37,7 +56,18 @@ from torchcbf.errors import (
     ShapeError,
 )
 
-__all__ = ["MujocoLoop", "SimLog"]
+__all__ = ["ROLLOUT_MIN_ENVS", "STEPPERS", "MujocoLoop", "SimLog"]
+
+STEPPERS = ("auto", "rollout", "loop")
+# "auto" takes the rollout stepper from this many environments on. Measured on
+# the 2-core development machine (Panda): the loop over MjData costs ~9 µs per
+# environment and step up to ~500 environments and ~20 µs beyond (cache); the
+# rollout stepper ~11 µs, of which ~2.5 µs is MuJoCo and the rest the torch
+# bias and kinematics. In the closed loop it is ahead from ~512 on.
+ROLLOUT_MIN_ENVS = 512
+_MAXVAL = 1e10  # mjMAXVAL: MuJoCo calls a |value| above it "bad"
+# MuJoCo's clock on the rollout stepper: held here, set to 0 by a reset.
+_CLOCK = 1.0
 
 # MuJoCo's "the simulation is unstable" warnings (it resets the data, or zeroes
 # ctrl, when a value is NaN, inf or above mjMAXVAL = 1e10).
@@ -50,6 +80,8 @@ _BAD_WARNINGS = [
 if _BAD_WARNINGS == list(range(_BAD_WARNINGS[0], _BAD_WARNINGS[-1] + 1)):
     _BAD_WARNINGS = slice(_BAD_WARNINGS[0], _BAD_WARNINGS[-1] + 1)  # a cheap view
 _STATE_SPEC = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
+_FULL_SPEC = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)  # time, qpos, qvel, act, ...
+_CONTROL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_QFRC_APPLIED)
 # Update the progress bar in chunks: a tqdm call per step costs more than a step.
 _PROGRESS_CHUNK = 100
 
@@ -82,6 +114,7 @@ class SimLog:
         dt: the timestep.
         disturbance_scale: `(N,)` scale of ``τ_d`` per environment (0 when off).
         extras: dict of `(T, N, ...)` tensors returned by the controller.
+        stepper: ``"loop"`` or ``"rollout"``, the stepper that ran.
     """
 
     t: torch.Tensor
@@ -98,6 +131,7 @@ class SimLog:
     dt: float
     disturbance_scale: torch.Tensor
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
+    stepper: str = "loop"
 
     @property
     def n_steps(self) -> int:
@@ -143,6 +177,155 @@ class SimLog:
         return self.states()[mask], self.u_applied[mask], self.next_states()[mask]
 
 
+class _LoopStepper:
+    """One ``MjData`` per environment, stepped in a Python loop (``mj_step2`` /
+    ``mj_step1``, or ``mj_step`` + ``mj_forward`` for RK4)."""
+
+    def __init__(self, loop: MujocoLoop) -> None:
+        self.loop = loop
+        self.split = loop.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+
+    def start(self, q_init, qd_init, X0, EE0) -> None:
+        m, site, N = self.loop.model, self.loop._site_id, self.loop.n_envs
+        self.W = np.zeros((N, int(mujoco.mjtWarning.mjNWARNING)), dtype=np.int64)
+        for i, d in enumerate(self.loop.data):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = q_init[i]
+            d.qvel[:] = qd_init[i]
+            # Position/velocity stages at x_0: site_xpos and qfrc_bias of x_0.
+            mujoco.mj_step1(m, d) if self.split else mujoco.mj_forward(m, d)
+            mujoco.mj_getState(m, d, X0[i], _STATE_SPEC)
+            if site >= 0:
+                EE0[i] = d.site_xpos[site]
+            self.W[i] = d.warning.number
+        self.W_seen = self.W[:, _BAD_WARNINGS].copy()
+
+    def step(self, alive, u, neg_scale, disturb, X_k, X_next, EE_next) -> np.ndarray:
+        m, data, site, split, W = (
+            self.loop.model,
+            self.loop.data,
+            self.loop._site_id,
+            self.split,
+            self.W,
+        )
+        for i in alive:
+            d = data[i]
+            d.ctrl[:] = u[i]
+            if disturb:
+                # qfrc_bias is that of x_k (mj_step1 ran at x_k).
+                np.multiply(d.qfrc_bias, neg_scale[i], out=d.qfrc_applied)
+            if split:
+                mujoco.mj_step2(m, d)
+                mujoco.mj_step1(m, d)
+            else:
+                mujoco.mj_step(m, d)
+                mujoco.mj_forward(m, d)
+            mujoco.mj_getState(m, d, X_next[i], _STATE_SPEC)
+            if site >= 0:
+                EE_next[i] = d.site_xpos[site]
+            W[i] = d.warning.number
+        # MuJoCo counts a warning and resets the data (or zeroes ctrl) when a
+        # value is bad; a non-finite state should never get here.
+        W_now = W[:, _BAD_WARNINGS]
+        warned = (W_now != self.W_seen).any(axis=1)
+        if warned.any():
+            self.W_seen = W_now.copy()
+        return warned[alive]
+
+    def finish(self) -> None:
+        pass
+
+
+class _RolloutStepper:
+    """All live environments in one ``mujoco.rollout`` call per step."""
+
+    def __init__(self, loop: MujocoLoop) -> None:
+        self.loop = loop
+        m = loop.model
+        self.nstate = mujoco.mj_stateSize(m, _FULL_SPEC)
+        self.models = [m] * loop.n_envs
+        self.threads = loop.threads
+        self.thread_data = [mujoco.MjData(m) for _ in range(self.threads)]
+
+    def start(self, q_init, qd_init, X0, EE0) -> None:
+        loop, m = self.loop, self.loop.model
+        N, nq = loop.n_envs, loop.nq
+        d = self.thread_data[0]
+        mujoco.mj_resetData(m, d)
+        template = np.empty(self.nstate)
+        mujoco.mj_getState(m, d, template, _FULL_SPEC)
+        self.S = np.broadcast_to(template, (N, self.nstate)).copy()
+        self.S[:, 0] = _CLOCK
+        self.S[:, 1 : 1 + nq] = q_init
+        self.S[:, 1 + nq : 1 + 2 * nq] = qd_init
+        # qacc_warmstart is not part of the state rollout returns; the constraint
+        # solver starts from (q'_{k+1} - q'_k) / dt, 0 at the start (as mj_resetData).
+        self.warmstart = np.zeros((N, m.nv))
+        X0[:] = self.S[:, 1 : 1 + 2 * nq]
+        if loop._site_id >= 0:
+            EE0[:] = self._ee(X0[:, :nq])
+        self.pool = mj_rollout.Rollout(nthread=self.threads if self.threads > 1 else 0)
+        self.last_control = np.zeros((N, loop.nu + m.nv))
+
+    def _ee(self, q: np.ndarray) -> np.ndarray:
+        ee = self.loop.robot.ee_position(torch.from_numpy(q))
+        return ee.detach().cpu().numpy()
+
+    def step(self, alive, u, neg_scale, disturb, X_k, X_next, EE_next) -> np.ndarray:
+        loop = self.loop
+        nq, nu, nv = loop.nq, loop.nu, loop.model.nv
+        idx = np.asarray(alive, dtype=np.intp)
+        n = idx.size
+        control = np.zeros((n, 1, nu + nv))
+        control[:, 0, :nu] = u[idx]
+        if disturb:
+            x = torch.from_numpy(X_k[idx])
+            bias = loop.robot.bias(x[:, :nq], x[:, nq:]).detach().cpu().numpy()
+            np.multiply(bias, neg_scale[idx, None], out=control[:, 0, nu:])
+        self.last_control[idx] = control[:, 0]
+        state0 = self.S[idx]
+        out = np.empty((n, 1, self.nstate))
+        self.pool.rollout(
+            self.models,
+            self.thread_data,
+            state0,
+            control,
+            control_spec=_CONTROL_SPEC,
+            skip_checks=True,
+            nstep=1,
+            initial_warmstart=self.warmstart[idx],
+            state=out,
+        )
+        out = out[:, 0]
+        x_next = out[:, 1 : 1 + 2 * nq]
+        # A reset (bad state or acceleration inside mj_step) zeroes the clock;
+        # a bad state that MuJoCo would reset on at the next step is caught here.
+        bad = (out[:, 0] < 0.5 * _CLOCK) | ~(np.abs(x_next) <= _MAXVAL).all(axis=1)
+        X_next[idx] = x_next
+        good = ~bad
+        ok = idx[good]
+        out[:, 0] = _CLOCK
+        self.S[ok] = out[good]
+        self.warmstart[ok] = (x_next[good, nq:] - X_k[ok, nq:]) / loop.dt
+        if loop._site_id >= 0 and ok.size:
+            EE_next[ok] = self._ee(x_next[good, :nq])
+        return bad
+
+    def finish(self) -> None:
+        """Leave each environment's ``MjData`` at its last state (``mj_forward``
+        with the last ``ctrl`` and ``qfrc_applied`` it got)."""
+        self.pool.close()
+        loop, m = self.loop, self.loop.model
+        nq, nu = loop.nq, loop.nu
+        for i, d in enumerate(loop.data):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = self.S[i, 1 : 1 + nq]
+            d.qvel[:] = self.S[i, 1 + nq : 1 + 2 * nq]
+            d.ctrl[:] = self.last_control[i, :nu]
+            d.qfrc_applied[:] = self.last_control[i, nu:]
+            mujoco.mj_forward(m, d)
+
+
 class MujocoLoop:
     """Run ``N`` MuJoCo environments of one robot in closed loop with a controller.
 
@@ -150,6 +333,9 @@ class MujocoLoop:
         robot: an object with ``model`` (``mujoco.MjModel``, ``nq == nv`` hinge or
             slide joints, torque actuators) and ``ee_site`` (site name, or
             ``None`` to log no end-effector), e.g. :class:`torchcbf.robots.Panda`.
+            The rollout stepper also needs the batched torch functions
+            ``bias(q, qd)`` `(K, nq)` (``C q' + G``, when the disturbance is on)
+            and ``ee_position(q)`` `(K, 3)` of ``ee_site`` (when it is set).
         n_envs: number of environments ``N`` (> 0).
         disturbance_scale: ``c`` in ``τ_d = c (C q' + G)``; a float or an `(N,)`
             tensor (one scale per environment).
@@ -158,9 +344,22 @@ class MujocoLoop:
             value is set on a copy of the model; ``robot.model`` is never changed.
         validate: check the shape of the controller's ``u`` on every step;
             ``False`` checks the first step only (extras are always checked).
+        stepper: ``"rollout"`` (one threaded ``mujoco.rollout`` call per step),
+            ``"loop"`` (a Python loop over one ``MjData`` per environment) or
+            ``"auto"``: rollout where the robot provides it and
+            ``N >= ROLLOUT_MIN_ENVS``, else loop.
+        threads: MuJoCo threads of the rollout stepper; default
+            ``min(2, os.cpu_count())``.
+
+    Attributes:
+        stepper: the resolved stepper, ``"rollout"`` or ``"loop"``.
+        data: one ``MjData`` per environment; after :meth:`run` it holds the
+            environment's final state.
 
     Raises:
-        ConfigurationError: ``n_envs <= 0``, ``dt <= 0`` or a non-finite scale.
+        ConfigurationError: ``n_envs <= 0``, ``dt <= 0``, a non-finite scale, an
+            unknown ``stepper``, ``stepper="rollout"`` for a robot or model it
+            does not support, or ``threads < 1``.
         ShapeError: ``disturbance_scale`` of the wrong shape.
         ModelError: the model has ``nq != nv``, no actuators, or lacks ``ee_site``.
     """
@@ -174,6 +373,8 @@ class MujocoLoop:
         disturbance: bool = True,
         dt: float | None = None,
         validate: bool = True,
+        stepper: str = "auto",
+        threads: int | None = None,
     ) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)):
             raise ConfigurationError(
@@ -181,6 +382,16 @@ class MujocoLoop:
             )
         if n_envs <= 0:
             raise ConfigurationError(f"expected `n_envs` > 0, got {n_envs}")
+        if stepper not in STEPPERS:
+            raise ConfigurationError(
+                f"expected `stepper` one of {STEPPERS}, got {stepper!r}"
+            )
+        if threads is None:
+            threads = min(2, os.cpu_count() or 1)
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)):
+            raise ConfigurationError(f"expected `threads` an int >= 1, got {threads!r}")
+        if threads < 1:
+            raise ConfigurationError(f"expected `threads` >= 1, got {threads}")
         model = getattr(robot, "model", None)
         if not isinstance(model, mujoco.MjModel):
             raise ModelError(
@@ -206,6 +417,7 @@ class MujocoLoop:
         self.nq = int(model.nq)
         self.nu = int(model.nu)
         self.validate = bool(validate)
+        self.threads = int(threads)
 
         scale = torch.as_tensor(disturbance_scale, dtype=torch.float64)
         if scale.dim() == 0:
@@ -240,8 +452,30 @@ class MujocoLoop:
         lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
         hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._ctrl_lo, self._ctrl_hi = lo, hi
-        self._split = model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+
+        missing = self._rollout_unsupported()
+        if stepper == "rollout" and missing:
+            raise ConfigurationError(f"`stepper`='rollout' is not available: {missing}")
+        if stepper == "auto":
+            fast = not missing and self.n_envs >= ROLLOUT_MIN_ENVS
+            stepper = "rollout" if fast else "loop"
+        self.stepper = stepper
         self.data = [mujoco.MjData(model) for _ in range(self.n_envs)]
+
+    def _rollout_unsupported(self) -> str | None:
+        """Why the rollout stepper cannot run this robot (``None``: it can)."""
+        needs = []
+        if bool((self.disturbance_scale != 0).any()) and not callable(
+            getattr(self.robot, "bias", None)
+        ):
+            needs.append("a batched `robot.bias(q, qd)` for the disturbance")
+        if self._site_id >= 0 and not callable(
+            getattr(self.robot, "ee_position", None)
+        ):
+            needs.append("a batched `robot.ee_position(q)` for the end effector")
+        if self.model.nplugin > 0:
+            needs.append("a model without plugins (they may read MuJoCo's clock)")
+        return "; ".join(f"it needs {n}" for n in needs) or None
 
     # ------------------------------------------------------------------ helpers
     def _initial(self, value, name: str, default: np.ndarray) -> np.ndarray:
@@ -362,8 +596,6 @@ class MujocoLoop:
         q_init = self._initial(q0, "q0", self._default_q0())
         qd_init = self._initial(qd0, "qd0", np.zeros(nq))
 
-        m, data = self.model, self.data
-        split, site = self._split, self._site_id
         neg_scale = (-self.disturbance_scale).numpy().copy()
         disturb = bool(np.any(neg_scale != 0.0))
         lo, hi = self._ctrl_lo, self._ctrl_hi
@@ -372,22 +604,12 @@ class MujocoLoop:
         EE = np.zeros((n_steps + 1, N, 3))
         U_cmd = np.zeros((n_steps, N, nu))
         U_app = np.zeros((n_steps, N, nu))
-        W = np.zeros((N, int(mujoco.mjtWarning.mjNWARNING)), dtype=np.int64)
         extras_log: dict[str, np.ndarray] | None = None
         diverged = np.zeros(N, dtype=bool)
         diverged_step = np.full(N, -1, dtype=np.int64)
 
-        for i, d in enumerate(data):
-            mujoco.mj_resetData(m, d)
-            d.qpos[:] = q_init[i]
-            d.qvel[:] = qd_init[i]
-            # Position/velocity stages at x_0: site_xpos and qfrc_bias of x_0.
-            mujoco.mj_step1(m, d) if split else mujoco.mj_forward(m, d)
-            mujoco.mj_getState(m, d, X[0, i], _STATE_SPEC)
-            if site >= 0:
-                EE[0, i] = d.site_xpos[site]
-            W[i] = d.warning.number
-        W_seen = W[:, _BAD_WARNINGS].copy()
+        stepper = (_RolloutStepper if self.stepper == "rollout" else _LoopStepper)(self)
+        stepper.start(q_init, qd_init, X[0], EE[0])
         alive = list(range(N))
 
         def freeze(envs, k: int) -> None:
@@ -409,38 +631,22 @@ class MujocoLoop:
                     if extras_log is None:
                         extras_log = self._alloc_extras(extras, n_steps)
                     self._log_extras(extras_log, extras, k)
-                # NaN/inf propagate into the sum (a cheap first test).
-                if not math.isfinite(u_np.sum()):
-                    bad = ~np.isfinite(u_np).all(axis=1) & ~diverged
+                # NaN, inf and |u| > mjMAXVAL (MuJoCo would zero ctrl and warn):
+                # the environment stops here. NaN fails the comparison too.
+                if not np.abs(u_np).max() <= _MAXVAL:
+                    bad = ~(np.abs(u_np) <= _MAXVAL).all(axis=1) & ~diverged
                     freeze(np.flatnonzero(bad), k)
                 np.minimum(np.maximum(u_np, lo, out=U_app[k]), hi, out=U_app[k])
 
                 X_next, EE_next = X[k + 1], EE[k + 1]
-                for i in alive:
-                    d = data[i]
-                    d.ctrl[:] = u_np[i]
-                    if disturb:
-                        # qfrc_bias is that of x_k (mj_step1 ran at x_k).
-                        np.multiply(d.qfrc_bias, neg_scale[i], out=d.qfrc_applied)
-                    if split:
-                        mujoco.mj_step2(m, d)
-                        mujoco.mj_step1(m, d)
-                    else:
-                        mujoco.mj_step(m, d)
-                        mujoco.mj_forward(m, d)
-                    mujoco.mj_getState(m, d, X_next[i], _STATE_SPEC)
-                    if site >= 0:
-                        EE_next[i] = d.site_xpos[site]
-                    W[i] = d.warning.number
-
-                # MuJoCo counts a warning and resets the data (or zeroes ctrl)
-                # when a value is bad; a non-finite state should never get here.
-                W_now = W[:, _BAD_WARNINGS]
-                warned = (W_now != W_seen).any(axis=1)
-                if warned.any() or not math.isfinite(X_next.sum()):
-                    bad = (warned | ~np.isfinite(X_next).all(axis=1)) & ~diverged
-                    freeze(np.flatnonzero(bad), k)
-                    W_seen = W_now.copy()
+                if alive:
+                    bad = stepper.step(
+                        alive, u_np, neg_scale, disturb, X[k], X_next, EE_next
+                    )
+                    rows = np.asarray(alive)
+                    bad |= ~np.isfinite(X_next[rows]).all(axis=1)
+                    if bad.any():
+                        freeze(rows[bad], k)
                 if len(alive) < N:
                     X_next[diverged] = X[k, diverged]
                     EE_next[diverged] = EE[k, diverged]
@@ -450,6 +656,7 @@ class MujocoLoop:
             bar.update(n_steps - bar.n)
         finally:
             bar.close()
+            stepper.finish()
 
         if diverged.any():
             warnings.warn(
@@ -479,4 +686,5 @@ class MujocoLoop:
             final_qd=X_t[-1, :, nq:].clone(),
             dt=self.dt,
             disturbance_scale=self.disturbance_scale.clone(),
+            stepper=self.stepper,
         )
