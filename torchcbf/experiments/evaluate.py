@@ -597,7 +597,9 @@ class EvaluationController:
             self._stop(torch.nonzero(~finite).flatten(), 1)
         rows = torch.nonzero(self.fault == 0).flatten()
         if rows.numel():
-            xr = x[rows]
+            # every environment live: the very tensor the loop holds, so the
+            # nominal, the filter and the loop's disturbance share one pass
+            xr = x if rows.numel() == n else x[rows]
             mu = self._gp_mean(xr, rows)
             self.mean.value = mu
             u_nom = self.nominal(t, xr)

@@ -246,6 +246,9 @@ class _RolloutStepper:
         self.models = [m] * loop.n_envs
         self.threads = loop.threads
         self.thread_data = [mujoco.MjData(m) for _ in range(self.threads)]
+        self.seen: torch.Tensor | None = (
+            None  # the state tensor given to the controller
+        )
 
     def start(self, q_init, qd_init, X0, EE0) -> None:
         loop, m = self.loop, self.loop.model
@@ -271,6 +274,23 @@ class _RolloutStepper:
         ee = self.loop.robot.ee_position(torch.from_numpy(q))
         return ee.detach().cpu().numpy()
 
+    def _bias(self, X_k: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """``C q' + G`` at the live states. With every environment live and the
+        controller's state tensor untouched, a robot with ``second_order_terms``
+        (the Panda) returns the pass the controller already made at that tensor."""
+        loop, nq = self.loop, self.loop.nq
+        seen, self.seen = self.seen, None
+        terms = getattr(loop.robot, "second_order_terms", None)
+        if (
+            terms is not None
+            and seen is not None
+            and seen._version == 0
+            and idx.size == loop.n_envs
+        ):
+            return terms(seen, validate=False).bias.detach().cpu().numpy()
+        x = torch.from_numpy(X_k[idx])
+        return loop.robot.bias(x[:, :nq], x[:, nq:]).detach().cpu().numpy()
+
     def step(self, alive, u, neg_scale, disturb, X_k, X_next, EE_next) -> np.ndarray:
         loop = self.loop
         nq, nu, nv = loop.nq, loop.nu, loop.model.nv
@@ -279,8 +299,7 @@ class _RolloutStepper:
         control = np.zeros((n, 1, nu + nv))
         control[:, 0, :nu] = u[idx]
         if disturb:
-            x = torch.from_numpy(X_k[idx])
-            bias = loop.robot.bias(x[:, :nq], x[:, nq:]).detach().cpu().numpy()
+            bias = self._bias(X_k, idx)
             np.multiply(bias, neg_scale[idx, None], out=control[:, 0, nu:])
         self.last_control[idx] = control[:, 0]
         state0 = self.S[idx]
@@ -621,7 +640,9 @@ class MujocoLoop:
         bar = tqdm(total=n_steps, disable=not progress, desc="sim", leave=False)
         try:
             for k in range(n_steps):
-                out = controller(k * self.dt, torch.from_numpy(X[k].copy()))
+                x_seen = torch.from_numpy(X[k].copy())
+                out = controller(k * self.dt, x_seen)
+                stepper.seen = x_seen
                 u, extras = self._split_output(out)
                 if k == 0 or self.validate:
                     self._check_u(u)
