@@ -197,10 +197,14 @@ def disturbance_targets(
         check_finite(t, name)
     system.ensure_validated(x[:1])
     with torch.no_grad():
-        residual = (xn - x) / dt - system.f(x).to(x.dtype)
-        residual = residual - (system.g(x).to(x.dtype) @ u.unsqueeze(-1)).squeeze(-1)
-        Dx = system.D(x).to(x.dtype)
-        y = (torch.linalg.pinv(Dx) @ residual.unsqueeze(-1)).squeeze(-1)
+        # f + g u through the system's own dynamics (one solve for the Panda)
+        residual = (xn - x) / dt - system.dynamics(x, u).to(x.dtype)
+        nq = _second_order_rows(system, x)
+        if nq is not None:  # D = [0; I]: D⁺ takes the lower rows
+            y = residual[..., nq:].clone()
+        else:
+            Dx = system.D(x).to(x.dtype)
+            y = (torch.linalg.pinv(Dx) @ residual.unsqueeze(-1)).squeeze(-1)
         if add_noise and nb > 0:
             gen = torch.Generator(device="cpu").manual_seed(seed)
             v = torch.rand(y.shape, generator=gen, dtype=y.dtype).to(y.device)
@@ -213,6 +217,20 @@ def disturbance_targets(
         "noise_added": bool(add_noise and nb > 0),
     }
     return DisturbanceDataset(x.detach().clone(), y, nb, meta)
+
+
+def _second_order_rows(system, x: torch.Tensor) -> int | None:
+    """``nq`` when ``system`` declares ``second_order`` and ``D(x) = [0; I_nq]``
+    holds exactly at every state, else ``None`` (then ``D⁺`` by pinv)."""
+    nq = getattr(system, "nq", None)
+    if not getattr(system, "second_order", False) or not isinstance(nq, int):
+        return None
+    Dx = system.D(x)
+    eye = torch.eye(nq, dtype=Dx.dtype, device=Dx.device)
+    ref = torch.cat([torch.zeros_like(eye), eye], -2)
+    if Dx.shape[-2:] != ref.shape or not bool((Dx == ref).all()):
+        return None
+    return nq
 
 
 def farthest_point_indices(x: torch.Tensor, M: int, *, seed: int = 0) -> torch.Tensor:
