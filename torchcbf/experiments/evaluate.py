@@ -622,9 +622,11 @@ class EvaluationController:
                 cbf.h.center = self.center[rj]
                 cbf.eta_bar = self.eta_bar[rj]
                 self.live[j] = rj
-            self.mean.value = mu[sel]
+            whole = bool(sel.all())  # one method on every live row: no copies,
+            # so the filter reuses the nominal's kinematics pass on xr
+            self.mean.value = mu if whole else mu[sel]
             start = time.perf_counter()
-            ur, info = filt(xr[sel], u_nom[sel])
+            ur, info = filt(xr, u_nom) if whole else filt(xr[sel], u_nom[sel])
             self.filter_seconds += time.perf_counter() - start
             u[rj] = ur
             extras["feasible"][rj] = info.feasible.to(torch.float64)
