@@ -198,7 +198,14 @@ def disturbance_targets(
     system.ensure_validated(x[:1])
     with torch.no_grad():
         # f + g u through the system's own dynamics (one solve for the Panda)
-        residual = (xn - x) / dt - system.dynamics(x, u).to(x.dtype)
+        # in chunks: the same numbers, but cache-sized batches run 2-3x faster
+        xdot = torch.cat(
+            [
+                system.dynamics(xc, uc).to(x.dtype)
+                for xc, uc in zip(x.split(_CHUNK), u.split(_CHUNK), strict=True)
+            ]
+        )
+        residual = (xn - x) / dt - xdot
         nq = _second_order_rows(system, x)
         if nq is not None:  # D = [0; I]: D⁺ takes the lower rows
             y = residual[..., nq:].clone()
@@ -217,6 +224,9 @@ def disturbance_targets(
         "noise_added": bool(add_noise and nb > 0),
     }
     return DisturbanceDataset(x.detach().clone(), y, nb, meta)
+
+
+_CHUNK = 8192  # states per dynamics call in disturbance_targets
 
 
 def _second_order_rows(system, x: torch.Tensor) -> int | None:
