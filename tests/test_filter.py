@@ -9,7 +9,12 @@ import torch
 from helpers import assert_close
 from torch import nn
 
-from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
+from torchcbf.errors import (
+    ConfigurationError,
+    InfeasibleQPWarning,
+    NonFiniteError,
+    ShapeError,
+)
 from torchcbf.filter import FilterInfo, SafetyFilter
 
 f64 = torch.float64
@@ -138,3 +143,86 @@ def test_filter_batch_shape_and_validation():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         filt(x, u_nom)  # feasible: no warning
+
+
+class FixedRows(nn.Module):
+    """Rows that do not depend on ``x``: ``A u ≥ b`` as given."""
+
+    def __init__(self, A, b):
+        super().__init__()
+        self.A, self.b = A, b
+
+    def constraints(self, x):
+        return self.A, self.b, {}
+
+
+def _one_row_problems(B, seed):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(B, 1, 7, generator=g, dtype=f64)
+    A = A * (torch.rand(B, 1, 7, generator=g) > 0.2)
+    u_nom = 6 * torch.rand(B, 7, generator=g, dtype=f64) - 3
+    b = (A @ u_nom.unsqueeze(-1)).squeeze(-1) + 4 * torch.randn(B, 1, generator=g)
+    return torch.zeros(B, 14, dtype=f64), u_nom, A, b
+
+
+def test_filter_one_row_equals_general_solve():
+    from torchcbf.qp.solve import solve_cbf_qp_with_report
+
+    x, u_nom, A, b = _one_row_problems(300, 3)
+    lim = torch.tensor([2.0, 2, 2, 2, 1, 1, 1], dtype=f64)
+    filt = SafetyFilter([FixedRows(A, b)], u_min=-lim, u_max=lim, warn_infeasible=False)
+    u, info = filt(x, u_nom)
+    ref, _ = solve_cbf_qp_with_report(u_nom, A, b, -lim, lim, one_row=False)
+    assert_close(u, ref.u)
+    assert_close(info.slack, ref.slack)
+    assert torch.equal(info.feasible, ref.feasible)
+    assert 20 < int((~info.feasible).sum()) < 280
+    gap = (A @ ref.u.unsqueeze(-1)).squeeze(-1) - b
+    assert torch.equal(info.active, gap <= 1e-7 * (1.0 + b.abs()))
+    assert info.A is A and info.b is b  # one module: its rows, not a copy
+    # float32 nominal: bounds rounded to float32 first, as before
+    u32, info32 = filt(x, u_nom.float())
+    ref32, _ = solve_cbf_qp_with_report(
+        u_nom.float(), A, b, -lim.float(), lim.float(), one_row=False
+    )
+    assert u32.dtype == ref32.u.dtype
+    assert_close(u32, ref32.u)
+
+
+def test_filter_sees_changed_bounds():
+    x, u_nom, A, b = _one_row_problems(50, 4)
+    filt = SafetyFilter([FixedRows(A, b)], u_min=-3.0, u_max=3.0, warn_infeasible=False)
+    filt(x, u_nom)
+    with torch.no_grad():
+        filt.u_max.fill_(0.5)  # in place: the prepared box is rebuilt
+    fresh = SafetyFilter(
+        [FixedRows(A, b)], u_min=-3.0, u_max=0.5, warn_infeasible=False
+    )
+    assert torch.equal(filt(x, u_nom)[0], fresh(x, u_nom)[0])
+    filt.u_min = torch.tensor(-0.25, dtype=f64)  # replaced
+    fresh = SafetyFilter(
+        [FixedRows(A, b)], u_min=-0.25, u_max=0.5, warn_infeasible=False
+    )
+    assert torch.equal(filt(x, u_nom)[0], fresh(x, u_nom)[0])
+    with torch.no_grad():
+        filt.u_min.fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="`u_min`"):
+        filt(x, u_nom)
+    with torch.no_grad():
+        filt.u_min.fill_(1.0)
+    with pytest.raises(ConfigurationError, match="u_min"):
+        filt(x, u_nom)
+
+
+def test_filter_nonfinite_rows_and_nominal():
+    x, u_nom, A, b = _one_row_problems(4, 5)
+    bad_A = A.clone()
+    bad_A[2, 0, 1] = float("inf")
+    filt = SafetyFilter([FixedRows(bad_A, b)], u_min=-3.0, u_max=3.0)
+    with pytest.raises(NonFiniteError, match="`A`"):
+        filt(x, u_nom)
+    filt = SafetyFilter([FixedRows(A, b)], u_min=-3.0, u_max=3.0)
+    u_bad = u_nom.clone()
+    u_bad[1, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match="`u_nom`"):
+        filt(x, u_bad)

@@ -16,7 +16,7 @@ from torch import nn
 
 from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
-from torchcbf.qp.solve import BACKENDS, solve_cbf_qp
+from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
 
 ACTIVE_TOL = 1e-7  # a row counts as active when A u − b ≤ ACTIVE_TOL (1 + |b|)
 
@@ -29,8 +29,9 @@ class FilterInfo:
         feasible: `...` bool, whether the hard QP had a feasible point.
         slack: `...` largest row slack of the relaxed problem (0 if feasible).
         active: `... x rows` bool, rows met with equality (within tolerance).
-        A: `... x rows x s` the stacked rows.
-        b: `... x rows` the stacked right-hand sides.
+        A: `... x rows x s` the stacked rows (a single constraint's own
+            tensor when it needs no broadcasting).
+        b: `... x rows` the stacked right-hand sides (likewise).
         diag: one diagnostics dict per constraint (e.g. ``psi``, ``h_star``).
     """
 
@@ -54,6 +55,10 @@ class SafetyFilter(nn.Module):
         slack_penalty: ``ρ`` of the relaxed problem used when infeasible.
         warn_infeasible: issue an :class:`InfeasibleQPWarning` when some
             element is infeasible.
+
+    The bounds are prepared for the solver once per nominal dtype and reused
+    until a bound buffer is replaced or modified in place; the rows and the
+    nominal input are checked (shapes, finiteness) on every call.
 
     Raises:
         ConfigurationError: no constraint, unknown backend, ``u_min > u_max``.
@@ -101,6 +106,25 @@ class SafetyFilter(nn.Module):
         self.backend = backend
         self.slack_penalty = check_positive(slack_penalty, "slack_penalty")
         self.warn_infeasible = warn_infeasible
+        self._box_cache = None
+
+    def _bounds(self, dtype: torch.dtype, s: int):
+        """``(u_min, u_max, box)`` in ``dtype``, rebuilt when a buffer changes.
+
+        The buffers are rounded to ``dtype`` first, as the nominal input; the
+        :func:`~torchcbf.qp.solve.make_box` is kept until a buffer is replaced
+        (``.to()``, assignment) or modified in place (its version counter).
+        """
+        lo, hi = self.u_min, self.u_max
+        key = (lo._version, hi._version, dtype, s)
+        cached = self._box_cache
+        if cached is not None and cached[0] is lo and cached[1] is hi:
+            if cached[2] == key:
+                return cached[3]
+        lo_d, hi_d = lo.to(dtype), hi.to(dtype)
+        bounds = (lo_d, hi_d, make_box(lo_d, hi_d, s, lo.device))
+        self._box_cache = (lo, hi, key, bounds)
+        return bounds
 
     def rows(self, x: torch.Tensor):
         """Stacked rows ``(A `... x rows x s`, b `... x rows`, diags)`` at ``x``."""
@@ -110,6 +134,9 @@ class SafetyFilter(nn.Module):
             As.append(A)
             bs.append(b)
             diags.append(diag)
+        batch = x.shape[:-1]
+        if len(As) == 1 and A.shape[:-2] == batch and b.shape[:-1] == batch:
+            return A, b, diags  # nothing to stack or expand: no copy
         batch = torch.broadcast_shapes(*(A.shape[:-2] for A in As), x.shape[:-1])
         s = As[0].shape[-1]
         for k, A in enumerate(As):
@@ -144,14 +171,18 @@ class SafetyFilter(nn.Module):
                 f"expected `u_nom` of shape {(*x.shape[:-1], s)}, "
                 f"got {tuple(u_nom.shape)}"
             )
-        lo = self.u_min.to(u_nom.dtype)
-        hi = self.u_max.to(u_nom.dtype)
-        sol = solve_cbf_qp(
-            u_nom, A, b, lo, hi, backend=self.backend, slack_penalty=self.slack_penalty
+        lo, hi, box = self._bounds(u_nom.dtype, s)
+        sol, active = solve_in_box(
+            u_nom,
+            A,
+            b,
+            lo,
+            hi,
+            box,
+            backend=self.backend,
+            slack_penalty=self.slack_penalty,
+            active_tol=ACTIVE_TOL,
         )
-        with torch.no_grad():
-            gap = (A @ sol.u.unsqueeze(-1)).squeeze(-1) - b
-            active = gap <= ACTIVE_TOL * (1.0 + b.abs())
         if self.warn_infeasible and not bool(sol.feasible.all()):
             n_bad = int((~sol.feasible).sum())
             worst = float(sol.slack.detach().max())

@@ -5,10 +5,16 @@ relaxed problem ``min ‖u − u_nom‖² + ρ‖σ‖²  s.t.  A u ≥ b − σ
 hard) is solved instead and reported as ``feasible=False`` with
 ``slack = maxᵢ σᵢ``. Infeasibility is returned, not warned about: the caller
 (e.g. :class:`~torchcbf.SafetyFilter`) decides how loud to be.
+
+One row with the exact backend (a single CBF and the input limits, the common
+case) takes :func:`~torchcbf.qp.one_row.solve_one_row`, a fixed handful of tensor
+ops on the broadcast inputs; everything else the general path (flatten, screen
+the inactive elements, backend on the rest).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -18,10 +24,12 @@ from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.qp import _common as C
 from torchcbf.qp.exact import solve_exact
+from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.qpth_backend import solve_qpth
 
 BACKENDS = ("auto", "exact", "qpth")
 EXACT_MAX_ROWS = 3  # "auto" uses the exact solver up to this many rows
+_F64 = torch.float64
 
 
 class QPSolution(NamedTuple):
@@ -51,6 +59,64 @@ class SolveReport:
     reliable: torch.Tensor
     n_active: int
     stats: dict = field(default_factory=dict)
+
+
+class Box(NamedTuple):
+    """Input bounds prepared once for the solvers (float64, ``lb ≤ ub`` checked).
+
+    ``lb``, ``ub`` `... x s`; ``lohi`` `... x 2 x s` (``lb`` over ``ub``);
+    ``lb_row``, ``ub_row`` `... x 1 x s`; ``absmax`` ``max |bound|`` `... x 1`
+    (a float for float bounds, whose tensors are `1` wide and broadcast).
+    Finiteness is left to the solve's own check. ``batch`` is the bounds' batch
+    shape.
+    """
+
+    lb: torch.Tensor
+    ub: torch.Tensor
+    lohi: torch.Tensor
+    lb_row: torch.Tensor
+    ub_row: torch.Tensor
+    absmax: torch.Tensor | float
+    batch: tuple
+
+
+def make_box(u_min, u_max, s: int, device) -> Box | None:
+    """A :class:`Box` from ``u_min``, ``u_max`` (floats or `... x s` tensors).
+
+    Returns None where the bounds are not plainly valid (wrong type or shape,
+    ``u_min > u_max``, NaN); the general path then raises the precise error.
+    """
+    if isinstance(u_min, (int, float)) and isinstance(u_max, (int, float)):
+        lo, hi = float(u_min), float(u_max)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            return None
+        lohi = torch.tensor([[lo], [hi]], dtype=_F64, device=device)
+        absmax = max(abs(lo), abs(hi))
+        lb, ub = lohi[0], lohi[1]
+        return Box(lb, ub, lohi, lb, ub, absmax, ())
+    bounds = []
+    for t in (u_min, u_max):
+        if isinstance(t, (int, float)):
+            t = torch.tensor(float(t), dtype=_F64, device=device)
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+            return None
+        if t.dim() == 0:
+            t = t.expand(s)
+        if t.shape[-1] != s:
+            return None
+        bounds.append(t if t.dtype == _F64 else t.to(_F64))
+    lb, ub = bounds
+    if lb.shape != ub.shape:
+        try:
+            lb, ub = torch.broadcast_tensors(lb, ub)
+        except RuntimeError:
+            return None
+    if not bool((lb <= ub).all()):
+        return None
+    lohi = torch.stack((lb, ub), -2)
+    absmax = torch.linalg.vector_norm(lohi, math.inf, dim=(-2, -1)).unsqueeze(-1)
+    lb_row, ub_row = lb.unsqueeze(-2), ub.unsqueeze(-2)
+    return Box(lb, ub, lohi, lb_row, ub_row, absmax, lb.shape[:-1])
 
 
 def _bound(value, name: str, s: int, ref: torch.Tensor) -> torch.Tensor:
@@ -141,16 +207,134 @@ def solve_cbf_qp(
         NonFiniteError: an argument holds NaN or inf.
         ConfigurationError: ``u_min > u_max``, unknown ``backend``, ``ρ ≤ 0``.
     """
-    sol, _ = solve_cbf_qp_with_report(
-        u_nom, A, b, u_min, u_max, backend=backend, slack_penalty=slack_penalty
-    )
-    return sol
+    return _solve(u_nom, A, b, u_min, u_max, None, backend, slack_penalty)[0]
 
 
 def solve_cbf_qp_with_report(
-    u_nom, A, b, u_min, u_max, *, backend="auto", slack_penalty=1e6
+    u_nom, A, b, u_min, u_max, *, backend="auto", slack_penalty=1e6, one_row=True
 ) -> tuple[QPSolution, SolveReport]:
-    """:func:`solve_cbf_qp` plus a :class:`SolveReport` of what the backend did."""
+    """:func:`solve_cbf_qp` plus a :class:`SolveReport` of what the backend did.
+
+    ``one_row=False`` sends one-row problems down the general path too (the
+    reference the one-row solver is tested against).
+    """
+    sol, _, report = _solve(
+        u_nom, A, b, u_min, u_max, None, backend, slack_penalty, True, one_row
+    )
+    return sol, report
+
+
+def solve_in_box(
+    u_nom: torch.Tensor,
+    A: torch.Tensor,
+    b: torch.Tensor,
+    u_min: float | torch.Tensor,
+    u_max: float | torch.Tensor,
+    box: Box | None,
+    *,
+    backend: str = "auto",
+    slack_penalty: float = 1e6,
+    active_tol: float = 1e-7,
+) -> tuple[QPSolution, torch.Tensor]:
+    """:func:`solve_cbf_qp` with the bounds prepared once (``make_box``).
+
+    For callers that solve many times in the same box (the filter); ``box`` is
+    ``make_box(u_min, u_max, ...)`` or None. Also returns which rows are active,
+    ``A u − b ≤ active_tol (1 + |b|)``, `... x r` bool.
+    """
+    sol, res, _ = _solve(u_nom, A, b, u_min, u_max, box, backend, slack_penalty)
+    with torch.no_grad():
+        # one row: where the row cuts the clipped nominal it is met (A u − b is
+        # 0, or −σ relaxed), elsewhere u is that clipped nominal
+        gap = (
+            (A @ sol.u.unsqueeze(-1)).squeeze(-1) if res is None else res.value[..., :1]
+        )
+        gap = gap - b
+        active = torch.add(gap, b.abs(), alpha=-active_tol) <= active_tol
+    return sol, active
+
+
+def _one_row_case(u_nom, A, b, backend) -> bool:
+    """Whether the call is one row with the exact backend (shapes, types only)."""
+    return (
+        (backend == "exact" or backend == "auto")
+        and isinstance(u_nom, torch.Tensor)
+        and isinstance(A, torch.Tensor)
+        and isinstance(b, torch.Tensor)
+        and u_nom.dim() >= 1
+        and A.dim() >= 2
+        and b.dim() >= 1
+        and A.shape[-2] == 1
+        and b.shape[-1] == 1
+        and A.shape[-1] == u_nom.shape[-1] > 0
+        and u_nom.is_floating_point()
+        and A.is_floating_point()
+        and b.is_floating_point()
+    )
+
+
+def _broadcasts(*shapes) -> bool:
+    """Whether batch shapes broadcast (without a call when they are all equal)."""
+    if len({sh for sh in shapes if sh}) <= 1:
+        return True
+    try:
+        torch.broadcast_shapes(*shapes)
+    except RuntimeError:
+        return False
+    return True
+
+
+def _solve(
+    u_nom, A, b, u_min, u_max, box, backend, slack_penalty, report=False, one_row=True
+):
+    """Dispatch: the one-row solver where it applies and passes its checks."""
+    if one_row and _one_row_case(u_nom, A, b, backend):
+        rho = float(slack_penalty)
+        if box is None:
+            box = make_box(u_min, u_max, u_nom.shape[-1], u_nom.device)
+        if (
+            0.0 < rho < math.inf
+            and box is not None
+            and _broadcasts(u_nom.shape[:-1], A.shape[:-2], b.shape[:-1], box.batch)
+        ):
+            out = _solve_one_row(u_nom, A, b, box, rho, report)
+            if out is not None:
+                return out
+    return _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty)
+
+
+def _solve_one_row(u_nom, A, b, box, rho, report):
+    """The one-row solver; None when its fused input check fails."""
+    out_dtype = u_nom.dtype
+    if A.dtype != out_dtype or b.dtype != out_dtype:
+        out_dtype = torch.promote_types(
+            torch.promote_types(out_dtype, A.dtype), b.dtype
+        )
+    un = u_nom if u_nom.dtype == _F64 else u_nom.to(_F64)
+    An = A if A.dtype == _F64 else A.to(_F64)
+    bn = b if b.dtype == _F64 else b.to(_F64)
+    res = solve_one_row(un, An, bn, box, rho)
+    # NaN / inf in any input reaches `check`; then the general path validates
+    # (and raises the precise error) or, after a mere overflow, solves
+    if not math.isfinite(res.check.sum()):
+        return None
+    u, slack = res.u, res.slack.squeeze(-1)
+    if out_dtype != _F64:
+        u, slack = u.to(out_dtype), slack.to(out_dtype)
+    sol = QPSolution(u, res.feasible.squeeze(-1), slack)
+    rep = None
+    if report:
+        reliable = certify_one_row(res, un, An, bn, box)
+        n_active = int(res.active.sum())
+        stats = {"n": n_active, "n_infeasible": int((~res.feasible).sum())}
+        stats |= {"n_uncertified": 0, "n_to_qpth": 0}
+        stats["n_unreliable"] = int((~reliable).sum())
+        rep = SolveReport("exact", reliable, n_active, stats if n_active else {})
+    return sol, res, rep
+
+
+def _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty):
+    """Flatten, screen the inactive elements, solve the rest with the backend."""
     batch, s, r, lb, ub = _validate(u_nom, A, b, u_min, u_max, backend, slack_penalty)
     out_dtype = torch.promote_types(torch.promote_types(u_nom.dtype, A.dtype), b.dtype)
     f64 = torch.float64
@@ -191,5 +375,5 @@ def solve_cbf_qp_with_report(
         feasible.reshape(batch),
         slack.reshape(batch).to(out_dtype),
     )
-    report = SolveReport(used, reliable.reshape(batch), int(act.numel()), stats)
-    return sol, report
+    rep = SolveReport(used, reliable.reshape(batch), int(act.numel()), stats)
+    return sol, None, rep
