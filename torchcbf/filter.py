@@ -126,6 +126,19 @@ class SafetyFilter(nn.Module):
         self._box_cache = (lo, hi, key, bounds)
         return bounds
 
+    def compile(self, **options) -> SafetyFilter:
+        """``torch.compile`` the no-grad hot path of every constraint that has
+        one (:meth:`~torchcbf.barriers.ConstraintMethod.compile`); the QP stays
+        eager. See there for what is compiled and what it costs.
+
+        Returns:
+            ``self``.
+        """
+        for c in self.constraint_modules:
+            if callable(getattr(c, "compile", None)):
+                c.compile(**options)
+        return self
+
     def rows(self, x: torch.Tensor):
         """Stacked rows ``(A `... x rows x s`, b `... x rows`, diags)`` at ``x``."""
         As, bs, diags = [], [], []

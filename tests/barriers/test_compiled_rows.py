@@ -62,3 +62,28 @@ def test_compiled_rows_equal_eager(panda):
     with pytest.raises(ConfigurationError, match="`epsilon`"):
         with torch.no_grad():
             rising.constraints(x.clone())
+
+
+def test_compiled_filter_equals_eager(panda):
+    from torchcbf.filter import SafetyFilter
+
+    x = random_panda_states(panda, 4, seed=22)
+    lim = panda.torque_limits
+    u_nom = 0.5 * lim * torch.linspace(-1.0, 1.0, 7, dtype=torch.float64)
+    u_nom = u_nom.expand(4, 7)
+
+    def make():
+        cbf = tb.GPPHOCBF(
+            _barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA
+        )
+        return SafetyFilter([cbf], u_min=-lim, u_max=lim)
+
+    eager, comp = make(), make()
+    assert comp.compile(dynamic=False) is comp
+    for f in (eager, comp):
+        f(x[:1], u_nom[:1])  # validated first calls (eager)
+    with torch.no_grad():
+        u0, i0 = eager(x.clone(), u_nom)
+        u1, i1 = comp(x.clone(), u_nom)
+    assert_close(u1, u0, "tight")
+    assert torch.equal(i1.feasible, i0.feasible)
