@@ -106,6 +106,31 @@ def test_targets_exact_for_an_euler_step():
     assert_close(data.y, delta(x), 1e-9)
 
 
+def test_targets_second_order_shortcut_equals_pinv():
+    """A declared second-order system with D = [0; I] takes the lower rows (and
+    chunked dynamics); the result equals the general D⁺ formula."""
+
+    class Declared(DoubleIntegrator):
+        second_order = True
+        nq = 2
+
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(20000, 4, generator=gen, dtype=F64)  # > one chunk
+    u = torch.randn(20000, 2, generator=gen, dtype=F64)
+    xn = x + DT * torch.randn(20000, 4, generator=gen, dtype=F64)
+    fast = disturbance_targets(x, u, xn, DT, Declared(), noise_bound=0.0)
+    system = DoubleIntegrator()
+    residual = (xn - x) / DT - system.f(x) - (system.g(x) @ u[..., None])[..., 0]
+    ref = (torch.linalg.pinv(system.D(x)) @ residual[..., None])[..., 0]
+    assert_close(fast.y, ref, 1e-10, rel=True)
+    assert_close(
+        disturbance_targets(x, u, xn, DT, system, noise_bound=0.0).y,
+        ref,
+        1e-10,
+        rel=True,
+    )
+
+
 def test_targets_bad_inputs():
     system = DoubleIntegrator()
     x, u = torch.zeros(5, 4, dtype=F64), torch.zeros(5, 2, dtype=F64)
