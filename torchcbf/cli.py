@@ -99,8 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes",
         type=_positive_int,
         default=1000,
-        help="episodes per method (default 1000; about 2-3 min per method on 2 cores, "
-        "plus about 1.5 min of GP fits and, once, 2.7 min of GP data collection)",
+        help="episodes per method (default 1000; about 1.5 min per method on 2 cores, "
+        "plus about 40 s of GP fits and, once, 2.5 min of GP data collection)",
     )
     ev.add_argument(
         "--methods",

@@ -847,18 +847,15 @@ def run_evaluation(
     """Monte-Carlo evaluation; writes ``evaluation.json`` and ``min_h.png``.
 
     Cost, measured on the 2-core development machine (one torch thread, the
-    CLI's setting), default settings: the ``G = 4`` data collections ≈ 2.7
-    min, once (each group's transitions are cached in ``out_dir`` as
-    ``gp_transitions_<hash>.pt``, ≈ 80 MB each, and reused while everything
-    they depend on, the horizon included, is unchanged); the four GP fits and
-    their ``η̄`` ≈ 1.5 min on every run. Then per method, at 1000 episodes,
-    ≈ 42–56 ms per 1 ms control step:
-    ≈ 13–18 ms MuJoCo side (rollout stepper: ≈ 2.5 ms of MuJoCo stepping, the
-    rest the torch bias and kinematics), ≈ 13–19 ms filter, the rest nominal
-    and GP mean. That is ≈ 2.1–2.8 min per method at the default 3 s horizon,
-    ≈ 10 min for the 4 default methods. At 64 episodes it is ≈ 6 ms per step,
-    16–20 s per method. Cost scales about linearly in ``episodes`` and
-    ``horizon``.
+    CLI's setting), default settings: the ``G = 4`` data collections and the
+    four GP fits with their ``η̄`` ≈ 3.1 min from scratch; the collections are
+    cached in ``out_dir`` as ``gp_transitions_<hash>.pt`` (≈ 80 MB each, reused
+    while everything they depend on, the horizon included, is unchanged), the
+    fits (≈ 40 s) run every time. Then per method, at 1000 episodes, ≈ 25–29 ms
+    per 1 ms control step (one shared kinematics pass for the nominal, the
+    filter and the disturbance; threaded MuJoCo rollout): 74–87 s per method at
+    the default 3 s horizon, ≈ 9 min in all from scratch, ≈ 6 min with cached
+    collections. Cost scales about linearly in ``episodes`` and ``horizon``.
 
     The JSON is rewritten after the GPs and after every method (``status``
     ``"running"``, then ``"complete"``; ``"interrupted"`` on Ctrl-C, keeping the
