@@ -74,6 +74,22 @@ def test_increasing_epsilon_raises():
         m.constraints(torch.tensor([[1.0, 1.0]], dtype=torch.float64))
 
 
+def test_never_increasing_epsilon_skips_only_a_needless_check():
+    """ExpEpsilon / BoundedExpEpsilon with λ ≥ 0 cannot fail the ∂γ/∂ψ < 1 check;
+    a learnable λ driven negative is checked again and raises."""
+    assert tb.ExpEpsilon(1.0, 3.0).never_increases()
+    assert tb.BoundedExpEpsilon(1.0, 3.0, 0.1).never_increases()
+    eps = tb.ExpEpsilon(1.0, 3.0, learnable=True)
+    m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps)
+    x = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
+    m.constraints(x)
+    with torch.no_grad():
+        eps.lam.fill_(-30.0)
+    assert not eps.never_increases()
+    with pytest.raises(ConfigurationError, match="epsilon"):
+        m.constraints(x)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -66,6 +66,12 @@ class Epsilon(nn.Module):
     def forward(self, psi: torch.Tensor) -> torch.Tensor:
         return self.value(psi)
 
+    def never_increases(self) -> bool:
+        """Whether ``dε/dψ ≤ 0`` everywhere for the current parameters (then the
+        shrink ``ψ − γ(ψ)`` is increasing and GP-P-HOCBF may skip its per-call
+        check); ``False`` when unknown."""
+        return False
+
     def _p(self, name: str, like: torch.Tensor) -> torch.Tensor:
         return getattr(self, name).to(dtype=like.dtype, device=like.device)
 
@@ -87,6 +93,9 @@ class ConstantEpsilon(Epsilon):
 
     def log_derivative(self, psi):
         return torch.zeros_like(psi)
+
+    def never_increases(self) -> bool:
+        return True
 
     def extra_repr(self) -> str:
         return f"eps={math.exp(float(self.log_eps0)):g}"
@@ -116,6 +125,9 @@ class ExpEpsilon(Epsilon):
 
     def log_derivative(self, psi):
         return (-self._p("lam", psi)).expand_as(psi)
+
+    def never_increases(self) -> bool:
+        return bool(self.lam.detach() >= 0)
 
     def extra_repr(self) -> str:
         return f"eps0={math.exp(float(self.log_eps0)):g}, lam={float(self.lam):g}"
@@ -164,6 +176,9 @@ class BoundedExpEpsilon(Epsilon):
         # ε'/ε = -λ (ε_0 - ε_min) e^{-λψ} / ε, in [-λ, 0]
         ratio = torch.exp(self._log_excess(psi) - self.log_value(psi))
         return -self._p("lam", psi) * ratio
+
+    def never_increases(self) -> bool:
+        return bool((self.lam.detach() >= 0) & (self.log_eps_min < self.log_eps0))
 
     def extra_repr(self) -> str:
         return (

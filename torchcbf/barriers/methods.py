@@ -436,7 +436,8 @@ class GPPHOCBF(ConstraintMethod):
         Reused while ``η̄`` and the gains are the same unchanged tensors and none
         of them requires grad (a hot-loop saving; learnable gains never cache).
         """
-        logs = [a.log_k for a in self.alphas[order:]]
+        alphas = tuple(self.alphas)[order:]  # slicing a ModuleList builds a new one
+        logs = [a.log_k for a in alphas]
         eta = self.eta_bar
         cacheable = not (
             torch.compiler.is_compiling()
@@ -454,7 +455,7 @@ class GPPHOCBF(ConstraintMethod):
         cache = self.__dict__.setdefault("_gain_cache", {})
         if cacheable and key in cache:
             return cache[key][1]
-        prod = torch.stack([a.k for a in self.alphas[order:]]).prod()
+        prod = torch.stack([a.k for a in alphas]).prod()
         out = (eta**2 / (4.0 * prod)).to(dtype=like.dtype, device=like.device)
         if cacheable:
             if len(cache) > 8:
@@ -465,6 +466,8 @@ class GPPHOCBF(ConstraintMethod):
 
     def _check_gamma(self, K, log_eps, dlog_eps, sink=None) -> None:
         # ∂γ/∂ψ = K ε r with r = d log ε/dψ; only r > 0 can reach 1
+        if sink is None and self.epsilon.never_increases():
+            return  # r ≤ 0 everywhere: nothing to check
         with torch.no_grad():
             r = dlog_eps.detach()
             pos = r > 0
