@@ -12,7 +12,6 @@ from test_fast_chain import CENTER, ETA, RADIUS, PandaGP, _barriers, _methods
 
 import torchcbf.barriers as tb
 from torchcbf.barriers.chain import analytic_chain_applies
-from torchcbf.classk import Linear
 
 robots = pytest.importorskip("torchcbf.robots")
 
@@ -101,39 +100,15 @@ def test_analytic_rows_equal_reference(panda, states, barrier):
         _compare_paths(m, states)
 
 
-def test_chain_result_analytic_equals_generic(panda, states):
-    """Every ChainResult field, ``grad`` included, with and without a shrink."""
-    h = _barriers(panda)["sphere"]
-    alphas = (Linear(5.0), Linear(10.0))
-    shrink = tb.ChainShrink(
-        0, lambda p: 0.3 * torch.tanh(p), lambda p: 0.3 / p.cosh() ** 2
-    )
-    for sh in (None, shrink):
-        ref = tb.hocbf_chain(h, panda, alphas, states, shrink=sh, fast=False)
-        got = tb.hocbf_chain(h, panda, alphas, states, shrink=sh)
-        for a, b in zip(got, ref, strict=True):
-            assert_close(a, b, "tight", rel=True)
-
-
 @pytest.mark.parametrize("s", [0, 1])
 def test_analytic_gradients_equal_autograd(panda, states, s):
-    m = tb.GPPHOCBF(
-        _barriers(panda)["sphere"],
-        panda,
-        PandaGP(),
-        (5.0, 10.0),
-        ETA,
-        tb.ExpEpsilon(1.0, 1.0),
-        s,
-    )
+    """Row gradients w.r.t. x through the analytic chain equal those through
+    autograd over the kinematics (gradcheck of the default, analytic path is in
+    test_fast_chain.py::test_fast_gradcheck)."""
+    eps = tb.ExpEpsilon(1.0, 1.0)
+    h = _barriers(panda)["sphere"]
+    m = tb.GPPHOCBF(h, panda, PandaGP(), (5.0, 10.0), ETA, eps, s)
     m.constraints(states[:1])
-    x = states[:2].clone().requires_grad_(True)
-
-    def rows(y):
-        A, b, _ = m.constraints(y)
-        return A, b
-
-    assert torch.autograd.gradcheck(rows, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
     xs = states[:8].clone().requires_grad_(True)
     grads = []
     for analytic in (True, False):

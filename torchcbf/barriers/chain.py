@@ -179,17 +179,29 @@ def _analytic_chain(h, system, alphas, x, shrink, disturbance, create_graph):
             F_h = alpha.derivative(star0) * (1.0 - g1) - g2 * hd
             a_qd = (1.0 - g1).unsqueeze(-1) * dh
             a_q = F_h.unsqueeze(-1) * dh + (1.0 - g1).unsqueeze(-1) * dhd
-        acc = terms.acc.to(x.dtype)
-        lie_f = (a_q * qd).sum(-1) + (a_qd * acc).sum(-1)
-        lie_g = _row_times(a_qd, terms.B.to(x.dtype))
-        a = torch.cat([a_q, a_qd], -1)
+        out = _second_order_result(
+            (psi0, psi1, star0, star1),
+            a_q,
+            a_qd,
+            qd,
+            terms.acc.to(x.dtype),
+            terms.B.to(x.dtype),
+            disturbance,
+        )
+    return out
+
+
+def _second_order_result(chain, a_q, a_qd, qd, acc, B, disturbance) -> ChainResult:
+    """The rows of ``ψ*_1`` for ``x = [q, q']``, ``f = [q'; acc]``, ``g = [0; B]``:
+    ``L_f = a_q·q' + a_q'·acc``, ``L_g = a_q' B``, ``a_D = a_q'``."""
+    psi0, psi1, star0, star1 = chain
     return ChainResult(
         torch.stack([psi0, psi1], -1),
         torch.stack([star0, star1], -1),
         star1,
-        a,
-        lie_f,
-        lie_g,
+        torch.cat([a_q, a_qd], -1),
+        (a_q * qd).sum(-1) + (a_qd * acc).sum(-1),
+        _row_times(a_qd, B),
         a_qd if disturbance else None,
     )
 
@@ -268,19 +280,10 @@ def _second_order_chain(h, system, alphas, x, shrink, disturbance, create_graph)
             acc = fx[..., nq:].to(x.dtype)
             B = gx[..., nq:, :].to(x.dtype)
             a_qd = dq_star if create_graph else dq_star.detach()
-            lie_f = (a_q * qd).sum(-1) + (a_qd * acc).sum(-1)
-            lie_g = _row_times(a_qd, B)
-            a = torch.cat([a_q, a_qd], -1)
-    grad_D = a_qd if disturbance else None
-    return ChainResult(
-        torch.stack([psi0, psi1], -1),
-        torch.stack([star0, star1], -1),
-        star1,
-        a,
-        lie_f,
-        lie_g,
-        grad_D,
-    )
+            out = _second_order_result(
+                (psi0, psi1, star0, star1), a_q, a_qd, qd, acc, B, disturbance
+            )
+    return out
 
 
 def hocbf_chain(
