@@ -304,16 +304,20 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     gp = _panda_gp(panda, sizes.gp_points, gen)
     gp_build_s = time.perf_counter() - t0
     h = tc.SphereBarrier(panda, center=OBSTACLE_CENTER, radius=OBSTACLE_RADIUS)
-    cbf = tc.GPPHOCBF(
-        h,
-        panda,
-        gp,
-        alphas=ALPHAS,
-        eta_bar=ETA_BAR,
-        epsilon=tc.ExpEpsilon(eps0=1.0, lam=0.0),
-    )
     lim = panda.torque_limits
-    filt = tc.SafetyFilter([cbf], u_min=-lim, u_max=lim)
+
+    def make_filter():
+        cbf = tc.GPPHOCBF(
+            h,
+            panda,
+            gp,
+            alphas=ALPHAS,
+            eta_bar=ETA_BAR,
+            epsilon=tc.ExpEpsilon(eps0=1.0, lam=0.0),
+        )
+        return cbf, tc.SafetyFilter([cbf], u_min=-lim, u_max=lim)
+
+    cbf, filt = make_filter()
     lim_b = lim.expand(1, 7)
 
     n_pool = min(sizes.filter_steps, 1000)
@@ -382,15 +386,7 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     ctx = {"panda": panda, "gp": gp, "filter": filt, "cbf": cbf}
     if sizes.compiled:
         log("panda filter, compiled rows: B = 1 and batched (compiles first)")
-        cbf_c = tc.GPPHOCBF(
-            h,
-            panda,
-            gp,
-            alphas=ALPHAS,
-            eta_bar=ETA_BAR,
-            epsilon=tc.ExpEpsilon(eps0=1.0, lam=0.0),
-        )
-        filt_c = tc.SafetyFilter([cbf_c], u_min=-lim, u_max=lim)
+        cbf_c, filt_c = make_filter()
         filt_c(xs[:1], us[:1])  # the validated eager first call
         cbf_c.compile(dynamic=True)
         compile_s = {}

@@ -8,7 +8,15 @@ import pytest
 import torch
 from barrier_toys import random_panda_states
 from helpers import assert_close
-from test_fast_chain import CENTER, ETA, RADIUS, PandaGP, _barriers, _methods
+from test_fast_chain import (
+    CENTER,
+    ETA,
+    RADIUS,
+    PandaGP,
+    _barriers,
+    _methods,
+    row_gradients,
+)
 
 import torchcbf.barriers as tb
 from torchcbf.barriers.chain import analytic_chain_applies
@@ -109,14 +117,8 @@ def test_analytic_gradients_equal_autograd(panda, states, s):
     h = _barriers(panda)["sphere"]
     m = tb.GPPHOCBF(h, panda, PandaGP(), (5.0, 10.0), ETA, eps, s)
     m.constraints(states[:1])
-    xs = states[:8].clone().requires_grad_(True)
-    grads = []
-    for analytic in (True, False):
-        m.analytic = analytic
-        A, b, _ = m.constraints(xs)
-        grads.append(torch.autograd.grad((A.sum(-1) + b).sum(), xs)[0])
-    m.analytic = True
-    assert_close(grads[0], grads[1], "tight", rel=True)
+    analytic, autograd = row_gradients(m, states[:8], "analytic", (True, False))
+    assert_close(analytic, autograd, "tight", rel=True)
 
 
 def test_other_robot_falls_back(panda, states):

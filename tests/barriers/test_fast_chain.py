@@ -178,14 +178,21 @@ def test_fast_gradcheck(panda, panda_states, s):
 
     assert torch.autograd.gradcheck(rows, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
     # and the fast gradients equal the generic ones
-    xs = panda_states[:8].clone().requires_grad_(True)
+    fast, generic = row_gradients(m, panda_states[:8], "fast", (True, False))
+    assert_close(fast, generic, "tight", rel=True)
+
+
+def row_gradients(m, x, flag: str, values) -> list[torch.Tensor]:
+    """``∂(Σ A + b)/∂x`` of ``m``'s rows with ``m.<flag>`` set to each value
+    (restored to ``True`` afterwards)."""
     grads = []
-    for fast in (True, False):
-        m.fast = fast
+    for value in values:
+        setattr(m, flag, value)
+        xs = x.clone().requires_grad_(True)
         A, b, _ = m.constraints(xs)
         grads.append(torch.autograd.grad((A.sum(-1) + b).sum(), xs)[0])
-    m.fast = True
-    assert_close(grads[0], grads[1], "tight", rel=True)
+    setattr(m, flag, True)
+    return grads
 
 
 def test_learnable_gain_keeps_graph(panda, panda_states):

@@ -431,38 +431,10 @@ class GPPHOCBF(ConstraintMethod):
         self.epsilon = ExpEpsilon(1.0, 0.0) if epsilon is None else as_epsilon(epsilon)
 
     def shrink_gain(self, order: int, like: torch.Tensor) -> torch.Tensor:
-        """``η̄² / (4 k_{i+1}⋯k_m)``, so that ``γ_{i+1}(ψ) = ε(ψ)·shrink_gain(i)``.
-
-        Reused while ``η̄`` and the gains are the same unchanged tensors and none
-        of them requires grad (a hot-loop saving; learnable gains never cache).
-        """
+        """``η̄² / (4 k_{i+1}⋯k_m)``, so that ``γ_{i+1}(ψ) = ε(ψ)·shrink_gain(i)``."""
         alphas = tuple(self.alphas)[order:]  # slicing a ModuleList builds a new one
-        logs = [a.log_k for a in alphas]
-        eta = self.eta_bar
-        cacheable = not (
-            torch.compiler.is_compiling()
-            or eta.requires_grad
-            or any(t.requires_grad for t in logs)
-        )
-        key = (
-            order,
-            like.dtype,
-            like.device,
-            id(eta),
-            eta._version,
-            *((id(t), t._version) for t in logs),
-        )
-        cache = self.__dict__.setdefault("_gain_cache", {})
-        if cacheable and key in cache:
-            return cache[key][1]
         prod = torch.stack([a.k for a in alphas]).prod()
-        out = (eta**2 / (4.0 * prod)).to(dtype=like.dtype, device=like.device)
-        if cacheable:
-            if len(cache) > 8:
-                cache.clear()
-            # the tensors are kept with the value so that their ids stay unique
-            cache[key] = ((eta, *logs), out)
-        return out
+        return (self.eta_bar**2 / (4.0 * prod)).to(dtype=like.dtype, device=like.device)
 
     def _check_gamma(self, K, log_eps, dlog_eps, sink=None) -> None:
         # ∂γ/∂ψ = K ε r with r = d log ε/dψ; only r > 0 can reach 1

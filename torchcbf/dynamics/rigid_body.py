@@ -368,10 +368,8 @@ class RigidBodyDynamics(nn.Module):
         Returns:
             `(..., nv, nv)` and `(..., nv)`.
         """
-        q, qd = torch.broadcast_tensors(q, qd)
-        c = self._consts(q)
-        z, v, m, h, I_O = self._spatial(q, c)
-        return self._mass_matrix(z, v, m, h, I_O, c), self._bias(z, v, m, h, I_O, qd, c)
+        t = self.terms(q, qd)
+        return t.mass_matrix, t.bias
 
     def terms(
         self,

@@ -182,16 +182,24 @@ class Panda(ControlAffineSystem):
             check_finite(value, name)
         return value
 
-    def _cholesky(self, M: torch.Tensor) -> torch.Tensor:
+    def _cholesky(self, M: torch.Tensor, check: bool | None = None) -> torch.Tensor:
         # cholesky_ex does not raise: with checks off a non-finite state yields
         # NaN in its own batch element instead of failing the whole batch.
         L, info = torch.linalg.cholesky_ex(M)
-        if self.validate_inputs and bool((info != 0).any()):
+        check = self.validate_inputs if check is None else check
+        if check and bool((info != 0).any()):
             raise ModelError(
                 f"the mass matrix is not positive definite at {int((info != 0).sum())} "
                 "state(s); check the model's inertias and armature"
             )
         return L
+
+    def _drift_and_gain(self, M, bias, check: bool | None = None):
+        """``(−M⁻¹ bias, M⁻¹)`` from one Cholesky factorisation of ``M``."""
+        eye = torch.eye(7, dtype=M.dtype, device=M.device).expand_as(M)
+        rhs = torch.cat([-bias.unsqueeze(-1), eye], dim=-1)
+        sol = torch.cholesky_solve(rhs, self._cholesky(M, check))
+        return sol[..., 0], sol[..., 1:]
 
     # ------------------------------------------------------------------ state
     def state(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
@@ -228,13 +236,8 @@ class Panda(ControlAffineSystem):
         """
         q, qd = self.split_state(x)
         M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
-        eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
-        sol = torch.cholesky_solve(
-            torch.cat([-b.unsqueeze(-1), eye], dim=-1), self._cholesky(M)
-        )
-        f = torch.cat([qd, sol[..., 0]], dim=-1)
-        g = torch.cat([torch.zeros_like(M), sol[..., 1:]], dim=-2)
-        return f, g
+        acc, B = self._drift_and_gain(M, b)
+        return torch.cat([qd, acc], dim=-1), torch.cat([torch.zeros_like(M), B], dim=-2)
 
     def second_order_terms(
         self, x: torch.Tensor, *, validate: bool | None = None
@@ -276,16 +279,8 @@ class Panda(ControlAffineSystem):
         q, qd = x[..., :7], x[..., 7:]
         ee = self._ee
         t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
-        M = t.mass_matrix
-        eye = torch.eye(7, dtype=x.dtype, device=x.device).expand_as(M)
-        L, info = torch.linalg.cholesky_ex(M)
-        if check and bool((info != 0).any()):
-            raise ModelError(
-                f"the mass matrix is not positive definite at {int((info != 0).sum())} "
-                "state(s); check the model's inertias and armature"
-            )
-        sol = torch.cholesky_solve(torch.cat([-t.bias.unsqueeze(-1), eye], dim=-1), L)
-        out = SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site, M, t.bias)
+        acc, B = self._drift_and_gain(t.mass_matrix, t.bias, check)
+        out = SecondOrderTerms(acc, B, t.site, t.mass_matrix, t.bias)
         if not compiling:
             self._terms_cache = None if x.requires_grad else (x, x._version, out)
         return out
