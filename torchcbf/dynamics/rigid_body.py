@@ -178,16 +178,90 @@ class DynamicsTerms(NamedTuple):
     site: SiteTerms | None
 
 
+# Internally every per-link quantity is laid out batch-last: a vector field of
+# the links is `(nv, 3, B)`, a matrix field `(nv, 3, 3, B)`, with the batch
+# flattened into the contiguous last dimension. Elementwise work then runs over
+# long contiguous rows (3-vectors in the last dimension make cross products and
+# 3x3 products tiny strided kernels), and the sums over links are one small
+# matrix product each.
+_ELEMENTWISE_CROSS_MIN_BATCH = 512
+
+
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return torch.linalg.cross(a, b, dim=-1)
-
-
-def _suffix_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
-    return x.flip(dim).cumsum(dim).flip(dim)
+    """``a × b`` over dim -2 of batch-last `(..., 3, B)` tensors (broadcast)."""
+    if torch.compiler.is_compiling() or max(a.shape[-1], b.shape[-1]) >= (
+        _ELEMENTWISE_CROSS_MIN_BATCH
+    ):
+        a0, a1, a2 = a.unbind(-2)
+        b0, b1, b2 = b.unbind(-2)
+        return torch.stack(
+            (
+                torch.addcmul(a1 * b2, a2, b1, value=-1.0),
+                torch.addcmul(a2 * b0, a0, b2, value=-1.0),
+                torch.addcmul(a0 * b1, a1, b0, value=-1.0),
+            ),
+            -2,
+        )
+    return torch.linalg.cross(a, b, dim=-2)
 
 
 def _matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    return (A @ v.unsqueeze(-1)).squeeze(-1)
+    """``A v``: `(..., 3, 3, B)`, `(..., 3, B)` -> `(..., 3, B)`."""
+    if max(A.shape[-1], v.shape[-1]) < _ELEMENTWISE_CROSS_MIN_BATCH:
+        return (A * v.unsqueeze(-3)).sum(-2)
+    out = A[..., 0, :] * v[..., 0:1, :]
+    out = torch.addcmul(out, A[..., 1, :], v[..., 1:2, :])
+    return torch.addcmul(out, A[..., 2, :], v[..., 2:3, :])
+
+
+def _matmul(A: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+    """``A C``: `(..., 3, 3, B)` twice -> `(..., 3, 3, B)`."""
+    if max(A.shape[-1], C.shape[-1]) < _ELEMENTWISE_CROSS_MIN_BATCH:
+        return (A.unsqueeze(-2) * C.unsqueeze(-4)).sum(-3)
+    out = A[..., :, 0:1, :] * C[..., 0:1, :, :]
+    out = torch.addcmul(out, A[..., :, 1:2, :], C[..., 1:2, :, :])
+    return torch.addcmul(out, A[..., :, 2:3, :], C[..., 2:3, :, :])
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-2)
+
+
+def _link_sum(c: dict, kind: str, x: torch.Tensor) -> torch.Tensor:
+    """Prefix (``"_prefix"``: ``Σ_{j≤k}``), suffix (``"_suffix"``: ``Σ_{j≥k}``) or
+    strict prefix (``"_before"``: ``Σ_{j<k}``) sum over the links (dim 0) of
+    ``x``: one GEMM with the 0/1 matrix ``c[kind]`` (a fusable chain of adds
+    when compiled)."""
+    if torch.compiler.is_compiling():
+        xs = x.unbind(0)
+        n = len(xs)
+        rows: list[torch.Tensor] = []
+        if kind == "_suffix":
+            acc = xs[-1]
+            rows.append(acc)
+            for k in range(n - 2, -1, -1):
+                acc = acc + xs[k]
+                rows.append(acc)
+            rows.reverse()
+        else:
+            acc = torch.zeros_like(xs[0]) if kind == "_before" else xs[0]
+            rows.append(acc)
+            for k in range(1, n):
+                acc = acc + (xs[k - 1] if kind == "_before" else xs[k])
+                rows.append(acc)
+        return torch.stack(rows, 0)
+    return (c[kind] @ x.reshape(x.shape[0], -1)).reshape(x.shape)
+
+
+def _batch_last(x: torch.Tensor) -> torch.Tensor:
+    """`(..., n)` -> contiguous `(n, B)`."""
+    return x.reshape(-1, x.shape[-1]).t().contiguous()
+
+
+def _batch_first(x: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+    """Batch-last `(a, b, .., B)` -> contiguous `(*batch, a, b, ..)`."""
+    d = x.dim()
+    return x.permute(d - 1, *range(d - 1)).reshape(*batch, *x.shape[:-1]).contiguous()
 
 
 class RigidBodyDynamics(nn.Module):
@@ -222,20 +296,26 @@ class RigidBodyDynamics(nn.Module):
         K = np.stack([_skew(a) for a in axis])
         # Local rotation R0 Rot(axis, q) = R0 + sin q (R0 K) + (1 - cos q) (R0 K^2);
         # the anchor offset R0 (r - Rot r) = -sin q (R0 K r) - (1 - cos q) (R0 K^2 r).
+        # Constants are stored batch-last (a trailing batch dimension of 1).
         RK, RKK = R0 @ K, R0 @ K @ K
-        buf("_R0", R0)
-        buf("_RK", RK)
-        buf("_RKK", RKK)
-        buf("_p0", data["fixed_p"])
-        buf("_pK", np.einsum("kij,kj->ki", RK, anchor))
-        buf("_pKK", np.einsum("kij,kj->ki", RKK, anchor))
-        buf("_axis", axis)
-        buf("_anchor", anchor)
-        buf("_mass", data["mass"])
-        buf("_com", data["com"])
-        buf("_inertia_com", data["inertia_com"])
-        buf("_armature", np.diag(data["armature"]))
-        buf("_base_acc", -data["gravity"])
+        buf("_R0", R0[..., None])
+        buf("_RK", RK[..., None])
+        buf("_RKK", RKK[..., None])
+        buf("_p0", data["fixed_p"][..., None])
+        buf("_pK", np.einsum("kij,kj->ki", RK, anchor)[..., None])
+        buf("_pKK", np.einsum("kij,kj->ki", RKK, anchor)[..., None])
+        buf("_axis", axis[..., None])
+        buf("_anchor", anchor[..., None])
+        buf("_mass", data["mass"][:, None, None])
+        buf("_com", data["com"][..., None])
+        buf("_inertia_com", data["inertia_com"][..., None])
+        buf("_armature", np.diag(data["armature"])[..., None])
+        buf("_base_acc", -data["gravity"][:, None])
+        nv = self.nv
+        buf("_prefix", np.tril(np.ones((nv, nv))))  # Σ_{j≤k}
+        buf("_suffix", np.triu(np.ones((nv, nv))))  # Σ_{j≥k}
+        buf("_before", np.tril(np.ones((nv, nv)), -1))  # Σ_{j<k}
+        buf("_eye3", np.eye(3)[..., None])
         basis = [
             j
             for j in range(3)
@@ -244,22 +324,39 @@ class RigidBodyDynamics(nn.Module):
         self._basis_axis = basis[0] if basis else None
         self._zero_anchors = not np.any(anchor)
         upper = np.triu(np.ones((self.nv, self.nv), dtype=bool))
-        self.register_buffer("_upper", torch.as_tensor(upper))
+        self.register_buffer("_upper", torch.as_tensor(upper[..., None]))
+
+    _CONSTS = (
+        "_R0 _RK _RKK _p0 _pK _pKK _axis _anchor _mass _com _inertia_com "
+        "_armature _base_acc _prefix _suffix _before _eye3"
+    ).split()
 
     def _consts(self, ref: torch.Tensor) -> dict[str, torch.Tensor]:
-        names = (
-            "_R0 _RK _RKK _p0 _pK _pKK _axis _anchor _mass _com _inertia_com "
-            "_armature _base_acc"
-        ).split()
         if ref.dtype == self._R0.dtype and ref.device == self._R0.device:
-            return {n: getattr(self, n) for n in names}
+            return {n: getattr(self, n) for n in self._CONSTS}
         return {
-            n: getattr(self, n).to(dtype=ref.dtype, device=ref.device) for n in names
+            n: getattr(self, n).to(dtype=ref.dtype, device=ref.device)
+            for n in self._CONSTS
         }
 
-    def forward_kinematics(
-        self, q: torch.Tensor, *, _consts: dict | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _frames(self, qT: torch.Tensor, c: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Link frames from batch-last ``qT`` `(nv, B)`: ``R`` `(nv, 3, 3, B)`,
+        ``p`` `(nv, 3, B)`."""
+        s, co = torch.sin(qT), 1.0 - torch.cos(qT)
+        s4, co4 = s[:, None, None], co[:, None, None]
+        R_loc = c["_R0"] + s4 * c["_RK"] + co4 * c["_RKK"]
+        p_loc = c["_p0"] - s[:, None] * c["_pK"] - co[:, None] * c["_pKK"]
+        # Link 0's fixed pose already holds the pose of the welded base.
+        R_par, p_par = R_loc[0], p_loc[0]
+        Rs, ps = [R_par], [p_par]
+        for k in range(1, self.nv):
+            p_par = p_par + _matvec(R_par, p_loc[k])
+            R_par = _matmul(R_par, R_loc[k])
+            Rs.append(R_par)
+            ps.append(p_par)
+        return torch.stack(Rs, 0), torch.stack(ps, 0)
+
+    def forward_kinematics(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World pose of every link frame.
 
         Args:
@@ -269,69 +366,53 @@ class RigidBodyDynamics(nn.Module):
             ``(R, p)``: rotations `(..., nv, 3, 3)` and origins `(..., nv, 3)`
             of the link frames (link ``k`` is the body of joint ``k``).
         """
-        c = self._consts(q) if _consts is None else _consts
-        s, co = torch.sin(q), 1.0 - torch.cos(q)
-        s4, co4 = s[..., None, None], co[..., None, None]
-        R_loc = c["_R0"] + s4 * c["_RK"] + co4 * c["_RKK"]  # (..., nv, 3, 3)
-        p_loc = c["_p0"] - s[..., None] * c["_pK"] - co[..., None] * c["_pKK"]
-        # Link 0's fixed pose already holds the pose of the welded base.
-        R_par, p_par = R_loc[..., 0, :, :], p_loc[..., 0, :]
-        Rs, ps = [R_par], [p_par]
-        for k in range(1, self.nv):
-            p_par = p_par + _matvec(R_par, p_loc[..., k, :])
-            R_par = R_par @ R_loc[..., k, :, :]
-            Rs.append(R_par)
-            ps.append(p_par)
+        R, p = self._frames(_batch_last(q), self._consts(q))
         batch = q.shape[:-1]
-        R = torch.stack([r.expand(*batch, 3, 3) for r in Rs], dim=-3)
-        p = torch.stack([x.expand(*batch, 3) for x in ps], dim=-2)
-        return R, p
+        return _batch_first(R, batch), _batch_first(p, batch)
 
-    def _spatial(self, q: torch.Tensor, c: dict, frames: bool = False):
-        """Joint motion subspaces and link inertias, world coordinates at the origin
-        (and the link frames ``R``, ``p`` when ``frames``)."""
-        R, p = self.forward_kinematics(q, _consts=c)
-        # joint axes (..., nv, 3) and points on them; a shared basis axis and
+    def _spatial(self, qT: torch.Tensor, c: dict):
+        """Joint motion subspaces and link inertias in world coordinates at the
+        origin, batch-last, and the link frames ``(R, p)``."""
+        R, p = self._frames(qT, c)
+        # joint axes (nv, 3, B) and points on them; a shared basis axis and
         # anchors at the link origins (the Panda) are a column and the origins
         j = self._basis_axis
-        z = R[..., :, j] if j is not None else _matvec(R, c["_axis"])
+        z = R[:, :, j] if j is not None else _matvec(R, c["_axis"])
         o = p if self._zero_anchors else p + _matvec(R, c["_anchor"])
         v = _cross(o, z)  # linear part of the unit joint twist at the origin
         com = p + _matvec(R, c["_com"])
-        m = c["_mass"]
-        h = m[:, None] * com  # first moments
-        Ic = R @ c["_inertia_com"] @ R.transpose(-1, -2)
-        cc = (com * com).sum(-1)[..., None, None]
-        eye = torch.eye(3, dtype=q.dtype, device=q.device)
-        I_O = Ic + m[:, None, None] * (cc * eye - com.unsqueeze(-1) * com.unsqueeze(-2))
-        if frames:
-            return (z, v, m, h, I_O), (R, p)
-        return z, v, m, h, I_O
+        m = c["_mass"]  # (nv, 1, 1)
+        h = m * com  # first moments
+        Ic = _matmul(_matmul(R, c["_inertia_com"]), R.transpose(1, 2))
+        cc = _dot(com, com)[:, None, None]
+        outer = com.unsqueeze(2) * com.unsqueeze(1)
+        I_O = Ic + m.unsqueeze(-1) * (cc * c["_eye3"] - outer)
+        return (z, v, m, h, I_O), (R, p)
 
     def _mass_matrix(self, z, v, m, h, I_O, c) -> torch.Tensor:
-        mC = _suffix_sum(m, 0)
-        hC = _suffix_sum(h, -2)
-        IC = _suffix_sum(I_O, -3)
+        """Batch-last ``M`` `(nv, nv, B)`."""
+        mC, hC, IC = _link_sum(c, "_suffix", m), _link_sum(c, "_suffix", h), _link_sum(c, "_suffix", I_O)
         n = _matvec(IC, z) + _cross(hC, v)  # composite-body force of joint i's twist
-        f = mC[:, None] * v - _cross(hC, z)
-        P = z @ n.transpose(-1, -2) + v @ f.transpose(-1, -2)  # P[j, i] = S_j . F_i
-        return torch.where(self._upper, P, P.transpose(-1, -2)) + c["_armature"]
+        f = mC * v - _cross(hC, z)
+        # P[j, i] = S_j . F_i
+        P = (torch.cat([z, v], 1).unsqueeze(1) * torch.cat([n, f], 1).unsqueeze(0))
+        P = P.sum(2)
+        return torch.where(self._upper, P, P.transpose(0, 1)) + c["_armature"]
 
-    def _bias(self, z, v, m, h, I_O, qd, c) -> torch.Tensor:
-        w_j, v_j = z * qd[..., None], v * qd[..., None]
-        w = w_j.cumsum(-2)  # link angular velocities
-        vo = v_j.cumsum(-2)  # link linear velocities at the origin
+    def _bias(self, z, v, m, h, I_O, qdT, c) -> torch.Tensor:
+        """Batch-last ``C q' + G`` `(nv, B)`."""
+        w_j, v_j = z * qdT[:, None], v * qdT[:, None]
+        w = _link_sum(c, "_prefix", w_j)  # link angular velocities
+        vo = _link_sum(c, "_prefix", v_j)  # link linear velocities at the origin
         # Spatial accelerations with q'' = 0: the base accelerates against gravity
         # and each joint twist moves with its link (d/dt S_j = V_j x S_j).
-        alpha = _cross(w, w_j).cumsum(-2)
-        acc = (_cross(w, v_j) + _cross(vo, w_j)).cumsum(-2) + c["_base_acc"]
-        mm = m[:, None]
+        alpha = _link_sum(c, "_prefix", _cross(w, w_j))
+        acc = _link_sum(c, "_prefix", _cross(w, v_j) + _cross(vo, w_j)) + c["_base_acc"]
         n_mom = _matvec(I_O, w) + _cross(h, vo)
-        f_mom = mm * vo - _cross(h, w)
+        f_mom = m * vo - _cross(h, w)
         n = _matvec(I_O, alpha) + _cross(h, acc) + _cross(w, n_mom) + _cross(vo, f_mom)
-        f = mm * acc - _cross(h, alpha) + _cross(w, f_mom)
-        N, F = _suffix_sum(n, -2), _suffix_sum(f, -2)
-        return (z * N).sum(-1) + (v * F).sum(-1)
+        f = m * acc - _cross(h, alpha) + _cross(w, f_mom)
+        return _dot(z, _link_sum(c, "_suffix", n)) + _dot(v, _link_sum(c, "_suffix", f))
 
     def mass_matrix(self, q: torch.Tensor) -> torch.Tensor:
         """Joint-space inertia ``M(q)``, armature included.
@@ -343,8 +424,8 @@ class RigidBodyDynamics(nn.Module):
             `(..., nv, nv)`.
         """
         c = self._consts(q)
-        z, v, m, h, I_O = self._spatial(q, c)
-        return self._mass_matrix(z, v, m, h, I_O, c)
+        sp, _ = self._spatial(_batch_last(q), c)
+        return _batch_first(self._mass_matrix(*sp, c), q.shape[:-1])
 
     def bias(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """``C(q, q') q' + G(q)``, MuJoCo's ``qfrc_bias``.
@@ -357,8 +438,8 @@ class RigidBodyDynamics(nn.Module):
         """
         q, qd = torch.broadcast_tensors(q, qd)
         c = self._consts(q)
-        z, v, m, h, I_O = self._spatial(q, c)
-        return self._bias(z, v, m, h, I_O, qd, c)
+        sp, _ = self._spatial(_batch_last(q), c)
+        return _batch_first(self._bias(*sp, _batch_last(qd), c), q.shape[:-1])
 
     def mass_matrix_and_bias(
         self, q: torch.Tensor, qd: torch.Tensor
@@ -394,28 +475,33 @@ class RigidBodyDynamics(nn.Module):
             :class:`DynamicsTerms` (``site`` ``None`` when not asked for).
         """
         q, qd = torch.broadcast_tensors(q, qd)
+        batch = q.shape[:-1]
         c = self._consts(q)
-        sp, (R, p) = self._spatial(q, c, frames=True)
-        M = self._mass_matrix(*sp, c)
-        bias = self._bias(*sp, qd, c)
+        qT, qdT = _batch_last(q), _batch_last(qd)
+        sp, (R, p) = self._spatial(qT, c)
+        M = _batch_first(self._mass_matrix(*sp, c), batch)
+        bias = _batch_first(self._bias(*sp, qdT, c), batch)
         if site is None:
             return DynamicsTerms(M, bias, None)
         link, offset = site
         z, v = sp[0], sp[1]
-        offset = offset.to(dtype=q.dtype, device=q.device)
-        ps = p[..., link, :] + _matvec(R[..., link, :, :], offset)
-        J = v + _cross(z, ps.unsqueeze(-2).expand_as(z))
+        offset = offset.to(dtype=q.dtype, device=q.device)[:, None]
+        ps = p[link] + _matvec(R[link], offset)  # (3, B)
+        J = v + _cross(z, ps.unsqueeze(0))
         if link + 1 < self.nv:
-            J = torch.cat(
-                [J[..., : link + 1, :], torch.zeros_like(J[..., link + 1 :, :])], -2
-            )
-        Jqd = J * qd[..., None]
-        vs = Jqd.sum(-2)
-        after = vs.unsqueeze(-2) - (Jqd.cumsum(-2) - Jqd)  # Σ_{j≥k} J_j q'_j
-        zqd = z * qd[..., None]
-        w_before = zqd.cumsum(-2) - zqd  # Σ_{j<k} z_j q'_j
+            J = torch.cat([J[: link + 1], torch.zeros_like(J[link + 1 :])], 0)
+        Jqd = J * qdT[:, None]
+        vs = Jqd.sum(0)
+        after = _link_sum(c, "_suffix", Jqd)  # Σ_{j≥k} J_j q'_j
+        w_before = _link_sum(c, "_before", z * qdT[:, None])  # Σ_{j<k} z_j q'_j
         dv_dq = _cross(z, after) + _cross(w_before, J)
-        return DynamicsTerms(M, bias, SiteTerms(ps, J, vs, dv_dq))
+        site_terms = SiteTerms(
+            _batch_first(ps, batch),
+            _batch_first(J, batch),
+            _batch_first(vs, batch),
+            _batch_first(dv_dq, batch),
+        )
+        return DynamicsTerms(M, bias, site_terms)
 
 
 class SitePosition(nn.Module):
