@@ -391,11 +391,15 @@ class RigidBodyDynamics(nn.Module):
 
     def _mass_matrix(self, z, v, m, h, I_O, c) -> torch.Tensor:
         """Batch-last ``M`` `(nv, nv, B)`."""
-        mC, hC, IC = _link_sum(c, "_suffix", m), _link_sum(c, "_suffix", h), _link_sum(c, "_suffix", I_O)
+        mC, hC, IC = (
+            _link_sum(c, "_suffix", m),
+            _link_sum(c, "_suffix", h),
+            _link_sum(c, "_suffix", I_O),
+        )
         n = _matvec(IC, z) + _cross(hC, v)  # composite-body force of joint i's twist
         f = mC * v - _cross(hC, z)
         # P[j, i] = S_j . F_i
-        P = (torch.cat([z, v], 1).unsqueeze(1) * torch.cat([n, f], 1).unsqueeze(0))
+        P = torch.cat([z, v], 1).unsqueeze(1) * torch.cat([n, f], 1).unsqueeze(0)
         P = P.sum(2)
         return torch.where(self._upper, P, P.transpose(0, 1)) + c["_armature"]
 
