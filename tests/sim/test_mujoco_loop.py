@@ -370,3 +370,41 @@ def test_stepper_selection():
         MujocoLoop(Arm2(), stepper="fast")
     with pytest.raises(ConfigurationError, match="threads"):
         MujocoLoop(Arm2(), threads=0)
+
+
+def test_rollout_shares_controller_pass_panda():
+    """A controller that makes the Panda's kinematics pass on the state tensor it
+    is given: the rollout stepper takes the disturbance bias and the logged
+    end-effector positions from that pass (also after one environment is
+    frozen by a NaN command) and still agrees with the per-environment loop
+    (MuJoCo's qfrc_bias and site_xpos) to 1e-10."""
+    panda = Panda()
+    g = torch.Generator().manual_seed(1)
+    q0 = torch.tensor(panda.model.key_qpos[0], dtype=torch.float64)
+    q0 = q0 + 0.05 * torch.randn(3, 7, generator=g, dtype=torch.float64)
+    target = q0 + 0.2
+    passes = {"shared": 0}
+
+    def ctrl(t, x):
+        terms = panda.second_order_terms(x, validate=False)
+        assert panda.cached_terms(x) is terms
+        passes["shared"] += 1
+        q, qd = x[:, :7], x[:, 7:]
+        a = 100.0 * (target - q) - 20.0 * qd
+        u = (terms.mass_matrix @ a.unsqueeze(-1)).squeeze(-1) + terms.bias
+        if t >= 0.1:
+            u[2] = float("nan")
+        return u
+
+    scales = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+    logs = {}
+    for stepper in STEPPERS:
+        loop = MujocoLoop(panda, 3, disturbance_scale=scales, stepper=stepper)
+        with pytest.warns(NumericalWarning):
+            logs[stepper] = loop.run(ctrl, 0.2, q0=q0, progress=False)
+    a, b = logs["loop"], logs["rollout"]
+    assert a.diverged.tolist() == [False, False, True]
+    assert torch.equal(a.diverged_step, b.diverged_step)
+    assert_close(b.states(), a.states(), "tight")
+    assert_close(b.ee, a.ee, "tight")
+    assert_close(b.final_state(), a.final_state(), "tight")

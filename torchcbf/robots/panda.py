@@ -267,15 +267,9 @@ class Panda(ControlAffineSystem):
         if check:
             check_last_dim(x, 14, "x")
             check_finite(x, "x")
-        cache = self._terms_cache
-        if (
-            not compiling
-            and cache is not None
-            and cache[0] is x
-            and cache[1] == x._version
-            and not x.requires_grad
-        ):
-            return cache[2]
+        cached = None if compiling else self.cached_terms(x)
+        if cached is not None:
+            return cached
         q, qd = x[..., :7], x[..., 7:]
         ee = self._ee
         t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
@@ -284,6 +278,20 @@ class Panda(ControlAffineSystem):
         if not compiling:
             self._terms_cache = None if x.requires_grad else (x, x._version, out)
         return out
+
+    def cached_terms(self, x: torch.Tensor) -> SecondOrderTerms | None:
+        """The :meth:`second_order_terms` of the last call if it was made on this
+        very tensor ``x``, unchanged since and without grad; else ``None``
+        (computes nothing)."""
+        cache = self._terms_cache
+        if (
+            cache is not None
+            and cache[0] is x
+            and cache[1] == x._version
+            and not x.requires_grad
+        ):
+            return cache[2]
+        return None
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Drift ``[q'; −M^{-1}(C q' + G)]``: `(..., 14)` -> `(..., 14)`."""

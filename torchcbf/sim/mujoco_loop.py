@@ -232,6 +232,9 @@ class _LoopStepper:
             self.W_seen = W_now.copy()
         return warned[alive]
 
+    def flush(self) -> None:
+        pass
+
     def finish(self) -> None:
         pass
 
@@ -249,6 +252,8 @@ class _RolloutStepper:
         self.seen: torch.Tensor | None = (
             None  # the state tensor given to the controller
         )
+        # (EE row, environments, their q): positions still to fill
+        self.pending: tuple | None = None
 
     def start(self, q_init, qd_init, X0, EE0) -> None:
         loop, m = self.loop, self.loop.model
@@ -274,32 +279,54 @@ class _RolloutStepper:
         ee = self.loop.robot.ee_position(torch.from_numpy(q))
         return ee.detach().cpu().numpy()
 
-    def _bias(self, X_k: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """``C q' + G`` at the live states. With every environment live and the
-        controller's state tensor untouched, a robot with ``second_order_terms``
-        (the Panda) returns the pass the controller already made at that tensor."""
-        loop, nq = self.loop, self.loop.nq
-        seen, self.seen = self.seen, None
-        terms = getattr(loop.robot, "second_order_terms", None)
-        if (
-            terms is not None
-            and seen is not None
-            and seen._version == 0
-            and idx.size == loop.n_envs
-        ):
-            return terms(seen, validate=False).bias.detach().cpu().numpy()
+    def _shared_terms(self):
+        """The kinematics pass the controller made on the state tensor it was
+        given this step (a robot with ``cached_terms``, e.g. the Panda), if it
+        made one on that very tensor; else ``None``."""
+        cached = getattr(self.loop.robot, "cached_terms", None)
+        seen = self.seen
+        if cached is None or seen is None or seen._version != 0:
+            return None
+        return cached(seen)
+
+    def _bias(self, X_k: np.ndarray, idx: np.ndarray, shared) -> np.ndarray:
+        """``C q' + G`` at the live states (from the controller's pass when it
+        made one)."""
+        if shared is not None:
+            return shared.bias.detach().cpu().numpy()[idx]
+        nq = self.loop.nq
         x = torch.from_numpy(X_k[idx])
-        return loop.robot.bias(x[:, :nq], x[:, nq:]).detach().cpu().numpy()
+        return self.loop.robot.bias(x[:, :nq], x[:, nq:]).detach().cpu().numpy()
+
+    def flush(self) -> None:
+        """Fill the pending end-effector positions now (no step follows)."""
+        self._resolve_ee(None)
+
+    def _resolve_ee(self, shared) -> None:
+        """Fill the end-effector positions of the previous step's new states:
+        from the controller's pass at them when it made one, else by forward
+        kinematics."""
+        if self.pending is None:
+            return
+        EE, rows, q = self.pending
+        self.pending = None
+        if shared is not None:
+            EE[rows] = shared.ee.p.detach().cpu().numpy()[rows]
+        else:
+            EE[rows] = self._ee(q)
 
     def step(self, alive, u, neg_scale, disturb, X_k, X_next, EE_next) -> np.ndarray:
         loop = self.loop
         nq, nu, nv = loop.nq, loop.nu, loop.model.nv
         idx = np.asarray(alive, dtype=np.intp)
         n = idx.size
+        shared = self._shared_terms()
+        self.seen = None
+        self._resolve_ee(shared)
         control = np.zeros((n, 1, nu + nv))
         control[:, 0, :nu] = u[idx]
         if disturb:
-            bias = self._bias(X_k, idx)
+            bias = self._bias(X_k, idx, shared)
             np.multiply(bias, neg_scale[idx, None], out=control[:, 0, nu:])
         self.last_control[idx] = control[:, 0]
         state0 = self.S[idx]
@@ -327,12 +354,14 @@ class _RolloutStepper:
         self.S[ok] = out[good]
         self.warmstart[ok] = (x_next[good, nq:] - X_k[ok, nq:]) / loop.dt
         if loop._site_id >= 0 and ok.size:
-            EE_next[ok] = self._ee(x_next[good, :nq])
+            # filled at the next step, usually from the controller's own pass
+            self.pending = (EE_next, ok, x_next[good, :nq].copy())
         return bad
 
     def finish(self) -> None:
         """Leave each environment's ``MjData`` at its last state (``mj_forward``
         with the last ``ctrl`` and ``qfrc_applied`` it got)."""
+        self.flush()
         self.pool.close()
         loop, m = self.loop, self.loop.model
         nq, nu = loop.nq, loop.nu
@@ -668,6 +697,8 @@ class MujocoLoop:
                     bad |= ~np.isfinite(X_next[rows]).all(axis=1)
                     if bad.any():
                         freeze(rows[bad], k)
+                else:
+                    stepper.flush()
                 if len(alive) < N:
                     X_next[diverged] = X[k, diverged]
                     EE_next[diverged] = EE[k, diverged]
