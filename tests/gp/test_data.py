@@ -208,6 +208,31 @@ def test_farthest_point_subsample_covers_the_region():
     assert gp.noise_bound == 0.01 and gp.M == 40
 
 
+def _plain_farthest_points(x, M, seed):
+    """The greedy farthest-point selection as one full pass per step."""
+    gen = torch.Generator().manual_seed(seed)
+    idx = [int(torch.randint(x.shape[0], (1,), generator=gen))]
+    mind = ((x - x[idx[0]]) ** 2).sum(-1)
+    for _ in range(1, M):
+        idx.append(int(torch.argmax(mind)))
+        mind = torch.minimum(mind, ((x - x[idx[-1]]) ** 2).sum(-1))
+    return torch.tensor(idx)
+
+
+def test_farthest_point_blocks_equal_the_plain_greedy(monkeypatch):
+    """Blocked distance updates (a last partial block too) choose exactly the
+    points of the plain full-pass greedy loop."""
+    import torchcbf.gp.data as data_module
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2500, 14, generator=g, dtype=F64)
+    x[::7] *= 3.0
+    ref = _plain_farthest_points(x, 60, seed=5)
+    for block in (2500, 1000, 333):
+        monkeypatch.setattr(data_module, "_FPS_BLOCK", block)
+        assert torch.equal(farthest_point_indices(x, 60, seed=5), ref), block
+
+
 def test_subsample_bad_inputs():
     x, y = torch.zeros(5, 3, dtype=F64), torch.zeros(5, 2, dtype=F64)
     with pytest.raises(ConfigurationError, match="`M`"):

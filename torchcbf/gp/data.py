@@ -243,6 +243,9 @@ def _second_order_rows(system, x: torch.Tensor) -> int | None:
     return nq
 
 
+_FPS_BLOCK = 8192  # rows per block of the farthest-point distance update
+
+
 def farthest_point_indices(x: torch.Tensor, M: int, *, seed: int = 0) -> torch.Tensor:
     """Greedy farthest-point sampling in the Euclidean metric of ``x``.
 
@@ -263,12 +266,29 @@ def farthest_point_indices(x: torch.Tensor, M: int, *, seed: int = 0) -> torch.T
     gen = torch.Generator(device="cpu").manual_seed(seed)
     idx = torch.empty(M, dtype=torch.long)
     idx[0] = int(torch.randint(N, (1,), generator=gen))
-    xd = x.detach()
-    mind = ((xd - xd[idx[0]]) ** 2).sum(-1)
+    xd = x.detach().contiguous()
+    mind = torch.empty(N, dtype=x.dtype, device=x.device)
+    # Squared distances block by block into one buffer that stays in cache
+    # (the same elementwise arithmetic and per-row sums as one full pass).
+    block = min(_FPS_BLOCK, N)
+    buf = torch.empty(block, x.shape[1], dtype=x.dtype, device=x.device)
+
+    def update(centre: torch.Tensor, first: bool) -> None:
+        for s in range(0, N, block):
+            rows = xd[s : s + block]
+            d = torch.sub(rows, centre, out=buf[: rows.shape[0]])
+            d.mul_(d)
+            if first:
+                torch.sum(d, -1, out=mind[s : s + block])
+            else:
+                m = mind[s : s + block]
+                torch.minimum(m, d.sum(-1), out=m)
+
+    update(xd[idx[0]], True)
     for j in range(1, M):
         nxt = int(torch.argmax(mind))
         idx[j] = nxt
-        mind = torch.minimum(mind, ((xd - xd[nxt]) ** 2).sum(-1))
+        update(xd[nxt], False)
     return idx.to(x.device)
 
 
