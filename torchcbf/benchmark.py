@@ -385,10 +385,10 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     section = {"config": config, "B1": single, "batched": batched}
     ctx = {"panda": panda, "gp": gp, "filter": filt, "cbf": cbf}
     if sizes.compiled:
-        log("panda filter, compiled rows: B = 1 and batched (compiles first)")
+        log("panda filter, compiled step: B = 1 and batched (compiles first)")
         cbf_c, filt_c = make_filter()
         filt_c(xs[:1], us[:1])  # the validated eager first call
-        cbf_c.compile(dynamic=True)
+        filt_c.compile(dynamic=True)
         compile_s = {}
         t0 = time.perf_counter()
         filt_c(xs[:1], us[:1])
@@ -414,8 +414,9 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
             )
         comp["compile_seconds"] = compile_s
         comp["note"] = (
-            "cbf.compile(dynamic=True): torch.compile of the constraint rows "
-            "(kinematics, dynamics, GP mean, chain); the QP stays eager"
+            "filter.compile(dynamic=True): torch.compile of the whole no-grad "
+            "step as one graph (kinematics, dynamics, GP mean, chain, one-row QP); "
+            "input checks outside"
         )
         section["compiled"] = comp
         ctx["filter_compiled"] = filt_c
@@ -513,7 +514,7 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
 
         section["envs_compiled"] = {}
         for N in sizes.sim_envs:
-            log(f"closed loop, compiled rows: N = {N}")
+            log(f"closed loop, compiled step: N = {N}")
             section["envs_compiled"][str(N)] = measure(compiled_controller, N)
     return section
 
@@ -707,7 +708,7 @@ def format_table(results: dict) -> str:
     if comp:
         c1, c1t = comp["B1"], comp["B1_1_thread"]
         lines.append(
-            f"   compiled rows: B=1 median {c1['median_ms']:.3f} ms "
+            f"   compiled step: B=1 median {c1['median_ms']:.3f} ms "
             f"(1 thread {c1t['median_ms']:.3f} ms), compile "
             + ", ".join(f"{k} {v:.0f} s" for k, v in comp["compile_seconds"].items())
         )

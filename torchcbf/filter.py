@@ -8,6 +8,7 @@ and the constraints' parameters. Infeasible elements get the relaxed solution,
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -16,6 +17,7 @@ from torch import nn
 
 from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
+from torchcbf.qp.one_row import solve_one_row
 from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
 
 ACTIVE_TOL = 1e-7  # a row counts as active when A u − b ≤ ACTIVE_TOL (1 + |b|)
@@ -107,6 +109,7 @@ class SafetyFilter(nn.Module):
         self.slack_penalty = check_positive(slack_penalty, "slack_penalty")
         self.warn_infeasible = warn_infeasible
         self._box_cache = None
+        self._compiled_step = None
 
     def _bounds(self, dtype: torch.dtype, s: int):
         """``(u_min, u_max, box)`` in ``dtype``, rebuilt when a buffer changes.
@@ -127,9 +130,21 @@ class SafetyFilter(nn.Module):
         return bounds
 
     def compile(self, **options) -> SafetyFilter:
-        """``torch.compile`` the no-grad hot path of every constraint that has
-        one (:meth:`~torchcbf.barriers.ConstraintMethod.compile`); the QP stays
-        eager. See there for what is compiled and what it costs.
+        """``torch.compile`` the no-grad hot path.
+
+        Every constraint that has one compiles its rows
+        (:meth:`~torchcbf.barriers.ConstraintMethod.compile`; see there for what
+        is compiled and what it costs). A filter of one such constraint (one
+        row) with the ``"exact"`` / ``"auto"`` backend also compiles the whole
+        step, rows and the one-row QP, as one graph: it runs for float64 states
+        and nominals when no gradient is needed and the constraint is already
+        validated, and equals the eager step to rounding (tested to 1e-10).
+        The input checks run around it; a step whose QP inputs are not finite
+        is redone eagerly, which raises the precise error.
+
+        Args:
+            options: passed to ``torch.compile`` (e.g. ``dynamic=True``);
+                ``fullgraph`` defaults to ``True``.
 
         Returns:
             ``self``.
@@ -137,7 +152,73 @@ class SafetyFilter(nn.Module):
         for c in self.constraint_modules:
             if callable(getattr(c, "compile", None)):
                 c.compile(**options)
+        self._compiled_step = None
+        if (
+            len(self.constraint_modules) == 1
+            and callable(getattr(self.constraint_modules[0], "_hot_rows", None))
+            and self.backend in ("auto", "exact")
+            and math.isfinite(self.slack_penalty)
+        ):
+            options.setdefault("fullgraph", True)
+            self._compiled_step = torch.compile(self._hot_step, **options)
         return self
+
+    def _hot_step(self, x, u_nom, box, sink: list):
+        A, b, psi, psi_star, h_star = self.constraint_modules[0]._hot_rows(x, sink)
+        A, b = A.unsqueeze(-2), b.unsqueeze(-1)
+        res = solve_one_row(u_nom, A, b, box, self.slack_penalty)
+        gap = res.value[..., :1] - b
+        active = torch.add(gap, b.abs(), alpha=-ACTIVE_TOL) <= ACTIVE_TOL
+        rows = (A, b, psi, psi_star, h_star)
+        return res.u, res.feasible, res.slack, res.check, active, rows
+
+    def _try_compiled_step(self, x: torch.Tensor, u_nom: torch.Tensor):
+        """``(u, FilterInfo)`` from the compiled step, or ``None`` where it does
+        not apply (the eager step then runs)."""
+        c = self.constraint_modules[0]
+        if not (
+            x.dtype == torch.float64
+            and u_nom.dtype == torch.float64
+            and u_nom.device == x.device
+            and x.dim() >= 1
+            and u_nom.shape[:-1] == x.shape[:-1]
+            and u_nom.shape[-1] == getattr(c.system, "input_dim", None)
+            and c.hot_path_applies(x)
+            and not (torch.is_grad_enabled() and u_nom.requires_grad)
+        ):
+            return None
+        lo, hi, box = self._bounds(u_nom.dtype, u_nom.shape[-1])
+        if box is None:
+            return None
+        sink: list = []
+        u, feasible, slack, check, active, rows = self._compiled_step(
+            x, u_nom, box, sink
+        )
+        for bad, value in sink:
+            c._raise_gamma(bad, value)
+        if not math.isfinite(check.sum()):
+            return None  # the eager step validates and raises the precise error
+        A, b, psi, psi_star, h_star = rows
+        feasible, slack = feasible.squeeze(-1), slack.squeeze(-1)
+        diag = {
+            "psi": psi,
+            "psi_star": psi_star,
+            "h": psi[..., 0],
+            "h_star": h_star,
+        }
+        self._warn(feasible, slack)
+        return u, FilterInfo(feasible, slack, active, A, b, [diag])
+
+    def _warn(self, feasible: torch.Tensor, slack: torch.Tensor) -> None:
+        if self.warn_infeasible and not bool(feasible.all()):
+            n_bad = int((~feasible).sum())
+            worst = float(slack.detach().max())
+            warnings.warn(
+                f"{n_bad} of {feasible.numel()} safety-filter QPs were infeasible; "
+                f"the relaxed solution was used (max slack {worst:.3g})",
+                InfeasibleQPWarning,
+                stacklevel=3,
+            )
 
     def rows(self, x: torch.Tensor):
         """Stacked rows ``(A `... x rows x s`, b `... x rows`, diags)`` at ``x``."""
@@ -177,6 +258,10 @@ class SafetyFilter(nn.Module):
         """
         check_tensor(x, "x")
         check_tensor(u_nom, "u_nom")
+        if self._compiled_step is not None:
+            out = self._try_compiled_step(x, u_nom)
+            if out is not None:
+                return out
         A, b, diags = self.rows(x)
         s = A.shape[-1]
         if u_nom.shape != (*x.shape[:-1], s):
@@ -196,14 +281,6 @@ class SafetyFilter(nn.Module):
             slack_penalty=self.slack_penalty,
             active_tol=ACTIVE_TOL,
         )
-        if self.warn_infeasible and not bool(sol.feasible.all()):
-            n_bad = int((~sol.feasible).sum())
-            worst = float(sol.slack.detach().max())
-            warnings.warn(
-                f"{n_bad} of {sol.feasible.numel()} safety-filter QPs were infeasible; "
-                f"the relaxed solution was used (max slack {worst:.3g})",
-                InfeasibleQPWarning,
-                stacklevel=2,
-            )
+        self._warn(sol.feasible, sol.slack)
         info = FilterInfo(sol.feasible, sol.slack, active, A, b, diags)
         return sol.u, info

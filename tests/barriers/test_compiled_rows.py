@@ -65,25 +65,77 @@ def test_compiled_rows_equal_eager(panda):
 
 
 def test_compiled_filter_equals_eager(panda):
+    """``filter.compile()`` runs rows and the one-row QP as one graph: the step
+    equals the eager one (command, feasibility, slack, active rows, rows,
+    diagnostics) on feasible and infeasible elements; gradient calls, a NaN
+    nominal and a growing ε still go the eager way or raise as eagerly."""
+    from torchcbf.errors import InfeasibleQPWarning
     from torchcbf.filter import SafetyFilter
 
-    x = random_panda_states(panda, 4, seed=22)
-    lim = panda.torque_limits
-    u_nom = 0.5 * lim * torch.linspace(-1.0, 1.0, 7, dtype=torch.float64)
-    u_nom = u_nom.expand(4, 7)
+    lim = 0.05 * panda.torque_limits  # tight: some states cannot be kept safe
 
-    def make():
-        cbf = tb.GPPHOCBF(
-            _barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA
-        )
-        return SafetyFilter([cbf], u_min=-lim, u_max=lim)
+    def make(eps=None, eta=ETA):
+        sphere = _barriers(panda)["sphere"]
+        args = () if eps is None else (eps,)
+        cbf = tb.GPPHOCBF(sphere, panda, PandaGP(), (5.0, 10.0), eta, *args)
+        return SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
+
+    # two feasible and two infeasible states, each nominal cut by its row
+    pool = random_panda_states(panda, 64, seed=22)
+    g = torch.Generator().manual_seed(5)
+    signs = torch.sign(torch.randn(64, 7, generator=g, dtype=torch.float64))
+    u_pool = 0.9 * lim * signs
+    probe = make()
+    with torch.no_grad():
+        _, info = probe(pool, u_pool)
+    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:2]
+    infeas = torch.nonzero(~info.feasible).flatten()[:2]
+    assert feas.numel() == 2 and infeas.numel() == 2
+    pick = torch.cat([feas, infeas])
+    x, u_nom = pool[pick], u_pool[pick]
 
     eager, comp = make(), make()
     assert comp.compile(dynamic=False) is comp
+    assert comp._compiled_step is not None
+    calls = []
+    step = comp._compiled_step
+    comp._compiled_step = lambda *a: (calls.append(1), step(*a))[1]
     for f in (eager, comp):
         f(x[:1], u_nom[:1])  # validated first calls (eager)
+    assert not calls
     with torch.no_grad():
         u0, i0 = eager(x.clone(), u_nom)
         u1, i1 = comp(x.clone(), u_nom)
+    assert len(calls) == 1  # the compiled step ran
     assert_close(u1, u0, "tight")
+    assert i0.feasible.tolist() == [True, True, False, False]
     assert torch.equal(i1.feasible, i0.feasible)
+    assert torch.equal(i1.active, i0.active)
+    assert_close(i1.slack, i0.slack, "tight", rel=True)
+    assert_close(i1.A, i0.A, "tight")
+    assert_close(i1.b, i0.b, "tight", rel=True)
+    for key in i0.diag[0]:
+        assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
+    comp.warn_infeasible = True
+    with torch.no_grad(), pytest.warns(InfeasibleQPWarning, match="2 of 4"):
+        comp(x.clone(), u_nom)
+    comp.warn_infeasible = False
+
+    # a gradient call takes the eager path and differentiates
+    n_calls = len(calls)
+    xg = x.clone().requires_grad_(True)
+    u_g, _ = comp(xg, u_nom)
+    assert len(calls) == n_calls
+    (gx,) = torch.autograd.grad(u_g.sum(), xg)
+    xe = x.clone().requires_grad_(True)
+    (ge,) = torch.autograd.grad(eager(xe, u_nom)[0].sum(), xe)
+    assert_close(gx, ge, "tight", rel=True)
+    # bad inputs are still caught, with the argument named
+    bad_u = u_nom.clone()
+    bad_u[1, 3] = float("nan")
+    with torch.no_grad(), pytest.raises(NonFiniteError, match="`u_nom`"):
+        comp(x.clone(), bad_u)
+    bad_x = x.clone()
+    bad_x[2, 0] = float("inf")
+    with torch.no_grad(), pytest.raises(NonFiniteError, match="`x`"):
+        comp(bad_x, u_nom)

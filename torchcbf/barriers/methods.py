@@ -193,6 +193,20 @@ class ConstraintMethod(nn.Module):
         ``h_star``."""
         raise NotImplementedError
 
+    def hot_path_applies(self, x: torch.Tensor) -> bool:
+        """Whether :meth:`constraints` at ``x`` would take the compiled no-grad
+        path (after :meth:`compile`): validated already, no graph needed. Runs
+        the checks that path runs (shape, and finiteness for a robot that
+        validates its inputs)."""
+        check_tensor(x, "x")
+        if self.system.state_dim is not None:
+            check_last_dim(x, self.system.state_dim, "x")
+        if (self.validate and not self._checked) or self._needs_graph(x):
+            return False
+        if getattr(self.system, "validate_inputs", False):
+            check_finite(x, "x")  # the compiled graph skips the robot's checks
+        return True
+
     def constraints(
         self, x: torch.Tensor, *, validate: bool | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
