@@ -388,7 +388,7 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         log("panda filter, compiled step: B = 1 and batched (compiles first)")
         cbf_c, filt_c = make_filter()
         filt_c(xs[:1], us[:1])  # the validated eager first call
-        filt_c.compile(dynamic=True)
+        filt_c.compile(dynamic=False)  # one graph per batch shape, the fastest
         compile_s = {}
         t0 = time.perf_counter()
         filt_c(xs[:1], us[:1])
@@ -408,13 +408,13 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
             u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
             t0 = time.perf_counter()
             filt_c(x.clone(), u)
-            compile_s.setdefault("batched_first_call", time.perf_counter() - t0)
+            compile_s[f"B{B}"] = time.perf_counter() - t0
             comp["batched"][str(B)] = _stats(
                 _adaptive(lambda x=x, u=u: filt_c(x.clone(), u), sizes), batch=B
             )
         comp["compile_seconds"] = compile_s
         comp["note"] = (
-            "filter.compile(dynamic=True): torch.compile of the whole no-grad "
+            "filter.compile(dynamic=False): torch.compile of the whole no-grad "
             "step as one graph (kinematics, dynamics, GP mean, chain, one-row QP); "
             "input checks outside"
         )
@@ -513,7 +513,7 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
             return filt_c(x, nominal(t, x))[0]
 
         section["envs_compiled"] = {}
-        for N in sizes.sim_envs:
+        for N in sizes.sim_envs[-1:]:  # one more compile per shape: the largest
             log(f"closed loop, compiled step: N = {N}")
             section["envs_compiled"][str(N)] = measure(compiled_controller, N)
     return section

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -141,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="MuJoCo stepping: threaded mujoco.rollout, a loop over MjData, or "
         "auto (rollout for large batches; default)",
     )
+    ev.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="processes running the methods side by side (default: one per CPU "
+        "core, at most one per method; 1 runs them one after another). The "
+        "numbers do not depend on it.",
+    )
     ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
     ev.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
@@ -206,6 +215,7 @@ def _evaluate(args) -> int:
             randomisation=Randomisation(scale_mode=args.scale_mode),
             collection_variations=args.collection_variations,
             stepper=args.stepper,
+            workers=args.workers or (os.cpu_count() or 1),
         )
     if result["settings"]["scale_mode"] == "independent":
         print("STRESS TEST: episode scales independent of the GPs' training scales")

@@ -369,3 +369,47 @@ def test_rollout_stepper_gives_the_same_evaluation(run):
     assert b["faults"] == a["faults"]
     for key in ("min_h", "min_distance", "max_gp_error_over_eta"):
         assert b["per_episode"][key] == pytest.approx(a["per_episode"][key], abs=1e-10)
+
+
+def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
+    """Methods run in two spawned worker processes: every per-episode number
+    equals the in-process run's exactly, in the methods' order; a Ctrl-C in
+    the parent after the first method terminates the workers and keeps it."""
+    import multiprocessing
+
+    out, result, _ = run  # same directory: the GP transitions come from its cache
+    kwargs = dict(
+        episodes=EPISODES,
+        horizon=HORIZON,
+        gp_seeds=GROUPS,
+        scenario=SCENARIO,
+        methods="hocbf,gp-rhocbf",
+        progress=False,
+        fault_episodes=[FAULT],
+    )
+    again = ev.run_evaluation(out, workers=2, **kwargs)
+    assert again["settings"]["workers"] == 2
+    assert list(again["methods"]) == ["hocbf", "gp-rhocbf"]
+    for label in again["methods"]:
+        a, b = result["methods"][label], again["methods"][label]
+        assert b["per_episode"] == a["per_episode"], label
+        assert b["faults"] == a["faults"]
+        assert b["safety_rate"] == a["safety_rate"]
+
+    writes = {"n": 0}
+    original = ev._write_json
+
+    def interrupt_after_first_method(path, res):
+        original(path, res)
+        if res["status"] == "running" and len(res["methods"]) == 1:
+            writes["n"] += 1
+            if writes["n"] == 1:
+                raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev, "_write_json", interrupt_after_first_method)
+    with pytest.raises(KeyboardInterrupt):
+        ev.run_evaluation(out, workers=2, **kwargs)
+    on_disk = json.loads((out / "evaluation.json").read_text())
+    assert on_disk["status"] == "interrupted"
+    assert len(on_disk["methods"]) == 1
+    assert not multiprocessing.active_children()

@@ -799,6 +799,101 @@ def min_h_figure(methods: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _evaluate_method(
+    panda: Panda,
+    scenario: FrankaScenario,
+    spec: MethodSpec,
+    gps,
+    eps: Episodes,
+    faults,
+    horizon: float,
+    stepper: str,
+    *,
+    progress: bool,
+    threads: int | None = None,
+) -> tuple[dict, float, str]:
+    """One method over all episodes: ``(summary, dt, stepper used)``."""
+    t0 = time.perf_counter()
+    ctrl = EvaluationController(
+        panda, scenario, spec, gps, eps, fault_episodes=faults, fault_time=horizon / 2
+    )
+    loop = MujocoLoop(
+        panda, len(eps), disturbance_scale=eps.scale, stepper=stepper, threads=threads
+    )
+    with torch.no_grad(), _quiet_divergence():
+        log = loop.run(ctrl, horizon, q0=eps.q0, progress=progress)
+    seconds = time.perf_counter() - t0
+    summary = _method_result(spec, scenario, panda, log, ctrl, eps, gps, seconds)
+    return summary, loop.dt, loop.stepper
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(scenario, gps, eps, faults, horizon, stepper, threads) -> None:
+    """A worker process: its own robot, the GPs and episodes, one torch thread;
+    Ctrl-C is the parent's to handle (it terminates the workers)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    _WORKER.update(
+        panda=Panda(),
+        args=(scenario, gps, eps, faults, horizon, stepper),
+        threads=threads,
+    )
+
+
+def _worker_method(job: tuple[int, MethodSpec]):
+    i, spec = job
+    scenario, gps, eps, faults, horizon, stepper = _WORKER["args"]
+    out = _evaluate_method(
+        _WORKER["panda"],
+        scenario,
+        spec,
+        gps,
+        eps,
+        faults,
+        horizon,
+        stepper,
+        progress=False,
+        threads=_WORKER["threads"],
+    )
+    return i, out
+
+
+def _methods_in_workers(specs, workers, init_args, progress):
+    """Yield ``(index, (summary, dt, stepper))`` per method as worker processes
+    finish them (spawned: no state shared with this process)."""
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    ctx = multiprocessing.get_context("spawn")
+    cpus = os.cpu_count() or 1
+    threads = max(1, cpus // workers)
+    pool = ctx.Pool(workers, _init_worker, (*init_args, threads))
+    bar = tqdm(total=len(specs), disable=not progress, desc="methods")
+    try:
+        it = pool.imap_unordered(_worker_method, list(enumerate(specs)))
+        for _ in specs:
+            while True:
+                try:
+                    item = it.next(timeout=0.5)
+                    break
+                except multiprocessing.TimeoutError:
+                    continue
+            bar.update(1)
+            yield item
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        bar.close()
+        pool.join()
+
+
 def _method_specs(methods) -> list[MethodSpec]:
     if methods is None:
         methods = DEFAULT_METHODS
@@ -843,6 +938,7 @@ def run_evaluation(
     fault_episodes: Sequence[int] = (),
     collection_variations: int = COLLECTION_VARIATIONS,
     stepper: str = "auto",
+    workers: int = 1,
 ) -> dict:
     """Monte-Carlo evaluation; writes ``evaluation.json`` and ``min_h.png``.
 
@@ -883,6 +979,10 @@ def run_evaluation(
         collection_variations: obstacle / ``q(0)`` draws each exploration round
             of a collection covers (one of them the unperturbed scenario).
         stepper: the :class:`~torchcbf.sim.MujocoLoop` stepper.
+        workers: processes that run the methods side by side (each method in
+            one process, one torch thread each, the MuJoCo threads split
+            between them); ``1`` runs them here one after another. The numbers
+            are the same either way.
 
     Returns:
         The result dict that was written.
@@ -894,6 +994,7 @@ def run_evaluation(
     episodes = _positive_int(episodes, "episodes")
     gp_seeds = _positive_int(gp_seeds, "gp_seeds")
     variations = _positive_int(collection_variations, "collection_variations")
+    workers = _positive_int(workers, "workers")
     if gp_seeds > episodes:
         raise ConfigurationError(
             f"expected `gp_seeds` <= `episodes`, got {gp_seeds} > {episodes}"
@@ -948,6 +1049,7 @@ def run_evaluation(
             },
             "fault_episodes": faults,
             "stepper": None,
+            "workers": min(workers, len(specs)),
             "nominal": "computed-torque PD with the GP mean",
             "safe_means": "min over valid steps of h (TCP site) >= 0 and not diverged",
             "gp_bound_held_means": "||mu - delta|| <= eta_bar at every checked state",
@@ -994,30 +1096,35 @@ def run_evaluation(
             )
         _write_json(json_path, result)
         gps = [(m.gp, m.eta_bar) for m in models]
-        bar = progress_bar(specs, progress, desc="methods")
-        for spec in bar:
-            t0 = time.perf_counter()
-            ctrl = EvaluationController(
-                panda,
-                scenario,
-                spec,
-                gps,
-                eps,
-                fault_episodes=faults,
-                fault_time=horizon / 2,
+        workers = min(int(workers), len(specs))
+        if workers > 1:
+            init = (scenario, gps, eps, faults, horizon, stepper)
+            runs = _methods_in_workers(specs, workers, init, progress)
+        else:
+            runs = (
+                (
+                    i,
+                    _evaluate_method(
+                        panda,
+                        scenario,
+                        spec,
+                        gps,
+                        eps,
+                        faults,
+                        horizon,
+                        stepper,
+                        progress=progress,
+                    ),
+                )
+                for i, spec in enumerate(progress_bar(specs, progress, desc="methods"))
             )
-            loop = MujocoLoop(
-                panda, episodes, disturbance_scale=eps.scale, stepper=stepper
-            )
-            result["settings"]["dt"] = loop.dt
-            result["settings"]["stepper"] = loop.stepper
-            with torch.no_grad(), _quiet_divergence():
-                log = loop.run(ctrl, horizon, q0=eps.q0, progress=progress)
-            seconds = time.perf_counter() - t0
-            result["methods"][spec.label] = _method_result(
-                spec, scenario, panda, log, ctrl, eps, gps, seconds
-            )
-            del log
+        done: dict[int, dict] = {}
+        for i, (summary, dt, used) in runs:
+            done[i] = summary
+            result["settings"]["dt"] = dt
+            result["settings"]["stepper"] = used
+            # in the methods' order, whichever finished first
+            result["methods"] = {specs[j].label: done[j] for j in sorted(done)}
             result["timings"]["total_seconds"] = time.perf_counter() - start
             _write_json(json_path, result)
             min_h_figure(result["methods"], out / "min_h.png")
