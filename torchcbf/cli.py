@@ -100,8 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes",
         type=_positive_int,
         default=1000,
-        help="episodes per method (default 1000; about 1.5 min per method on 2 cores, "
-        "plus about 40 s of GP fits and, once, 2.5 min of GP data collection)",
+        help="episodes per method (default 1000; about 50 s per method on one core, "
+        "two methods at a time on 2 cores, plus about 25 s of GP fits and, once, "
+        "2 min of GP data collection: about 4 min in all from scratch)",
     )
     ev.add_argument(
         "--methods",
