@@ -303,13 +303,13 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     t0 = time.perf_counter()
     gp = _panda_gp(panda, sizes.gp_points, gen)
     gp_build_s = time.perf_counter() - t0
-    h = tc.SphereBarrier(panda, center=OBSTACLE_CENTER, radius=OBSTACLE_RADIUS)
     lim = panda.torque_limits
 
-    def make_filter():
+    def make_filter(robot=panda):
+        h = tc.SphereBarrier(robot, center=OBSTACLE_CENTER, radius=OBSTACLE_RADIUS)
         cbf = tc.GPPHOCBF(
             h,
-            panda,
+            robot,
             gp,
             alphas=ALPHAS,
             eta_bar=ETA_BAR,
@@ -383,7 +383,13 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
             per_step(lambda i: filt(xs[i : i + 1], us[i : i + 1])), p99=True
         )
     section = {"config": config, "B1": single, "batched": batched}
-    ctx = {"panda": panda, "gp": gp, "filter": filt, "cbf": cbf}
+    ctx = {
+        "panda": panda,
+        "gp": gp,
+        "filter": filt,
+        "cbf": cbf,
+        "make_filter": make_filter,
+    }
     if sizes.compiled:
         log("panda filter, compiled step: B = 1 and batched (compiles first)")
         cbf_c, filt_c = make_filter()
@@ -479,8 +485,8 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
     def controller(t, x):
         return filt(x, nominal(t, x))[0]
 
-    def measure(ctrl, N: int) -> dict:
-        loop = MujocoLoop(panda, N, disturbance_scale=DISTURBANCE_SCALE)
+    def measure(ctrl, N: int, robot=panda) -> dict:
+        loop = MujocoLoop(robot, N, disturbance_scale=DISTURBANCE_SCALE)
         loop.run(ctrl, 5 * loop.dt, progress=False)  # warm-up
         t0 = time.perf_counter()
         res = loop.run(ctrl, sizes.sim_horizon, progress=False)
@@ -516,6 +522,21 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
         for N in sizes.sim_envs[-1:]:  # one more compile per shape: the largest
             log(f"closed loop, compiled step: N = {N}")
             section["envs_compiled"][str(N)] = measure(compiled_controller, N)
+        # the shared kinematics pass compiled instead (panda.compile()): the
+        # nominal, the eager filter and the loop all reuse the compiled pass
+        panda_c = tc.robots.Panda().compile()
+        _, filt_p = ctx["make_filter"](panda_c)
+        nominal_p = ComputedTorquePD(panda_c, QuinticReference(), disturbance_model=gp)
+
+        def compiled_pass_controller(t, x):
+            return filt_p(x, nominal_p(t, x))[0]
+
+        section["envs_compiled_pass"] = {}
+        for N in sizes.sim_envs[-1:]:
+            log(f"closed loop, compiled kinematics pass: N = {N}")
+            section["envs_compiled_pass"][str(N)] = measure(
+                compiled_pass_controller, N, panda_c
+            )
     return section
 
 
@@ -743,6 +764,11 @@ def format_table(results: dict) -> str:
         lines.append(
             f"   N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
             f"  ({r['ms_per_step']:.2f} ms/step){extra}"
+        )
+    for N, r in cl.get("envs_compiled_pass", {}).items():
+        lines.append(
+            f"   compiled pass N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
+            f"  ({r['ms_per_step']:.2f} ms/step)"
         )
     for N, r in cl.get("envs_compiled", {}).items():
         lines.append(

@@ -173,3 +173,34 @@ def test_small_chain_on_welded_base_matches_mujoco():
     )
     assert_close(M, M_ref, 1e-10)
     assert_close(b, b_ref, 1e-10)
+
+
+def test_elementwise_spd_solve_equals_lapack(rb):
+    """``spd_solve`` (the compiled graphs' Cholesky) equals LAPACK's
+    ``cholesky_solve`` on Panda mass matrices and random SPD matrices, flags
+    matrices that are not positive definite, and differentiates (gradcheck)."""
+    from torchcbf.dynamics.rigid_body import spd_solve
+
+    g = torch.Generator().manual_seed(4)
+    q = torch.randn(600, 7, generator=g, dtype=torch.float64)
+    M = rb.mass_matrix(q)
+    rhs = torch.randn(600, 7, 8, generator=g, dtype=torch.float64)
+    X, ok = spd_solve(M, rhs)
+    ref = torch.cholesky_solve(rhs, torch.linalg.cholesky(M))
+    assert ok.all()
+    assert_close(X, ref, "tight", rel=True)
+    A = torch.randn(3, 5, 4, 4, generator=g, dtype=torch.float64)
+    S = A @ A.mT + 0.1 * torch.eye(4, dtype=torch.float64)
+    S[1, 2, 3, 3] = -1.0  # not positive definite
+    b = torch.randn(3, 5, 4, 2, generator=g, dtype=torch.float64)
+    X, ok = spd_solve(S, b)
+    assert X.shape == (3, 5, 4, 2) and ok.shape == (3, 5)
+    assert ok.sum() == 14 and not ok[1, 2]
+    good = ok.unsqueeze(-1).unsqueeze(-1)
+    ref = torch.cholesky_solve(b, torch.linalg.cholesky_ex(S)[0])
+    assert_close(
+        torch.where(good, X, 0.0), torch.where(good, ref, 0.0), "tight", rel=True
+    )
+    Sg = S[0, :2].clone().requires_grad_(True)
+    bg = b[0, :2].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda S_, b_: spd_solve(S_, b_)[0], (Sg, bg))

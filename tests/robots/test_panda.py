@@ -261,3 +261,36 @@ def test_other_mjcf_path_and_site(tmp_path):
         mujoco.mj_kinematics(panda.model, data)
         ref.append(data.site("flange").xpos.copy())
     assert_close(panda.ee_position(q), np.stack(ref), "tight")
+
+
+def test_compiled_kinematics_pass_equals_eager():
+    """``Panda.compile()``: the no-grad float64 ``second_order_terms`` run one
+    compiled graph (the elementwise Cholesky included) equal to the eager pass
+    to 1e-10; gradient calls stay eager; the input checks still run; the
+    result is still shared through ``cached_terms``."""
+    eager, comp = Panda(), Panda()
+    assert comp.compile(dynamic=False) is comp
+    g = torch.Generator().manual_seed(8)
+    lo, hi = eager.q_min, eager.q_max
+    q = lo + (hi - lo) * (
+        0.1 + 0.8 * torch.rand(6, 7, generator=g, dtype=torch.float64)
+    )
+    x = torch.cat([q, 0.5 * torch.randn(6, 7, generator=g, dtype=torch.float64)], -1)
+    calls = []
+    graph = comp._compiled_terms
+    comp._compiled_terms = lambda x_: (calls.append(1), graph(x_))[1]
+    a = eager.second_order_terms(x.clone())
+    xc = x.clone()
+    b = comp.second_order_terms(xc)
+    assert calls == [1] and comp.cached_terms(xc) is b
+    for name in ("acc", "B", "mass_matrix", "bias"):
+        assert_close(getattr(b, name), getattr(a, name), "tight", rel=True, msg=name)
+    for name in ("p", "J", "v", "dv_dq"):
+        assert_close(getattr(b.ee, name), getattr(a.ee, name), "tight", msg=name)
+    xg = x.clone().requires_grad_(True)
+    out = comp.second_order_terms(xg)
+    assert calls == [1] and out.acc.requires_grad
+    bad = x.clone()
+    bad[2, 9] = float("nan")
+    with pytest.raises(NonFiniteError, match="`x`"):
+        comp.second_order_terms(bad)

@@ -15,7 +15,7 @@ from helpers import assert_close
 from torchcbf.errors import ConfigurationError, ModelError, NumericalWarning, ShapeError
 from torchcbf.robots import Panda
 from torchcbf.sim import MujocoLoop, SimLog
-from torchcbf.sim.mujoco_loop import ROLLOUT_MIN_ENVS
+from torchcbf.sim.mujoco_loop import ROLLOUT_MIN_ENVS, ROLLOUT_MIN_ENVS_SHARED
 
 Q0 = torch.tensor([[0.3, -0.5], [0.1, 0.2], [-0.4, 0.9]], dtype=torch.float64)
 STEPPERS = ["loop", "rollout"]
@@ -357,6 +357,10 @@ def test_stepper_selection():
     assert MujocoLoop(Arm2Rollout(), n_envs=n - 1).stepper == "loop"
     assert MujocoLoop(Arm2Rollout(), n_envs=n, stepper="loop").stepper == "loop"
     assert MujocoLoop(Arm2Rollout(), n_envs=1, stepper="rollout").stepper == "rollout"
+    # A robot whose controller's pass the stepper reuses: rollout from fewer.
+    m = ROLLOUT_MIN_ENVS_SHARED
+    assert MujocoLoop(Panda(), n_envs=m).stepper == "rollout"
+    assert MujocoLoop(Panda(), n_envs=m - 1).stepper == "loop"
     # The plain stub has no ee_position: auto keeps the loop, rollout refuses.
     assert MujocoLoop(Arm2(), n_envs=n).stepper == "loop"
     with pytest.raises(ConfigurationError, match="ee_position"):

@@ -117,7 +117,7 @@ _SCALE_MODE_MEANS = {
     "hold (the RKHS assumption is broken by construction)",
 }
 # Bump when the collection procedure changes: cached transitions are keyed on it.
-_COLLECTION_VERSION = 2
+_COLLECTION_VERSION = 3  # 3: "auto" steps the collections with rollout
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,12 @@ import pytorch_kinematics.transforms as pk_tf
 import torch
 
 from torchcbf._validation import check_finite, check_last_dim
-from torchcbf.dynamics.rigid_body import RigidBodyDynamics, SitePosition, SiteTerms
+from torchcbf.dynamics.rigid_body import (
+    RigidBodyDynamics,
+    SitePosition,
+    SiteTerms,
+    spd_solve,
+)
 from torchcbf.errors import ModelError, ShapeError
 from torchcbf.systems.control_affine import ControlAffineSystem
 
@@ -160,6 +165,7 @@ class Panda(ControlAffineSystem):
         self._ee_index = int(self._chain.frame_to_idx[ee_site])
         self._ee = SitePosition(model, ee_site)
         self._terms_cache: tuple | None = None
+        self._compiled_terms = None
 
         f64 = torch.float64
         limited = np.asarray(model.jnt_limited, dtype=bool)
@@ -198,7 +204,10 @@ class Panda(ControlAffineSystem):
         """``(−M⁻¹ bias, M⁻¹)`` from one Cholesky factorisation of ``M``."""
         eye = torch.eye(7, dtype=M.dtype, device=M.device).expand_as(M)
         rhs = torch.cat([-bias.unsqueeze(-1), eye], dim=-1)
-        sol = torch.cholesky_solve(rhs, self._cholesky(M, check))
+        if torch.compiler.is_compiling():  # fused into the graph's loops
+            sol, _ = spd_solve(M, rhs)  # callers check the state beforehand
+        else:
+            sol = torch.cholesky_solve(rhs, self._cholesky(M, check))
         return sol[..., 0], sol[..., 1:]
 
     # ------------------------------------------------------------------ state
@@ -270,14 +279,56 @@ class Panda(ControlAffineSystem):
         cached = None if compiling else self.cached_terms(x)
         if cached is not None:
             return cached
-        q, qd = x[..., :7], x[..., 7:]
-        ee = self._ee
-        t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
-        acc, B = self._drift_and_gain(t.mass_matrix, t.bias, check)
-        out = SecondOrderTerms(acc, B, t.site, t.mass_matrix, t.bias)
+        core = self._compiled_terms
+        if (
+            core is not None
+            and not compiling
+            and x.dtype == torch.float64
+            and not (x.requires_grad and torch.is_grad_enabled())
+        ):
+            with torch.no_grad():
+                out, ok = core(x)
+            if check and not bool(ok.all()):
+                self._cholesky(out.mass_matrix, True)  # raises, naming the count
+        else:
+            q, qd = x[..., :7], x[..., 7:]
+            ee = self._ee
+            t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
+            acc, B = self._drift_and_gain(t.mass_matrix, t.bias, check)
+            out = SecondOrderTerms(acc, B, t.site, t.mass_matrix, t.bias)
         if not compiling:
             self._terms_cache = None if x.requires_grad else (x, x._version, out)
         return out
+
+    def compile(self, **options) -> Panda:
+        """``torch.compile`` the kinematics pass of :meth:`second_order_terms`
+        (``M``, ``C q' + G``, the end-effector terms, ``M⁻¹`` and the drift: one
+        fused graph) for its no-grad float64 calls; gradient calls stay eager.
+        Everything that shares the pass (the nominal controller, a filter's
+        constraints, the MuJoCo loop) then gets the compiled one. Equal to the
+        eager pass to rounding (tested to 1e-10). Compiling takes tens of
+        seconds on first use, and again for new batch shapes unless
+        ``dynamic=True``.
+
+        Args:
+            options: passed to ``torch.compile``; ``fullgraph`` defaults to
+                ``True``.
+
+        Returns:
+            ``self``.
+        """
+        options.setdefault("fullgraph", True)
+        self._compiled_terms = torch.compile(self._terms_graph, **options)
+        return self
+
+    def _terms_graph(self, x: torch.Tensor):
+        q, qd = x[..., :7], x[..., 7:]
+        ee = self._ee
+        t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
+        M, bias = t.mass_matrix, t.bias
+        eye = torch.eye(7, dtype=M.dtype, device=M.device).expand_as(M)
+        sol, ok = spd_solve(M, torch.cat([-bias.unsqueeze(-1), eye], dim=-1))
+        return SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site, M, bias), ok
 
     def cached_terms(self, x: torch.Tensor) -> SecondOrderTerms | None:
         """The :meth:`second_order_terms` of the last call if it was made on this

@@ -56,7 +56,13 @@ from torchcbf.errors import (
     ShapeError,
 )
 
-__all__ = ["ROLLOUT_MIN_ENVS", "STEPPERS", "MujocoLoop", "SimLog"]
+__all__ = [
+    "ROLLOUT_MIN_ENVS",
+    "ROLLOUT_MIN_ENVS_SHARED",
+    "STEPPERS",
+    "MujocoLoop",
+    "SimLog",
+]
 
 STEPPERS = ("auto", "rollout", "loop")
 # "auto" takes the rollout stepper from this many environments on. Measured on
@@ -65,6 +71,12 @@ STEPPERS = ("auto", "rollout", "loop")
 # rollout stepper ~11 µs, of which ~2.5 µs is MuJoCo and the rest the torch
 # bias and kinematics. In the closed loop it is ahead from ~512 on.
 ROLLOUT_MIN_ENVS = 512
+# ... and from this many for a robot whose controller's kinematics pass the
+# rollout stepper reuses (``cached_terms``, the Panda): then the bias and the
+# logged end-effector cost nothing extra, and the rollout stepper is ahead from
+# ~32 environments (measured, Panda, computed-torque nominal + filter: N = 64
+# 15.6k vs 11.5k env-steps/s, N = 256 43.6k vs 23.8k; equal at N = 16).
+ROLLOUT_MIN_ENVS_SHARED = 32
 _MAXVAL = 1e10  # mjMAXVAL: MuJoCo calls a |value| above it "bad"
 # MuJoCo's clock on the rollout stepper: held here, set to 0 by a reset.
 _CLOCK = 1.0
@@ -395,7 +407,8 @@ class MujocoLoop:
         stepper: ``"rollout"`` (one threaded ``mujoco.rollout`` call per step),
             ``"loop"`` (a Python loop over one ``MjData`` per environment) or
             ``"auto"``: rollout where the robot provides it and
-            ``N >= ROLLOUT_MIN_ENVS``, else loop.
+            ``N >= ROLLOUT_MIN_ENVS`` (``ROLLOUT_MIN_ENVS_SHARED`` for a robot
+            with ``cached_terms``), else loop.
         threads: MuJoCo threads of the rollout stepper; default
             ``min(2, os.cpu_count())``.
 
@@ -505,7 +518,9 @@ class MujocoLoop:
         if stepper == "rollout" and missing:
             raise ConfigurationError(f"`stepper`='rollout' is not available: {missing}")
         if stepper == "auto":
-            fast = not missing and self.n_envs >= ROLLOUT_MIN_ENVS
+            shared = callable(getattr(robot, "cached_terms", None))
+            least = ROLLOUT_MIN_ENVS_SHARED if shared else ROLLOUT_MIN_ENVS
+            fast = not missing and self.n_envs >= least
             stepper = "rollout" if fast else "loop"
         self.stepper = stepper
         self.data = [mujoco.MjData(model) for _ in range(self.n_envs)]
