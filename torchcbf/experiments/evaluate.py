@@ -944,15 +944,15 @@ def run_evaluation(
 
     Cost, measured on the 2-core development machine (one torch thread per
     process, the CLI's setting), default settings: the ``G = 4`` data
-    collections and the four GP fits with their ``η̄`` ≈ 2.2 min from scratch;
+    collections and the four GP fits with their ``η̄`` ≈ 2.2–2.7 min from scratch;
     the collections are cached in ``out_dir`` as ``gp_transitions_<hash>.pt``
     (≈ 80 MB each, reused while everything they depend on, the horizon
     included, is unchanged), the fits (≈ 25 s) run every time. Then per method,
     at 1000 episodes, ≈ 15–17 ms per 1 ms control step (one shared kinematics
     pass for the nominal, the filter, the disturbance and the logged
     end-effector; threaded MuJoCo rollout): 46–51 s per method at the default
-    3 s horizon. With ``workers=2`` two methods run at a time: ≈ 4.2 min in all
-    from scratch (``workers=1``: ≈ 6–7 min). Cost scales about linearly in
+    3 s horizon. With ``workers=2`` two methods run at a time: ≈ 4.2–4.8 min in
+    all from scratch (``workers=1``: ≈ 6–7 min). Cost scales about linearly in
     ``episodes`` and ``horizon``.
 
     The JSON is rewritten after the GPs and after every method (``status``
