@@ -163,8 +163,9 @@ class SafetyFilter(nn.Module):
             self._compiled_step = torch.compile(self._hot_step, **options)
         return self
 
-    def _hot_step(self, x, u_nom, box, sink: list):
-        A, b, psi, psi_star, h_star = self.constraint_modules[0]._hot_rows(x, sink)
+    def _hot_step(self, x, u_nom, box, sink: list, terms=None):
+        c = self.constraint_modules[0]
+        A, b, psi, psi_star, h_star = c._hot_rows(x, sink, terms)
         A, b = A.unsqueeze(-2), b.unsqueeze(-1)
         res = solve_one_row(u_nom, A, b, box, self.slack_penalty)
         gap = res.value[..., :1] - b
@@ -191,8 +192,12 @@ class SafetyFilter(nn.Module):
         if box is None:
             return None
         sink: list = []
+        # the system's pass already made at this x (e.g. by the nominal) is
+        # an input of the graph instead of being recomputed in it
+        cached = getattr(c.system, "cached_terms", None)
+        terms = cached(x) if callable(cached) else None
         u, feasible, slack, check, active, rows = self._compiled_step(
-            x, u_nom, box, sink
+            x, u_nom, box, sink, terms
         )
         for bad, value in sink:
             c._raise_gamma(bad, value)

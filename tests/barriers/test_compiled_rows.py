@@ -99,14 +99,23 @@ def test_compiled_filter_equals_eager(panda):
     assert comp._compiled_step is not None
     calls = []
     step = comp._compiled_step
-    comp._compiled_step = lambda *a: (calls.append(1), step(*a))[1]
+    comp._compiled_step = lambda *a: (calls.append(a[-1] is not None), step(*a))[1]
     for f in (eager, comp):
         f(x[:1], u_nom[:1])  # validated first calls (eager)
     assert not calls
     with torch.no_grad():
         u0, i0 = eager(x.clone(), u_nom)
         u1, i1 = comp(x.clone(), u_nom)
-    assert len(calls) == 1  # the compiled step ran
+    assert calls == [False]  # the compiled step ran, computing the pass itself
+    # the pass already made at this very x (by a nominal, say) is an input
+    xs = x.clone()
+    with torch.no_grad():
+        panda.second_order_terms(xs)
+        u2, i2 = comp(xs, u_nom)
+    assert calls == [False, True]
+    assert_close(u2, u0, "tight")
+    assert torch.equal(i2.feasible, i0.feasible)
+    assert_close(i2.b, i0.b, "tight", rel=True)
     assert_close(u1, u0, "tight")
     assert i0.feasible.tolist() == [True, True, False, False]
     assert torch.equal(i1.feasible, i0.feasible)

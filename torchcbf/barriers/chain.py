@@ -155,14 +155,18 @@ def _derivative(fn, s: torch.Tensor, create_graph: bool) -> torch.Tensor:
     return torch.zeros_like(s) if d is None else d
 
 
-def _analytic_chain(h, system, alphas, x, shrink, disturbance, create_graph):
-    """The analytic path of :func:`hocbf_chain` (see the module docstring)."""
+def _analytic_chain(
+    h, system, alphas, x, shrink, disturbance, create_graph, terms=None
+):
+    """The analytic path of :func:`hocbf_chain` (see the module docstring);
+    ``terms``: the system's pass at ``x`` when already made."""
     nq = int(system.nq)
     ctx = torch.enable_grad() if create_graph else torch.no_grad()
     with ctx:
         xx = x if (create_graph or not x.requires_grad) else x.detach()
         q, qd = xx[..., :nq], xx[..., nq:]
-        terms = system.second_order_terms(xx)
+        if terms is None:
+            terms = system.second_order_terms(xx)
         psi0, dh, dhd = h.analytic_terms(terms, q, qd)
         hd = (dh * qd).sum(-1)
         alpha = alphas[0]
@@ -299,6 +303,7 @@ def hocbf_chain(
     name: str = "h",
     fast: bool = True,
     analytic: bool = True,
+    terms=None,
 ) -> ChainResult:
     """Build ``ψ_0..ψ_{m-1}`` and the top-order row quantities by autograd.
 
@@ -319,6 +324,8 @@ def hocbf_chain(
         analytic: within the fast path, use the analytic derivatives when
             :func:`analytic_chain_applies` (no autograd over the robot);
             ``False`` keeps autograd over the kinematics.
+        terms: ``system.second_order_terms(x)`` already computed (no grad), for
+            the analytic path without ``create_graph``; ignored otherwise.
 
     Returns:
         :class:`ChainResult`.
@@ -334,7 +341,11 @@ def hocbf_chain(
             if analytic and analytic_chain_applies(h, system, m, shrink)
             else _second_order_chain
         )
-        out = path(h, system, alphas, x, shrink, disturbance, create_graph)
+        if path is _analytic_chain:
+            given = None if create_graph else terms
+            out = path(h, system, alphas, x, shrink, disturbance, create_graph, given)
+        else:
+            out = path(h, system, alphas, x, shrink, disturbance, create_graph)
         if not create_graph:
             out = ChainResult(*(None if t is None else t.detach() for t in out))
         return out

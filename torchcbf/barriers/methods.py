@@ -91,6 +91,14 @@ def _check_eta_bar(eta_bar) -> torch.Tensor:
     return t
 
 
+def _shared_terms(method, x: torch.Tensor):
+    """The kinematics pass the system already made at this very ``x``
+    (``system.cached_terms``), for a compiled graph to take as an input instead
+    of recomputing it; ``None`` when there is none."""
+    cached = getattr(method.system, "cached_terms", None)
+    return cached(x) if callable(cached) else None
+
+
 class ConstraintMethod(nn.Module):
     """Shared machinery of the methods: the chain, validation, normalisation.
 
@@ -156,7 +164,7 @@ class ConstraintMethod(nn.Module):
             return False
         return x.requires_grad or any(p.requires_grad for p in self.parameters())
 
-    def _chain(self, x, graph, check, shrink=None):
+    def _chain(self, x, graph, check, shrink=None, terms=None):
         return hocbf_chain(
             self.h,
             self.system,
@@ -169,6 +177,7 @@ class ConstraintMethod(nn.Module):
             name=self.h.name,
             fast=self.fast,
             analytic=self.analytic,
+            terms=terms,
         )
 
     def _mean(self, x, graph, grad_D):
@@ -188,7 +197,7 @@ class ConstraintMethod(nn.Module):
         mu = self._mean(x, graph, chain.grad_D)
         return chain.lie_f + (chain.grad_D * mu).sum(-1)
 
-    def _rows(self, x, graph, check, sink=None):
+    def _rows(self, x, graph, check, sink=None, terms=None):
         """Return unnormalised ``A`` `(..., s)`, ``b`` `(...,)`, ``psi``, ``psi_star``,
         ``h_star``."""
         raise NotImplementedError
@@ -249,7 +258,7 @@ class ConstraintMethod(nn.Module):
             if getattr(self.system, "validate_inputs", False):
                 check_finite(x, "x")  # the compiled graph skips the robot's checks
             sink: list = []
-            A, b, psi, psi_star, h_star = compiled(x, sink)
+            A, b, psi, psi_star, h_star = compiled(x, sink, _shared_terms(self, x))
             for bad, value in sink:
                 self._raise_gamma(bad, value)
         else:
@@ -289,8 +298,8 @@ class ConstraintMethod(nn.Module):
         self._compiled = torch.compile(self._hot_rows, **options)
         return self
 
-    def _hot_rows(self, x: torch.Tensor, sink: list):
-        A, b, psi, psi_star, h_star = self._rows(x, False, False, sink)
+    def _hot_rows(self, x: torch.Tensor, sink: list, terms=None):
+        A, b, psi, psi_star, h_star = self._rows(x, False, False, sink, terms)
         A, b = normalise_rows(A, b)
         return A, b, psi, psi_star, h_star
 
@@ -307,8 +316,8 @@ class HOCBF(ConstraintMethod):
     def __init__(self, h, system, alphas, *, validate: bool = True) -> None:
         super().__init__(h, system, alphas, validate=validate)
 
-    def _rows(self, x, graph, check, sink=None):
-        c = self._chain(x, graph, check)
+    def _rows(self, x, graph, check, sink=None, terms=None):
+        c = self._chain(x, graph, check, terms=terms)
         b = -(c.lie_f + self.alphas[-1](c.phi))
         return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
 
@@ -326,8 +335,8 @@ class GPHOCBF(ConstraintMethod):
         super().__init__(h, system, alphas, validate=validate)
         self.gp = gp
 
-    def _rows(self, x, graph, check, sink=None):
-        c = self._chain(x, graph, check)
+    def _rows(self, x, graph, check, sink=None, terms=None):
+        c = self._chain(x, graph, check, terms=terms)
         b = -(self._drift(c, x, graph) + self.alphas[-1](c.phi))
         return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
 
@@ -348,8 +357,8 @@ class GPRHOCBF(ConstraintMethod):
         self.gp = gp
         self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
 
-    def _rows(self, x, graph, check, sink=None):
-        c = self._chain(x, graph, check)
+    def _rows(self, x, graph, check, sink=None, terms=None):
+        c = self._chain(x, graph, check, terms=terms)
         robust = torch.linalg.vector_norm(c.grad_D, dim=-1) * self.eta_bar.to(x.dtype)
         b = -(self._drift(c, x, graph) - robust + self.alphas[-1](c.phi))
         return c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0]
@@ -380,8 +389,8 @@ class ISSfHOCBF(ConstraintMethod):
             self.eta_bar = None
         self.epsilon = as_epsilon(epsilon)
 
-    def _rows(self, x, graph, check, sink=None):
-        c = self._chain(x, graph, check)
+    def _rows(self, x, graph, check, sink=None, terms=None):
+        c = self._chain(x, graph, check, terms=terms)
         log_eps = self.epsilon.log_value(c.phi)
         lo = torch.clamp(log_eps, max=0.0)  # the row is multiplied by min(ε, 1)
         penalty = torch.exp(lo - log_eps) * c.grad_D.pow(2).sum(-1)
@@ -479,13 +488,13 @@ class GPPHOCBF(ConstraintMethod):
         K0 = self.shrink_gain(0, psi0)
         return psi0 - K0 * self.epsilon.value(psi0)
 
-    def _rows(self, x, graph, check, sink=None):
+    def _rows(self, x, graph, check, sink=None, terms=None):
         m, s = self.relative_degree, self.shrink_order
         km = self.alphas[-1].gain(x)
         K = self.shrink_gain(s, x)
         eps = self.epsilon
         if s == m - 1:
-            c = self._chain(x, graph, check)
+            c = self._chain(x, graph, check, terms=terms)
             psi = c.phi
             L, r = eps.log_value(psi), eps.log_derivative(psi)
             if self.validate:
@@ -509,7 +518,7 @@ class GPPHOCBF(ConstraintMethod):
             lambda p: K * eps.value(p),
             lambda p: K * eps.derivative(p),
         )
-        c = self._chain(x, graph, check, shrink)
+        c = self._chain(x, graph, check, shrink, terms)
         psi_s = c.psi[..., s]
         L = eps.log_value(psi_s)
         if self.validate:
