@@ -532,9 +532,17 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
             return filt_p(x, nominal_p(t, x))[0]
 
         section["envs_compiled_pass"] = {}
+        section["envs_compiled_both"] = {}
         for N in sizes.sim_envs[-1:]:
             log(f"closed loop, compiled kinematics pass: N = {N}")
             section["envs_compiled_pass"][str(N)] = measure(
+                compiled_pass_controller, N, panda_c
+            )
+        # both: the compiled step takes the compiled pass as an input
+        filt_p.compile(dynamic=False)
+        for N in sizes.sim_envs[-1:]:
+            log(f"closed loop, compiled pass and compiled step: N = {N}")
+            section["envs_compiled_both"][str(N)] = measure(
                 compiled_pass_controller, N, panda_c
             )
     return section
@@ -765,16 +773,17 @@ def format_table(results: dict) -> str:
             f"   N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
             f"  ({r['ms_per_step']:.2f} ms/step){extra}"
         )
-    for N, r in cl.get("envs_compiled_pass", {}).items():
-        lines.append(
-            f"   compiled pass N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
-            f"  ({r['ms_per_step']:.2f} ms/step)"
-        )
-    for N, r in cl.get("envs_compiled", {}).items():
-        lines.append(
-            f"   compiled N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
-            f"  ({r['ms_per_step']:.2f} ms/step)"
-        )
+    rows = (
+        ("envs_compiled", "compiled step"),
+        ("envs_compiled_pass", "compiled pass"),
+        ("envs_compiled_both", "compiled pass + step"),
+    )
+    for key, label in rows:
+        for N, r in cl.get(key, {}).items():
+            lines.append(
+                f"   {label} N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
+                f"  ({r['ms_per_step']:.2f} ms/step)"
+            )
     lines += ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
     lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
     for n, r in results["gp"]["queries"].items():
