@@ -540,7 +540,7 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
             )
         # both: the compiled step takes the compiled pass as an input
         filt_p.compile(dynamic=False)
-        for N in sizes.sim_envs[-1:]:
+        for N in sorted({1, sizes.sim_envs[-1]}):  # N = 1: the real-time factor
             log(f"closed loop, compiled pass and compiled step: N = {N}")
             section["envs_compiled_both"][str(N)] = measure(
                 compiled_pass_controller, N, panda_c
@@ -780,9 +780,11 @@ def format_table(results: dict) -> str:
     )
     for key, label in rows:
         for N, r in cl.get(key, {}).items():
+            rtf = r.get("real_time_factor")
             lines.append(
                 f"   {label} N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
                 f"  ({r['ms_per_step']:.2f} ms/step)"
+                + ("" if rtf is None else f"  real-time factor {rtf:.3f}")
             )
     lines += ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
     lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
