@@ -801,18 +801,15 @@ def min_h_figure(methods: dict, path: Path) -> None:
 
 def _evaluate_method(
     panda: Panda,
-    scenario: FrankaScenario,
     spec: MethodSpec,
-    gps,
-    eps: Episodes,
-    faults,
-    horizon: float,
-    stepper: str,
+    shared: tuple,
     *,
     progress: bool,
     threads: int | None = None,
 ) -> tuple[dict, float, str]:
-    """One method over all episodes: ``(summary, dt, stepper used)``."""
+    """One method over all episodes: ``(summary, dt, stepper used)``;
+    ``shared``: ``(scenario, gps, episodes, fault_episodes, horizon, stepper)``."""
+    scenario, gps, eps, faults, horizon, stepper = shared
     t0 = time.perf_counter()
     ctrl = EvaluationController(
         panda, scenario, spec, gps, eps, fault_episodes=faults, fault_time=horizon / 2
@@ -830,39 +827,30 @@ def _evaluate_method(
 _WORKER: dict = {}
 
 
-def _init_worker(scenario, gps, eps, faults, horizon, stepper, threads) -> None:
-    """A worker process: its own robot, the GPs and episodes, one torch thread;
-    Ctrl-C is the parent's to handle (it terminates the workers)."""
+def _init_worker(shared: tuple, threads: int) -> None:
+    """A worker process: its own robot, the GPs and episodes (``shared``, as
+    :func:`_evaluate_method`'s), one torch thread; Ctrl-C is the parent's to
+    handle (it terminates the workers)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
-    _WORKER.update(
-        panda=Panda(),
-        args=(scenario, gps, eps, faults, horizon, stepper),
-        threads=threads,
-    )
+    _WORKER.update(panda=Panda(), args=shared, threads=threads)
 
 
 def _worker_method(job: tuple[int, MethodSpec]):
     i, spec = job
-    scenario, gps, eps, faults, horizon, stepper = _WORKER["args"]
     out = _evaluate_method(
         _WORKER["panda"],
-        scenario,
         spec,
-        gps,
-        eps,
-        faults,
-        horizon,
-        stepper,
+        _WORKER["args"],
         progress=False,
         threads=_WORKER["threads"],
     )
     return i, out
 
 
-def _methods_in_workers(specs, workers, init_args, progress):
+def _methods_in_workers(specs, workers, shared, progress):
     """Yield ``(index, (summary, dt, stepper))`` per method as worker processes
     finish them (spawned: no state shared with this process)."""
     import multiprocessing
@@ -872,7 +860,7 @@ def _methods_in_workers(specs, workers, init_args, progress):
     ctx = multiprocessing.get_context("spawn")
     cpus = os.cpu_count() or 1
     threads = max(1, cpus // workers)
-    pool = ctx.Pool(workers, _init_worker, (*init_args, threads))
+    pool = ctx.Pool(workers, _init_worker, (shared, threads))
     bar = tqdm(total=len(specs), disable=not progress, desc="methods")
     try:
         it = pool.imap_unordered(_worker_method, list(enumerate(specs)))
@@ -1099,26 +1087,14 @@ def run_evaluation(
         _write_json(json_path, result)
         gps = [(m.gp, m.eta_bar) for m in models]
         workers = min(int(workers), len(specs))
+        shared = (scenario, gps, eps, faults, horizon, stepper)
         if workers > 1:
-            init = (scenario, gps, eps, faults, horizon, stepper)
-            runs = _methods_in_workers(specs, workers, init, progress)
+            runs = _methods_in_workers(specs, workers, shared, progress)
         else:
+            bar = progress_bar(specs, progress, desc="methods")
             runs = (
-                (
-                    i,
-                    _evaluate_method(
-                        panda,
-                        scenario,
-                        spec,
-                        gps,
-                        eps,
-                        faults,
-                        horizon,
-                        stepper,
-                        progress=progress,
-                    ),
-                )
-                for i, spec in enumerate(progress_bar(specs, progress, desc="methods"))
+                (i, _evaluate_method(panda, spec, shared, progress=progress))
+                for i, spec in enumerate(bar)
             )
         done: dict[int, dict] = {}
         for i, (summary, dt, used) in runs:
