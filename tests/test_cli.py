@@ -31,8 +31,9 @@ def test_bad_torque_scale(tmp_path, capsys):
     assert "torque-scale" in capsys.readouterr().err
 
 
-def test_evaluate_rejects_zero_episodes(tmp_path, capsys):
+@pytest.mark.parametrize("flag", ["--episodes", "--workers"])
+def test_evaluate_rejects_zero_counts(flag, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        main(["evaluate", "--out", str(tmp_path), "--episodes", "0"])
+        main(["evaluate", "--out", str(tmp_path), flag, "0"])
     assert exc.value.code == 2
-    assert "--episodes" in capsys.readouterr().err
+    assert flag in capsys.readouterr().err

@@ -372,6 +372,7 @@ def test_evaluate_bad_arguments(tmp_path):
     _raises(
         lambda: run_evaluation(tmp_path, horizon=-1.0), ConfigurationError, "horizon"
     )
+    _raises(lambda: run_evaluation(tmp_path, workers=0), ConfigurationError, "workers")
     _raises(
         lambda: run_evaluation(tmp_path, episodes=4, gp_seeds=8),
         ConfigurationError,
