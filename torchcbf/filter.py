@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
 from torchcbf.qp.one_row import solve_one_row
@@ -144,7 +145,9 @@ class SafetyFilter(nn.Module):
 
         Args:
             options: passed to ``torch.compile`` (e.g. ``dynamic=True``);
-                ``fullgraph`` defaults to ``True``.
+                ``fullgraph`` defaults to ``True`` and, without a ``mode``,
+                inductor's C++ wrapper (``options={"cpp_wrapper": True}``;
+                pass ``options={"cpp_wrapper": False}`` to turn it off).
 
         Returns:
             ``self``.
@@ -159,8 +162,7 @@ class SafetyFilter(nn.Module):
             and self.backend in ("auto", "exact")
             and math.isfinite(self.slack_penalty)
         ):
-            options.setdefault("fullgraph", True)
-            self._compiled_step = torch.compile(self._hot_step, **options)
+            self._compiled_step = compile_fn(self._hot_step, options)
         return self
 
     def _hot_step(self, x, u_nom, box, sink: list, terms=None):

@@ -35,7 +35,9 @@ def test_compiled_rows_equal_eager(panda):
     for name, m in methods.items():
         m.constraints(x[:1])  # validated, eager
         A0, b0, d0 = m.constraints(x)
-        m.compile(dynamic=False)
+        # the plain Python wrapper here (quicker to build); the filter test
+        # below takes the default C++ wrapper
+        m.compile(dynamic=False, options={"cpp_wrapper": False})
         with torch.no_grad():
             A1, b1, d1 = m.constraints(x.clone())
         assert_close(A1, A0, "tight", msg=name)
@@ -58,7 +60,7 @@ def test_compiled_rows_equal_eager(panda):
 
     rising = tb.GPPHOCBF(bars["sphere"], panda, PandaGP(), (5.0, 10.0), 50.0, Growing())
     rising._checked = True  # skip the eager first call: the compiled graph meets ε
-    rising.compile(dynamic=False)
+    rising.compile(dynamic=False, options={"cpp_wrapper": False})
     with pytest.raises(ConfigurationError, match="`epsilon`"):
         with torch.no_grad():
             rising.constraints(x.clone())
@@ -148,3 +150,22 @@ def test_compiled_filter_equals_eager(panda):
     bad_x[2, 0] = float("inf")
     with torch.no_grad(), pytest.raises(NonFiniteError, match="`x`"):
         comp(bad_x, u_nom)
+
+
+def test_compile_defaults(monkeypatch):
+    """torchcbf's torch.compile defaults: fullgraph and inductor's C++ wrapper,
+    each overridable; no C++ wrapper option next to a ``mode``."""
+    from torchcbf._compile import compile_fn
+
+    seen = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: seen.append(kw) or fn)
+    compile_fn(len, {})
+    compile_fn(len, {"dynamic": True, "options": {"cpp_wrapper": False}})
+    compile_fn(len, {"mode": "max-autotune", "fullgraph": False})
+    assert seen[0] == {"fullgraph": True, "options": {"cpp_wrapper": True}}
+    assert seen[1] == {
+        "dynamic": True,
+        "fullgraph": True,
+        "options": {"cpp_wrapper": False},
+    }
+    assert seen[2] == {"mode": "max-autotune", "fullgraph": False}

@@ -24,6 +24,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_last_dim, check_tensor
 from torchcbf.barriers.barrier import as_barrier
 from torchcbf.barriers.chain import (
@@ -289,13 +290,14 @@ class ConstraintMethod(nn.Module):
 
         Args:
             options: passed to ``torch.compile`` (e.g. ``dynamic=True``);
-                ``fullgraph`` defaults to ``True``.
+                ``fullgraph`` defaults to ``True`` and, without a ``mode``,
+                inductor's C++ wrapper (``options={"cpp_wrapper": True}``;
+                pass ``options={"cpp_wrapper": False}`` to turn it off).
 
         Returns:
             ``self``.
         """
-        options.setdefault("fullgraph", True)
-        self._compiled = torch.compile(self._hot_rows, **options)
+        self._compiled = compile_fn(self._hot_rows, options)
         return self
 
     def _hot_rows(self, x: torch.Tensor, sink: list, terms=None):

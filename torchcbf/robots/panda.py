@@ -22,6 +22,7 @@ import pytorch_kinematics as pk
 import pytorch_kinematics.transforms as pk_tf
 import torch
 
+from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_last_dim
 from torchcbf.dynamics.rigid_body import (
     RigidBodyDynamics,
@@ -311,14 +312,15 @@ class Panda(ControlAffineSystem):
         ``dynamic=True``.
 
         Args:
-            options: passed to ``torch.compile``; ``fullgraph`` defaults to
-                ``True``.
+            options: passed to ``torch.compile``;
+                ``fullgraph`` defaults to ``True`` and, without a ``mode``,
+                inductor's C++ wrapper (``options={"cpp_wrapper": True}``;
+                pass ``options={"cpp_wrapper": False}`` to turn it off).
 
         Returns:
             ``self``.
         """
-        options.setdefault("fullgraph", True)
-        self._compiled_terms = torch.compile(self._terms_graph, **options)
+        self._compiled_terms = compile_fn(self._terms_graph, options)
         return self
 
     def _terms_graph(self, x: torch.Tensor):
