@@ -269,7 +269,9 @@ def test_compiled_kinematics_pass_equals_eager():
     to 1e-10; gradient calls stay eager; the input checks still run; the
     result is still shared through ``cached_terms``."""
     eager, comp = Panda(), Panda()
-    assert comp.compile(dynamic=False) is comp
+    # the Python wrapper (quicker to build; the filter's compile test takes the
+    # default C++ wrapper)
+    assert comp.compile(dynamic=False, options={"cpp_wrapper": False}) is comp
     g = torch.Generator().manual_seed(8)
     lo, hi = eager.q_min, eager.q_max
     q = lo + (hi - lo) * (
