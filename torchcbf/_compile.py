@@ -9,7 +9,8 @@ def compile_fn(fn, options: dict):
     """``torch.compile(fn, **options)`` with torchcbf's defaults: ``fullgraph=True``
     and, unless a ``mode`` is given, inductor's C++ wrapper (``cpp_wrapper``),
     which calls the generated kernels from C++ instead of Python (about 1.5×
-    faster at batch 1, the same on large batches; compiling takes longer)."""
+    faster at batch 1, the same on large batches; compiling takes longer).
+    Pass ``options={"cpp_wrapper": False}`` for the Python wrapper."""
     opts = dict(options)
     opts.setdefault("fullgraph", True)
     if "mode" not in opts:

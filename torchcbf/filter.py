@@ -17,6 +17,7 @@ from torch import nn
 
 from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_positive, check_tensor
+from torchcbf.barriers.chain import shared_terms
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
 from torchcbf.qp.one_row import solve_one_row
 from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
@@ -144,10 +145,8 @@ class SafetyFilter(nn.Module):
         is redone eagerly, which raises the precise error.
 
         Args:
-            options: passed to ``torch.compile`` (e.g. ``dynamic=True``);
-                ``fullgraph`` defaults to ``True`` and, without a ``mode``,
-                inductor's C++ wrapper (``options={"cpp_wrapper": True}``;
-                pass ``options={"cpp_wrapper": False}`` to turn it off).
+            options: ``torch.compile`` options (e.g. ``dynamic=True``), on top
+                of torchcbf's defaults (:func:`torchcbf._compile.compile_fn`).
 
         Returns:
             ``self``.
@@ -196,8 +195,7 @@ class SafetyFilter(nn.Module):
         sink: list = []
         # the system's pass already made at this x (e.g. by the nominal) is
         # an input of the graph instead of being recomputed in it
-        cached = getattr(c.system, "cached_terms", None)
-        terms = cached(x) if callable(cached) else None
+        terms = shared_terms(c.system, x)
         u, feasible, slack, check, active, rows = self._compiled_step(
             x, u_nom, box, sink, terms
         )

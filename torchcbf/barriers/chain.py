@@ -159,13 +159,14 @@ def _analytic_chain(
     h, system, alphas, x, shrink, disturbance, create_graph, terms=None
 ):
     """The analytic path of :func:`hocbf_chain` (see the module docstring);
-    ``terms``: the system's pass at ``x`` when already made."""
+    ``terms``: the system's pass at ``x`` when already made (not used when a
+    graph is kept: it carries none)."""
     nq = int(system.nq)
     ctx = torch.enable_grad() if create_graph else torch.no_grad()
     with ctx:
         xx = x if (create_graph or not x.requires_grad) else x.detach()
         q, qd = xx[..., :nq], xx[..., nq:]
-        if terms is None:
+        if terms is None or create_graph:
             terms = system.second_order_terms(xx)
         psi0, dh, dhd = h.analytic_terms(terms, q, qd)
         hd = (dh * qd).sum(-1)
@@ -290,6 +291,14 @@ def _second_order_chain(h, system, alphas, x, shrink, disturbance, create_graph)
     return out
 
 
+def shared_terms(system, x: torch.Tensor):
+    """The kinematics pass ``system`` already made at this very ``x``
+    (``system.cached_terms(x)``, e.g. the Panda's), to reuse instead of
+    recomputing it; ``None`` when the system keeps none or has none for ``x``."""
+    cached = getattr(system, "cached_terms", None)
+    return cached(x) if callable(cached) else None
+
+
 def hocbf_chain(
     h: Callable[[torch.Tensor], torch.Tensor],
     system,
@@ -336,16 +345,14 @@ def hocbf_chain(
     m = len(alphas)
     s = None if shrink is None else shrink.order
     if fast and not check and fast_chain_applies(h, system, m, shrink):
-        path = (
-            _analytic_chain
-            if analytic and analytic_chain_applies(h, system, m, shrink)
-            else _second_order_chain
-        )
-        if path is _analytic_chain:
-            given = None if create_graph else terms
-            out = path(h, system, alphas, x, shrink, disturbance, create_graph, given)
+        if analytic and analytic_chain_applies(h, system, m, shrink):
+            out = _analytic_chain(
+                h, system, alphas, x, shrink, disturbance, create_graph, terms
+            )
         else:
-            out = path(h, system, alphas, x, shrink, disturbance, create_graph)
+            out = _second_order_chain(
+                h, system, alphas, x, shrink, disturbance, create_graph
+            )
         if not create_graph:
             out = ChainResult(*(None if t is None else t.detach() for t in out))
         return out

@@ -32,6 +32,7 @@ from torchcbf.barriers.chain import (
     check_fast_structure,
     fast_chain_applies,
     hocbf_chain,
+    shared_terms,
 )
 from torchcbf.barriers.epsilon import Epsilon, ExpEpsilon, as_epsilon
 from torchcbf.classk import ClassK, Linear, as_class_k
@@ -90,14 +91,6 @@ def _check_eta_bar(eta_bar) -> torch.Tensor:
         got = t.tolist() if t.dim() else float(t)
         raise ConfigurationError(f"expected `eta_bar` > 0 and finite, got {got}")
     return t
-
-
-def _shared_terms(method, x: torch.Tensor):
-    """The kinematics pass the system already made at this very ``x``
-    (``system.cached_terms``), for a compiled graph to take as an input instead
-    of recomputing it; ``None`` when there is none."""
-    cached = getattr(method.system, "cached_terms", None)
-    return cached(x) if callable(cached) else None
 
 
 class ConstraintMethod(nn.Module):
@@ -203,15 +196,20 @@ class ConstraintMethod(nn.Module):
         ``h_star``."""
         raise NotImplementedError
 
-    def hot_path_applies(self, x: torch.Tensor) -> bool:
-        """Whether :meth:`constraints` at ``x`` would take the compiled no-grad
-        path (after :meth:`compile`): validated already, no graph needed. Runs
-        the checks that path runs (shape, and finiteness for a robot that
-        validates its inputs)."""
+    def _validation_due(self, validate: bool | None) -> bool:
+        """Whether this call validates: ``validate``, or by default the first
+        call of a method built with ``validate=True``."""
+        return (self.validate and not self._checked) if validate is None else validate
+
+    def hot_path_applies(self, x: torch.Tensor, validate: bool | None = None) -> bool:
+        """Whether :meth:`constraints` at ``x`` (with ``validate``) would take the
+        compiled no-grad path (after :meth:`compile`): no validation due, no
+        graph needed. Runs the checks that path runs (shape, and finiteness for
+        a robot that validates its inputs)."""
         check_tensor(x, "x")
         if self.system.state_dim is not None:
             check_last_dim(x, self.system.state_dim, "x")
-        if (self.validate and not self._checked) or self._needs_graph(x):
+        if self._validation_due(validate) or self._needs_graph(x):
             return False
         if getattr(self.system, "validate_inputs", False):
             check_finite(x, "x")  # the compiled graph skips the robot's checks
@@ -242,27 +240,26 @@ class ConstraintMethod(nn.Module):
             RelativeDegreeError: control or disturbance enters below order ``m``.
             ConfigurationError: (GP-P-HOCBF) ``∂γ/∂ψ ≥ 1`` at some state.
         """
-        check_tensor(x, "x")
-        if self.system.state_dim is not None:
-            check_last_dim(x, self.system.state_dim, "x")
-        check = (self.validate and not self._checked) if validate is None else validate
-        if check:
-            check_finite(x, "x")
-            self.system.ensure_validated(x)
-            if self.fast and fast_chain_applies(
-                self.h, self.system, self.relative_degree
-            ):
-                check_fast_structure(self.h, self.system, x, self.h.name)
-        graph = self._needs_graph(x)
-        compiled = self._compiled
-        if compiled is not None and not check and not graph:
-            if getattr(self.system, "validate_inputs", False):
-                check_finite(x, "x")  # the compiled graph skips the robot's checks
+        if self._compiled is not None and self.hot_path_applies(x, validate):
             sink: list = []
-            A, b, psi, psi_star, h_star = compiled(x, sink, _shared_terms(self, x))
+            A, b, psi, psi_star, h_star = self._compiled(
+                x, sink, shared_terms(self.system, x)
+            )
             for bad, value in sink:
                 self._raise_gamma(bad, value)
         else:
+            check_tensor(x, "x")
+            if self.system.state_dim is not None:
+                check_last_dim(x, self.system.state_dim, "x")
+            check = self._validation_due(validate)
+            if check:
+                check_finite(x, "x")
+                self.system.ensure_validated(x)
+                if self.fast and fast_chain_applies(
+                    self.h, self.system, self.relative_degree
+                ):
+                    check_fast_structure(self.h, self.system, x, self.h.name)
+            graph = self._needs_graph(x)
             A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
             if check:
                 self._checked = True
@@ -289,10 +286,8 @@ class ConstraintMethod(nn.Module):
         new batch shape unless ``dynamic=True``; it needs a C++ compiler.
 
         Args:
-            options: passed to ``torch.compile`` (e.g. ``dynamic=True``);
-                ``fullgraph`` defaults to ``True`` and, without a ``mode``,
-                inductor's C++ wrapper (``options={"cpp_wrapper": True}``;
-                pass ``options={"cpp_wrapper": False}`` to turn it off).
+            options: ``torch.compile`` options (e.g. ``dynamic=True``), on top
+                of torchcbf's defaults (:func:`torchcbf._compile.compile_fn`).
 
         Returns:
             ``self``.

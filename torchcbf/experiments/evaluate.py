@@ -984,7 +984,6 @@ def run_evaluation(
     episodes = _positive_int(episodes, "episodes")
     gp_seeds = _positive_int(gp_seeds, "gp_seeds")
     variations = _positive_int(collection_variations, "collection_variations")
-    workers = _positive_int(workers, "workers")
     if gp_seeds > episodes:
         raise ConfigurationError(
             f"expected `gp_seeds` <= `episodes`, got {gp_seeds} > {episodes}"
@@ -1003,6 +1002,7 @@ def run_evaluation(
             f"expected `stepper` one of {STEPPERS}, got {stepper!r}"
         )
     specs = _method_specs(methods)
+    workers = min(_positive_int(workers, "workers"), len(specs))
     scenario = FrankaScenario() if scenario is None else scenario
     randomisation = Randomisation() if randomisation is None else randomisation
     out = _writable(out_dir)
@@ -1039,7 +1039,7 @@ def run_evaluation(
             },
             "fault_episodes": faults,
             "stepper": None,
-            "workers": min(workers, len(specs)),
+            "workers": workers,
             "nominal": "computed-torque PD with the GP mean",
             "safe_means": "min over valid steps of h (TCP site) >= 0 and not diverged",
             "gp_bound_held_means": "||mu - delta|| <= eta_bar at every checked state",
@@ -1086,7 +1086,6 @@ def run_evaluation(
             )
         _write_json(json_path, result)
         gps = [(m.gp, m.eta_bar) for m in models]
-        workers = min(int(workers), len(specs))
         shared = (scenario, gps, eps, faults, horizon, stepper)
         if workers > 1:
             runs = _methods_in_workers(specs, workers, shared, progress)

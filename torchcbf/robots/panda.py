@@ -13,6 +13,7 @@ of the same model (checked against a pytorch-kinematics chain of the same file).
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import NamedTuple
 
@@ -288,15 +289,12 @@ class Panda(ControlAffineSystem):
             and not (x.requires_grad and torch.is_grad_enabled())
         ):
             with torch.no_grad():
-                out, ok = core(x)
-            if check and not bool(ok.all()):
+                out = core(x)
+            # x is finite here: a non-finite M⁻¹ means M is not positive definite
+            if check and not bool(torch.isfinite(out.B).all()):
                 self._cholesky(out.mass_matrix, True)  # raises, naming the count
         else:
-            q, qd = x[..., :7], x[..., 7:]
-            ee = self._ee
-            t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
-            acc, B = self._drift_and_gain(t.mass_matrix, t.bias, check)
-            out = SecondOrderTerms(acc, B, t.site, t.mass_matrix, t.bias)
+            out = self._second_order_pass(x, check)
         if not compiling:
             self._terms_cache = None if x.requires_grad else (x, x._version, out)
         return out
@@ -312,25 +310,23 @@ class Panda(ControlAffineSystem):
         ``dynamic=True``.
 
         Args:
-            options: passed to ``torch.compile``;
-                ``fullgraph`` defaults to ``True`` and, without a ``mode``,
-                inductor's C++ wrapper (``options={"cpp_wrapper": True}``;
-                pass ``options={"cpp_wrapper": False}`` to turn it off).
+            options: ``torch.compile`` options, on top of torchcbf's defaults
+                (:func:`torchcbf._compile.compile_fn`).
 
         Returns:
             ``self``.
         """
-        self._compiled_terms = compile_fn(self._terms_graph, options)
+        # checks run around the graph; inside, the Cholesky is the fused spd_solve
+        pass_ = functools.partial(self._second_order_pass, check=False)
+        self._compiled_terms = compile_fn(pass_, options)
         return self
 
-    def _terms_graph(self, x: torch.Tensor):
+    def _second_order_pass(self, x: torch.Tensor, check: bool) -> SecondOrderTerms:
         q, qd = x[..., :7], x[..., 7:]
         ee = self._ee
         t = self.rigid_body.terms(q, qd, (ee.link, ee.offset))
-        M, bias = t.mass_matrix, t.bias
-        eye = torch.eye(7, dtype=M.dtype, device=M.device).expand_as(M)
-        sol, ok = spd_solve(M, torch.cat([-bias.unsqueeze(-1), eye], dim=-1))
-        return SecondOrderTerms(sol[..., 0], sol[..., 1:], t.site, M, bias), ok
+        acc, B = self._drift_and_gain(t.mass_matrix, t.bias, check)
+        return SecondOrderTerms(acc, B, t.site, t.mass_matrix, t.bias)
 
     def cached_terms(self, x: torch.Tensor) -> SecondOrderTerms | None:
         """The :meth:`second_order_terms` of the last call if it was made on this

@@ -20,10 +20,11 @@ robot's ``bias`` and ``ee_position`` are MuJoCo's own):
 - ``"rollout"``: all live environments in one ``mujoco.rollout`` call per step
   (``nstep = 1``, ``ctrl`` and ``qfrc_applied`` as the control vector), on a
   thread pool that steps without the GIL. ``qfrc_bias(x_k)`` is not available
-  before the step there, so the disturbance uses the robot's batched
-  ``bias(q, q')`` (torchcbf's rigid-body dynamics: equal to ``qfrc_bias`` to
-  7e-14) and the end effector its ``ee_position(q)`` (equal to ``site_xpos``
-  to 1e-15), one batched call each per step.
+  before the step there, so the disturbance uses torchcbf's rigid-body ``C q' +
+  G`` (equal to ``qfrc_bias`` to 7e-14) and the logged end effector its site
+  position (equal to ``site_xpos`` to 1e-15): taken from the kinematics pass
+  the controller made on the state tensor it was given (``cached_terms``, the
+  Panda), else one batched ``bias(q, q')`` / ``ee_position(q)`` call per step.
 
 Divergence: an environment whose command is non-finite or beyond MuJoCo's
 ``mjMAXVAL`` (1e10), or whose step is unstable (a bad state or acceleration,
@@ -48,6 +49,7 @@ from mujoco import rollout as mj_rollout
 from tqdm.auto import tqdm
 
 from torchcbf._validation import check_positive
+from torchcbf.barriers.chain import shared_terms
 from torchcbf.errors import (
     ConfigurationError,
     ModelError,
@@ -295,11 +297,10 @@ class _RolloutStepper:
         """The kinematics pass the controller made on the state tensor it was
         given this step (a robot with ``cached_terms``, e.g. the Panda), if it
         made one on that very tensor; else ``None``."""
-        cached = getattr(self.loop.robot, "cached_terms", None)
-        seen = self.seen
-        if cached is None or seen is None or seen._version != 0:
+        seen = self.seen  # a fresh copy of x_k: unchanged means version 0
+        if seen is None or seen._version != 0:
             return None
-        return cached(seen)
+        return shared_terms(self.loop.robot, seen)
 
     def _bias(self, X_k: np.ndarray, idx: np.ndarray, shared) -> np.ndarray:
         """``C q' + G`` at the live states (from the controller's pass when it
