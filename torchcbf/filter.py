@@ -155,14 +155,65 @@ class SafetyFilter(nn.Module):
             if callable(getattr(c, "compile", None)):
                 c.compile(**options)
         self._compiled_step = None
-        if (
+        if self._step_compilable():
+            self._compiled_step = compile_fn(self._hot_step, options)
+        return self
+
+    def export(
+        self,
+        x: torch.Tensor,
+        u_nom: torch.Tensor,
+        *,
+        package_path=None,
+        inductor_configs: dict | None = None,
+    ):
+        """Compile the no-grad step ahead of time (``torch.export`` and
+        AOTInductor) for the shapes of ``x`` and ``u_nom``.
+
+        The returned :class:`~torchcbf.export.ExportedFilter` is called like the
+        filter, ``exported(x, u_nom) -> (u, FilterInfo)``, and equals its
+        no-grad step (tested to 1e-10), without dynamo's guards or Python
+        dispatch: the fastest step at batch 1. It takes float64 CPU inputs of
+        exactly these shapes and keeps no graph; the finiteness and QP checks
+        run inside it, and a flagged call is redone by this filter, which
+        raises the precise error. It holds a snapshot of the filter's tensors:
+        after one is changed or replaced, a call raises (export again).
+        Exporting runs the filter once on ``(x, u_nom)`` (validating the
+        constraint) and takes tens of seconds; it needs a C++ compiler.
+
+        Args:
+            x: `B x n` example states (the shape is fixed, the values free).
+            u_nom: `B x s` example nominal inputs.
+            package_path: where to keep the ``.pt2`` package (default: none
+                kept).
+            inductor_configs: AOTInductor options.
+
+        Returns:
+            :class:`~torchcbf.export.ExportedFilter`.
+
+        Raises:
+            ConfigurationError: not one constraint method with rows, or a
+                backend other than ``"exact"`` / ``"auto"``.
+        """
+        from torchcbf.export import export_filter
+
+        return export_filter(
+            self,
+            x,
+            u_nom,
+            package_path=package_path,
+            inductor_configs=inductor_configs,
+        )
+
+    def _step_compilable(self) -> bool:
+        """One constraint method with rows, the exact/auto backend and a
+        finite slack penalty: the step that compiles (and exports) whole."""
+        return (
             len(self.constraint_modules) == 1
             and callable(getattr(self.constraint_modules[0], "_hot_rows", None))
             and self.backend in ("auto", "exact")
             and math.isfinite(self.slack_penalty)
-        ):
-            self._compiled_step = compile_fn(self._hot_step, options)
-        return self
+        )
 
     def _hot_step(self, x, u_nom, box, sink: list, terms=None):
         c = self.constraint_modules[0]
@@ -267,6 +318,11 @@ class SafetyFilter(nn.Module):
             out = self._try_compiled_step(x, u_nom)
             if out is not None:
                 return out
+        return self._eager_forward(x, u_nom)
+
+    def _eager_forward(self, x: torch.Tensor, u_nom: torch.Tensor):
+        check_tensor(x, "x")
+        check_tensor(u_nom, "u_nom")
         A, b, diags = self.rows(x)
         s = A.shape[-1]
         if u_nom.shape != (*x.shape[:-1], s):

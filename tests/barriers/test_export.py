@@ -1,0 +1,263 @@
+"""``SafetyFilter.export()``: the AOTInductor step equals the filter's no-grad
+step, and flags, rejects or hands back what the filter would refuse."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from helpers import assert_close
+
+import torchcbf as tc
+from torchcbf.benchmark import Arm7
+from torchcbf.errors import (
+    ConfigurationError,
+    InfeasibleQPWarning,
+    NonFiniteError,
+    ShapeError,
+)
+
+F64 = torch.float64
+P0 = torch.tensor([1.2, 0.0, 0.0], dtype=F64)
+
+
+def _position(q):
+    phi = torch.cumsum(q, -1)
+    return 0.3 * torch.stack(
+        [phi.cos().sum(-1), phi.sin().sum(-1), q.sin().sum(-1)], -1
+    )
+
+
+def _barrier():
+    # a plain user barrier: its chain is built by autograd (no analytic terms)
+    return tc.Barrier(
+        lambda x: ((_position(x[..., :7]) - P0) ** 2).sum(-1) - 0.4**2,
+        position_only=True,
+    )
+
+
+def _arm_filter(limit=10.0, **kw):
+    cbf = tc.HOCBF(_barrier(), Arm7(), alphas=(1.0, 1.0))
+    return tc.SafetyFilter([cbf], u_min=-limit, u_max=limit, **kw)
+
+
+def _arm_states(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    q, qd, q_des, qd_des = (
+        2 * torch.rand(n, 7, generator=g, dtype=F64) - 1 for _ in range(4)
+    )
+    return torch.cat([q, qd], -1), 5 * (q_des - q) + 2 * (qd_des - qd)
+
+
+def _assert_same_step(out, ref, msg=""):
+    (u1, i1), (u0, i0) = out, ref
+    assert_close(u1, u0, "tight", rel=True, msg=msg)
+    assert torch.equal(i1.feasible, i0.feasible), msg
+    assert torch.equal(i1.active, i0.active), msg
+    assert_close(i1.slack, i0.slack, "tight", rel=True, msg=msg)
+    assert_close(i1.A, i0.A, "tight", msg=msg)
+    assert_close(i1.b, i0.b, "tight", rel=True, msg=msg)
+    for key in i0.diag[0]:
+        assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    """A tight box (some QPs infeasible), exported for a batch of 6."""
+    x, u = _arm_states(256, seed=3)
+    probe = _arm_filter(0.5, warn_infeasible=False)
+    with torch.no_grad():
+        _, info = probe(x, u)
+    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:3]
+    infeas = torch.nonzero(~info.feasible).flatten()[:3]
+    assert feas.numel() == 3 and infeas.numel() == 3
+    pick = torch.cat([feas, infeas])
+    filt = _arm_filter(0.5)
+    exported = filt.export(x[pick], u[pick])
+    return filt, exported, x, u, pick
+
+
+def test_exported_step_equals_filter(arm):
+    filt, exported, x, u, pick = arm
+    ref = _arm_filter(0.5, warn_infeasible=False)
+    for shift in (0, 7, 50):  # other values, same shape
+        idx = (pick + shift) % len(x)
+        with torch.no_grad():
+            expected = ref(x[idx], u[idx])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", InfeasibleQPWarning)
+            _assert_same_step(exported(x[idx], u[idx]), expected, f"shift {shift}")
+    # feasible and infeasible elements, the warning as the filter's
+    with pytest.warns(InfeasibleQPWarning, match="3 of 6"):
+        u1, i1 = exported(x[pick], u[pick])
+    assert i1.feasible.tolist() == [True] * 3 + [False] * 3
+    assert bool((i1.slack[3:] > 0).all())
+    # a non-contiguous input gives the same step
+    xt = x[pick].t().contiguous().t()
+    assert not xt.is_contiguous()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
+        assert_close(exported(xt, u[pick])[0], u1, "exact")
+
+
+def test_exported_step_rejects_and_hands_back(arm):
+    filt, exported, x, u, pick = arm
+    x6, u6 = x[pick], u[pick]
+    # a NaN state of a system that does not validate its inputs: the filter
+    # makes that element infeasible (finite command), and so does the export
+    bad_x = x6.clone()
+    bad_x[2, 4] = float("nan")
+    ref = _arm_filter(0.5, warn_infeasible=False)
+    ref(x6, u6)  # validated
+    with torch.no_grad():
+        expected = ref(bad_x, u6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
+        u_bad, i_bad = exported(bad_x, u6)
+    assert not bool(i_bad.feasible[2]) and bool(torch.isfinite(u_bad).all())
+    assert_close(u_bad, expected[0], "exact")
+    assert torch.equal(i_bad.feasible, expected[1].feasible)
+    bad_u = u6.clone()
+    bad_u[0, 1] = float("inf")
+    with pytest.raises(NonFiniteError, match="`u_nom`"):
+        exported(x6, bad_u)
+    with pytest.raises(ShapeError, match=r"`x` of shape \(6, 14\)"):
+        exported(x[:5], u[:5])
+    with pytest.raises(ShapeError, match="`u_nom`"):
+        exported(x6, u6[:, :6])
+    with pytest.raises(TypeError, match="float64"):
+        exported(x6.float(), u6)
+    with pytest.raises(TypeError, match="`u_nom`"):
+        exported(x6, u6.long())
+    with pytest.raises(ConfigurationError, match="requires grad"):
+        exported(x6.clone().requires_grad_(True), u6)
+    with torch.no_grad():  # no graph asked for: fine
+        exported(x6.clone().requires_grad_(True), u6)
+
+
+def test_exported_step_refuses_a_changed_filter():
+    x, u = _arm_states(4, seed=4)
+    filt = _arm_filter(10.0)
+    exported = filt.export(x, u)
+    exported(x, u)
+    with torch.no_grad():
+        filt.constraint_modules[0].alphas[1].log_k.add_(0.1)  # in place
+    with pytest.raises(ConfigurationError, match="log_k.*export"):
+        exported(x, u)
+    with torch.no_grad():
+        filt.constraint_modules[0].alphas[1].log_k.sub_(0.1)
+    filt2 = _arm_filter(10.0)
+    exported2 = filt2.export(x, u)
+    filt2.u_max = filt2.u_max.clone()  # replaced
+    with pytest.raises(ConfigurationError, match="`u_max`"):
+        exported2(x, u)
+
+
+def test_export_needs_one_row_method():
+    x, u = _arm_states(2, seed=5)
+    two = tc.SafetyFilter(
+        [tc.HOCBF(_barrier(), Arm7(), (1.0, 1.0)) for _ in range(2)],
+        u_min=-1.0,
+        u_max=1.0,
+    )
+    with pytest.raises(ConfigurationError, match="one constraint"):
+        two.export(x, u)
+    with pytest.raises(ConfigurationError, match="backend"):
+        _arm_filter(backend="qpth").export(x, u)
+    with pytest.raises(TypeError, match="float64"):
+        _arm_filter().export(x.float(), u)
+    with pytest.raises(ShapeError, match="batch"):
+        _arm_filter().export(x[0], u[0])
+
+
+def test_compiled_autograd_chain_equals_eager():
+    """``filter.compile()`` of a barrier whose chain is built by autograd (no
+    analytic terms): the whole step traces as one graph and equals eager."""
+    x, u = _arm_states(8, seed=6)
+    eager, comp = (
+        _arm_filter(1.0, warn_infeasible=False),
+        _arm_filter(1.0, warn_infeasible=False),
+    )
+    for f in (eager, comp):
+        f(x[:1], u[:1])  # validated first calls
+    comp.compile(dynamic=False, options={"cpp_wrapper": False})
+    calls = []
+    step = comp._compiled_step
+    comp._compiled_step = lambda *a: (calls.append(1), step(*a))[1]
+    with torch.no_grad():
+        expected, out = eager(x, u), comp(x, u)
+    assert calls == [1]
+    _assert_same_step(out, expected)
+    assert not torch._dynamo.config.trace_autograd_ops  # restored after the call
+
+
+def test_exported_gp_p_hocbf_panda_equals_filter():
+    """The paper's filter on the Panda (GP mean, analytic chain, one-row QP),
+    exported at batch 1, equals the filter's step state by state; an ε that
+    breaks ∂γ/∂ψ < 1 at a later state raises as the filter does."""
+    from barrier_toys import random_panda_states
+    from test_fast_chain import ETA, PandaGP, _barriers
+
+    panda = tc.robots.Panda()
+    lim = 0.05 * panda.torque_limits
+
+    def make(eps=None):
+        sphere = _barriers(panda)["sphere"]
+        args = () if eps is None else (eps,)
+        cbf = tc.GPPHOCBF(sphere, panda, PandaGP(), (5.0, 10.0), ETA, *args)
+        return tc.SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
+
+    pool = random_panda_states(panda, 64, seed=22)
+    g = torch.Generator().manual_seed(5)
+    u_pool = 0.9 * lim * torch.sign(torch.randn(64, 7, generator=g, dtype=F64))
+    filt, ref = make(), make()
+    with torch.no_grad():
+        _, info = ref(pool, u_pool)
+    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:4]
+    infeas = torch.nonzero(~info.feasible).flatten()[:2]
+    assert feas.numel() == 4 and infeas.numel() == 2
+    pick = torch.cat([feas, infeas, torch.arange(4)])
+    xs, us = pool[pick], u_pool[pick]
+    exported = filt.export(xs[:1], us[:1])
+    seen = set()
+    for i in range(len(xs)):
+        x, u = xs[i : i + 1], us[i : i + 1]
+        with torch.no_grad():
+            expected = ref(x, u)
+        out = exported(x, u)
+        _assert_same_step(out, expected, f"state {i}")
+        seen.add(bool(out[1].feasible))
+    assert seen == {True, False}
+    bad = xs[:1].clone()
+    bad[0, 3] = float("nan")  # the Panda validates its inputs: the filter raises
+    with pytest.raises(NonFiniteError, match="`x`"):
+        exported(bad, us[:1])
+
+
+def test_exported_step_raises_the_epsilon_check():
+    """An ε with ∂γ/∂ψ ≥ 1 at a later state (not at the example): the compiled
+    check flags it and the filter raises, as it would."""
+
+    class Growing(tc.barriers.Epsilon):
+        def log_value(self, psi):
+            return 30.0 * psi
+
+        def log_derivative(self, psi):
+            return torch.full_like(psi, 30.0)
+
+    class ZeroGP(torch.nn.Module):
+        def mean(self, x):
+            return torch.zeros_like(x[..., 7:])
+
+    x, u = _arm_states(256, seed=7)
+    with torch.no_grad():
+        psi1 = _arm_filter().rows(x)[2][0]["psi"][:, 1]
+    low, high = int(torch.argmin(psi1)), int(torch.argmax(psi1))
+    assert psi1[low] < -1.0 < 1.0 < psi1[high]
+    cbf = tc.GPPHOCBF(_barrier(), Arm7(), ZeroGP(), (1.0, 1.0), 1.0, Growing())
+    filt = tc.SafetyFilter([cbf], u_min=-10.0, u_max=10.0, warn_infeasible=False)
+    exported = filt.export(x[low : low + 1], u[low : low + 1])
+    exported(x[low : low + 1], u[low : low + 1])
+    with pytest.raises(ConfigurationError, match="`epsilon`"):
+        exported(x[high : high + 1], u[high : high + 1])
