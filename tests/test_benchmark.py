@@ -4,6 +4,8 @@ thresholds: the numbers depend on the machine)."""
 import json
 import math
 
+import pytest
+
 from torchcbf.benchmark import BenchmarkSizes, format_table, run_benchmark
 
 TINY = BenchmarkSizes(
@@ -72,3 +74,23 @@ def test_quick_benchmark_writes_every_section(tmp_path):
     table = format_table(results)
     for heading in ("1. Panda", "2. QP", "3. Closed loop", "4. GP", "5. Shared"):
         assert heading in table
+
+
+@pytest.mark.slow
+def test_benchmark_compiled_and_exported_sections(tmp_path):
+    """The torch.compile and export rows (tens of seconds per shape to build)."""
+    out = tmp_path / "latest.json"
+    results = run_benchmark(out, progress=False, sizes=TINY)
+    pf = results["panda_filter"]
+    assert set(pf["compiled"]["batched"]) == {"4"}
+    assert set(pf["exported"]["batched"]) == {"4"}
+    assert pf["exported"]["B1"]["median_ms"] > 0
+    cl = results["closed_loop"]
+    assert set(cl["envs_exported"]) == {"1", "2"}
+    assert cl["envs_exported"]["1"]["real_time_factor"] > 0
+    pe = results["peer_problem"]["torchcbf_exported"]
+    assert {"1", "8"} <= set(pe)
+    for path, v in _timings(results):
+        assert isinstance(v, float) and math.isfinite(v) and v > 0, (path, v)
+    table = format_table(results)
+    assert "exported step: B=1" in table and "exported step N=1" in table

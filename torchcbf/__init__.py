@@ -21,6 +21,7 @@ from torchcbf.barriers import (
     method_from_name,
 )
 from torchcbf.classk import ClassK, Linear
+from torchcbf.export import ExportedFilter
 from torchcbf.filter import FilterInfo, SafetyFilter
 from torchcbf.gp import (
     DisturbanceDataset,
@@ -46,6 +47,7 @@ __all__ = [
     "DisturbanceDataset",
     "DisturbanceGP",
     "ExpEpsilon",
+    "ExportedFilter",
     "FilterInfo",
     "ISSfHOCBF",
     "JointLimitBarrier",

@@ -100,6 +100,8 @@ class BenchmarkSizes:
         budget_s: wall seconds one batched timing aims at (bounded by the repeats).
         warmup: untimed calls before each timing.
         seed: seed of every random draw.
+        compiled: also time ``filter.compile()`` / ``panda.compile()``.
+        exported: also time ``filter.export()`` (AOTInductor, one per shape).
     """
 
     filter_steps: int = 1000
@@ -116,6 +118,7 @@ class BenchmarkSizes:
     warmup: int = 2
     seed: int = 0
     compiled: bool = True
+    exported: bool = True
 
     def __post_init__(self) -> None:
         for name in ("filter_steps", "gp_points", "repeats", "min_repeats"):
@@ -135,7 +138,8 @@ class BenchmarkSizes:
 
     def quick(self) -> BenchmarkSizes:
         """Fewer steps, a shorter closed loop without N = 256, no QP batch above
-        256 (qpth takes seconds there), less repetition, no torch.compile."""
+        256 (qpth takes seconds there), less repetition, no torch.compile or
+        export."""
         return replace(
             self,
             filter_steps=200,
@@ -145,6 +149,7 @@ class BenchmarkSizes:
             repeats=10,
             budget_s=0.3,
             compiled=False,
+            exported=False,
         )
 
 
@@ -426,6 +431,40 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         )
         section["compiled"] = comp
         ctx["filter_compiled"] = filt_c
+    if sizes.exported:
+        log("panda filter, exported step (AOTInductor): B = 1 and batched")
+        _, filt_e = make_filter()
+        export_s = {}
+        t0 = time.perf_counter()
+        ex1 = filt_e.export(xs[:1], us[:1])
+        export_s["B1"] = time.perf_counter() - t0
+        exp = {
+            "B1": _stats(
+                per_step(lambda i: ex1(xs[i : i + 1], us[i : i + 1])), p99=True
+            )
+        }
+        with torch_threads(1):
+            exp["B1_1_thread"] = _stats(
+                per_step(lambda i: ex1(xs[i : i + 1], us[i : i + 1])), p99=True
+            )
+        exp["batched"] = {}
+        for B in sizes.filter_batches:
+            x = _panda_states(panda, B, gen)
+            u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
+            t0 = time.perf_counter()
+            exB = filt_e.export(x, u)
+            export_s[f"B{B}"] = time.perf_counter() - t0
+            exp["batched"][str(B)] = _stats(
+                _adaptive(lambda x=x, u=u, f=exB: f(x.clone(), u), sizes), batch=B
+            )
+        exp["export_seconds"] = export_s
+        exp["note"] = (
+            "filter.export(x, u_nom): torch.export + AOTInductor of the same "
+            "step, one library per shape; finiteness and QP checks inside, shape "
+            "and stale-parameter checks in Python"
+        )
+        section["exported"] = exp
+        ctx["make_filter_exported"] = make_filter
     return section, ctx
 
 
@@ -545,6 +584,29 @@ def _section_sim(sizes: BenchmarkSizes, ctx, log) -> dict:
             section["envs_compiled_both"][str(N)] = measure(
                 compiled_pass_controller, N, panda_c
             )
+    if sizes.exported:
+        # the exported step (it makes its own kinematics pass); the nominal and
+        # the loop share the Panda's pass, compiled when compiling is on
+        robot = tc.robots.Panda()
+        if sizes.compiled:
+            robot.compile()
+        _, filt_e = ctx["make_filter"](robot)
+        nominal_e = ComputedTorquePD(robot, QuinticReference(), disturbance_model=gp)
+        section["envs_exported"] = {}
+        for N in sorted({1, sizes.sim_envs[-1]}):
+            log(f"closed loop, exported step: N = {N}")
+            x0 = _panda_states(robot, N, torch.Generator().manual_seed(N))
+            exported = filt_e.export(x0, torch.zeros(N, 7, dtype=F64))
+
+            def exported_controller(t, x, f=exported):
+                return f(x, nominal_e(t, x))[0]
+
+            section["envs_exported"][str(N)] = measure(exported_controller, N, robot)
+        section["exported_note"] = (
+            "filter.export() step; nominal and MuJoCo loop share the Panda's "
+            + ("compiled " if sizes.compiled else "")
+            + "kinematics pass"
+        )
     return section
 
 
@@ -616,7 +678,31 @@ def _section_peer(sizes: BenchmarkSizes, gen, log) -> dict:
         else:
             x, u = X[:B], U[:B]
             out[str(B)] = _stats(_adaptive(partial(filt, x, u), sizes), batch=B)
+    exported = {}
+    if sizes.exported:
+        export_s = {}
+        for B in sizes.peer_batches:
+            log(f"peer problem, exported step: B = {B}")
+            t0 = time.perf_counter()
+            ex = filt.export(X[:B], U[:B])
+            export_s[f"B{B}"] = time.perf_counter() - t0
+            if B == 1:
+                n_pool = min(len(X), 1000)
+                for i in range(min(10, n_pool)):
+                    ex(X[i : i + 1], U[i : i + 1])
+                times = []
+                for k in range(max(sizes.filter_steps, 1)):
+                    i = k % n_pool
+                    t = time.perf_counter()
+                    ex(X[i : i + 1], U[i : i + 1])
+                    times.append(time.perf_counter() - t)
+                exported["1"] = _stats(times, p99=True)
+            else:
+                x, u = X[:B], U[:B]
+                exported[str(B)] = _stats(_adaptive(partial(ex, x, u), sizes), batch=B)
+        exported["export_seconds"] = export_s
     return {
+        "torchcbf_exported": exported,
         "problem": "facts/peer_benchmark.md: Arm7 (f = [qd, 0], g = [0; I7]), "
         "tc.Barrier h = |p(q) - p0|² - r² (position_only=True; Arm7 declares "
         "second_order, nq = 7), tc.HOCBF alphas (1, 1), "
@@ -746,6 +832,19 @@ def format_table(results: dict) -> str:
                 f"   compiled B={B:<5} {_rate(v['states_per_s']):>10}"
                 f"  ({v['median_ms']:.2f} ms)"
             )
+    exp = results["panda_filter"].get("exported")
+    if exp:
+        e1, e1t = exp["B1"], exp["B1_1_thread"]
+        lines.append(
+            f"   exported step: B=1 median {e1['median_ms']:.3f} ms "
+            f"p99 {e1['p99_ms']:.3f} ms (1 thread {e1t['median_ms']:.3f} ms), export "
+            + ", ".join(f"{k} {v:.0f} s" for k, v in exp["export_seconds"].items())
+        )
+        for B, v in exp["batched"].items():
+            lines.append(
+                f"   exported B={B:<5} {_rate(v['states_per_s']):>10}"
+                f"  ({v['median_ms']:.2f} ms)"
+            )
     lines += ["", "2. QP, one row + box, s=7 (median ms fwd / bwd)"]
     lines.append(
         f"   {'B':>5} {'exact':>17} {'qpth (torchcbf)':>19} {'qpth raw':>19}"
@@ -777,6 +876,7 @@ def format_table(results: dict) -> str:
         ("envs_compiled", "compiled step"),
         ("envs_compiled_pass", "compiled pass"),
         ("envs_compiled_both", "compiled pass + step"),
+        ("envs_exported", "exported step"),
     )
     for key, label in rows:
         for N, r in cl.get(key, {}).items():
@@ -804,6 +904,15 @@ def format_table(results: dict) -> str:
         f"   {'torchcbf (this run): HOCBF + box QP':<40}"
         + "".join(f"{_rate(pp['torchcbf'][b]['states_per_s']):>15}" for b in batches)
     )
+    pe = {b: v for b, v in pp.get("torchcbf_exported", {}).items() if b in batches}
+    if pe:
+        lines.append(
+            f"   {'torchcbf (this run): exported step':<40}"
+            + "".join(
+                f"{_rate(pe[b]['states_per_s']) if b in pe else '-':>15}"
+                for b in batches
+            )
+        )
     for row in pp["peers"]["rows"]:
         lines.append(f"   {row['library']}: {row['what']}")
         cells = []
