@@ -12,6 +12,7 @@ after a parameter or buffer was changed or replaced raises.
 
 from __future__ import annotations
 
+import hashlib
 import tempfile
 import warnings
 from pathlib import Path
@@ -22,6 +23,7 @@ from torch import nn
 from torchcbf._compile import tracing_autograd
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
+from torchcbf.filter import FilterInfo
 
 _RERUN = 1  # flag bit: non-finite input or QP check, or an ε check failed
 _INFEASIBLE = 2  # flag bit: some element's hard QP was infeasible
@@ -59,6 +61,33 @@ def _tensors(module: nn.Module) -> list:
     return out
 
 
+def fingerprint(filt) -> str:
+    """SHA-256 of what an exported step bakes in from ``filt``: its classes,
+    backend, slack penalty, and every parameter and buffer (name, dtype,
+    shape, values). Tensors that are neither (e.g. captured by a barrier's
+    closure) are not covered."""
+    digest = hashlib.sha256()
+    parts = [
+        torch.__version__,
+        filt.backend,
+        repr(float(filt.slack_penalty)),
+        *(type(m).__qualname__ for m in filt.modules()),
+    ]
+    for part in parts:
+        digest.update(part.encode() + b"\0")
+    named = [*filt.named_parameters(), *filt.named_buffers()]
+    for name, t in sorted(named, key=lambda item: item[0]):
+        shape = tuple(t.shape)
+        t = t.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"{name}:{t.dtype}:{shape}".encode() + b"\0")
+        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return digest.hexdigest()
+
+
+def _shape_text(shape) -> str:
+    return ",".join(str(int(d)) for d in shape)
+
+
 class ExportedFilter:
     """A :class:`~torchcbf.SafetyFilter` step compiled ahead of time for one
     shape of ``x`` and ``u_nom`` (float64, CPU). Built by
@@ -74,17 +103,70 @@ class ExportedFilter:
         filter: the filter it was exported from (its eager step handles
             flagged calls).
         x_shape, u_shape: the shapes it was compiled for.
-        package_path: the ``.pt2`` package, when one was kept.
+        package_path: the ``.pt2`` package, when one was kept (reload it with
+            :meth:`load`).
     """
 
-    def __init__(self, filt, x_shape, u_shape, runner, package_path=None) -> None:
+    def __init__(
+        self, filt, x_shape, u_shape, runner, package_path=None, chunk=None
+    ) -> None:
         self.filter = filt
         self.x_shape = tuple(x_shape)
         self.u_shape = tuple(u_shape)
+        self.chunk = None if chunk is None or chunk == self.x_shape[0] else int(chunk)
         self.package_path = package_path
         self._run = runner.loader.run
         self._runner = runner
         self._tensors = _tensors(filt)
+
+    @classmethod
+    def load(cls, package_path, filt) -> ExportedFilter:
+        """Load a step exported with ``package_path`` (no compiling), for
+        ``filt``: the filter it was exported from or an identical one.
+
+        Args:
+            package_path: the ``.pt2`` package written by
+                :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`.
+            filt: the :class:`~torchcbf.SafetyFilter` to hand flagged calls to.
+
+        Raises:
+            ConfigurationError: the file is not such a package, or ``filt``
+                differs from the exported filter (:func:`fingerprint`: classes,
+                backend, slack penalty, parameters and buffers) or torch's
+                version does.
+        """
+        path = Path(package_path)
+        if not path.is_file():
+            raise ConfigurationError(
+                f"`package_path` {str(path)!r} is not a file; export with "
+                f"package_path= first"
+            )
+        runner = torch._inductor.aoti_load_package(str(path))
+        meta = runner.get_metadata()
+        if "torchcbf_fingerprint" not in meta:
+            raise ConfigurationError(
+                f"`package_path` {str(path)!r} is not a package written by "
+                f"SafetyFilter.export()"
+            )
+        if meta["torchcbf_fingerprint"] != fingerprint(filt):
+            raise ConfigurationError(
+                "`filt` differs from the filter this package was exported from "
+                "(its classes, backend, slack penalty, parameters or buffers, or "
+                "torch's version); export it again"
+            )
+
+        def shape(key):
+            return tuple(int(d) for d in meta[key].split(",") if d)
+
+        chunk = int(meta.get("torchcbf_chunk", "0")) or None
+        return cls(
+            filt,
+            shape("torchcbf_x_shape"),
+            shape("torchcbf_u_shape"),
+            runner,
+            str(path),
+            chunk,
+        )
 
     def _check_inputs(self, x, u_nom) -> None:
         for value, name, shape in (
@@ -148,22 +230,36 @@ class ExportedFilter:
             x = x.contiguous()
         if not u_nom.is_contiguous():
             u_nom = u_nom.contiguous()
-        u, feasible, slack, active, A, b, psi, psi_star, h_star, flag = self._run(
-            [x, u_nom]
-        )
-        code = int(flag)
+        if self.chunk is None:
+            u, feasible, slack, active, A, b, psi, psi_star, h_star, flag = self._run(
+                [x, u_nom]
+            )
+            code = int(flag)
+        else:  # one library call per chunk of the batch, then joined
+            c = self.chunk
+            parts = [
+                self._run([x[i : i + c], u_nom[i : i + c]])
+                for i in range(0, x.shape[0], c)
+            ]
+            code = 0
+            for part in parts:
+                code |= int(part[-1])
+            u, feasible, slack, active, A, b, psi, psi_star, h_star = (
+                torch.cat(pieces)
+                for pieces in zip(*(p[:-1] for p in parts), strict=True)
+            )
         if code & _RERUN:
             with torch.no_grad():
                 return self.filter._eager_forward(x, u_nom)
-        from torchcbf.filter import FilterInfo
-
         if code & _INFEASIBLE:
             self.filter._warn(feasible, slack)
         diag = {"psi": psi, "psi_star": psi_star, "h": psi[..., 0], "h_star": h_star}
         return u, FilterInfo(feasible, slack, active, A, b, [diag])
 
 
-def export_filter(filt, x, u_nom, *, package_path=None, inductor_configs=None):
+def export_filter(
+    filt, x, u_nom, *, chunk=None, package_path=None, inductor_configs=None
+):
     """Export and AOT-compile ``filt``'s no-grad step at the shapes of ``x``
     and ``u_nom``; see :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`."""
     if not filt._step_compilable():
@@ -186,6 +282,22 @@ def export_filter(filt, x, u_nom, *, package_path=None, inductor_configs=None):
             )
     x = x.detach().contiguous()
     u_nom = u_nom.detach().contiguous()
+    full_x, full_u = x.shape, u_nom.shape
+    if chunk is not None:
+        B = x.shape[0]
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ConfigurationError(f"expected `chunk` a positive int, got {chunk!r}")
+        if B % chunk:
+            raise ConfigurationError(
+                f"expected `chunk` to divide the batch {B}, got {chunk}"
+            )
+        if chunk < B:
+            for name, t in [*filt.named_parameters(), *filt.named_buffers()]:
+                if B in t.shape:
+                    raise ConfigurationError(
+                        f"the filter's tensor `{name}` of shape {tuple(t.shape)} "
+                        f"looks per-element (batch {B}); it cannot be chunked"
+                    )
     c = filt.constraint_modules[0]
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", InfeasibleQPWarning)  # only an example
@@ -196,9 +308,18 @@ def export_filter(filt, x, u_nom, *, package_path=None, inductor_configs=None):
             f"the rows of {type(c).__name__} at `x` need a graph or validation; "
             f"export() needs its no-grad step"
         )
+    if chunk is not None:  # the library is built for one chunk
+        x, u_nom = x[:chunk].contiguous(), u_nom[:chunk].contiguous()
     _, _, box = filt._bounds(u_nom.dtype, u_nom.shape[-1])
     step = _Step(filt, box)
     configs = dict(inductor_configs or {})
+    configs["aot_inductor.metadata"] = {
+        **configs.get("aot_inductor.metadata", {}),
+        "torchcbf_fingerprint": fingerprint(filt),
+        "torchcbf_x_shape": _shape_text(full_x),
+        "torchcbf_u_shape": _shape_text(full_u),
+        "torchcbf_chunk": str(chunk or 0),
+    }
     with torch.no_grad(), tracing_autograd(), warnings.catch_warnings():
         # torch's own deprecation notices from inside export / AOTInductor
         warnings.filterwarnings(
@@ -223,4 +344,4 @@ def export_filter(filt, x, u_nom, *, package_path=None, inductor_configs=None):
                 program, package_path=kept, inductor_configs=configs
             )
             runner = torch._inductor.aoti_load_package(path)
-    return ExportedFilter(filt, x.shape, u_nom.shape, runner, kept)
+    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk)

@@ -164,6 +164,7 @@ class SafetyFilter(nn.Module):
         x: torch.Tensor,
         u_nom: torch.Tensor,
         *,
+        chunk: int | None = None,
         package_path=None,
         inductor_configs: dict | None = None,
     ):
@@ -184,8 +185,16 @@ class SafetyFilter(nn.Module):
         Args:
             x: `B x n` example states (the shape is fixed, the values free).
             u_nom: `B x s` example nominal inputs.
+            chunk: build the library for batches of ``chunk`` (a divisor of
+                ``B``) and run a batch of ``B`` chunk by chunk: faster for
+                large batches whose working set leaves the CPU cache (e.g.
+                ``B = 4096`` in chunks of 1024). Not for filters with
+                per-element tensors (a parameter or buffer with a dimension
+                ``B``).
             package_path: where to keep the ``.pt2`` package (default: none
-                kept).
+                kept); :meth:`ExportedFilter.load
+                <torchcbf.export.ExportedFilter.load>` reloads it without
+                compiling, for this filter or an identical one.
             inductor_configs: AOTInductor options.
 
         Returns:
@@ -201,6 +210,7 @@ class SafetyFilter(nn.Module):
             self,
             x,
             u_nom,
+            chunk=chunk,
             package_path=package_path,
             inductor_configs=inductor_configs,
         )

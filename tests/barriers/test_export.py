@@ -136,11 +136,27 @@ def test_exported_step_rejects_and_hands_back(arm):
         exported(x6.clone().requires_grad_(True), u6)
 
 
-def test_exported_step_refuses_a_changed_filter():
+def test_exported_step_refuses_a_changed_filter(tmp_path):
     x, u = _arm_states(4, seed=4)
     filt = _arm_filter(10.0)
-    exported = filt.export(x, u)
-    exported(x, u)
+    package = tmp_path / "step.pt2"
+    # built for chunks of 2, run on the batch of 4 chunk by chunk
+    exported = filt.export(x, u, chunk=2, package_path=package)
+    assert exported.package_path == str(package) and package.is_file()
+    assert exported.chunk == 2 and exported.x_shape == (4, 14)
+    expected = exported(x, u)
+    with torch.no_grad():
+        _assert_same_step(expected, _arm_filter(10.0)(x, u))
+    # reloaded without compiling, for an identical filter
+    twin = _arm_filter(10.0)
+    loaded = tc.ExportedFilter.load(package, twin)
+    assert loaded.filter is twin and loaded.x_shape == (4, 14)
+    assert loaded.u_shape == (4, 7) and loaded.chunk == 2
+    _assert_same_step(loaded(x, u), expected)
+    with pytest.raises(ConfigurationError, match="`filt` differs"):
+        tc.ExportedFilter.load(package, _arm_filter(9.0))
+    with pytest.raises(ConfigurationError, match="not a file"):
+        tc.ExportedFilter.load(tmp_path / "missing.pt2", twin)
     with torch.no_grad():
         filt.constraint_modules[0].alphas[1].log_k.add_(0.1)  # in place
     with pytest.raises(ConfigurationError, match="log_k.*export"):
@@ -169,6 +185,19 @@ def test_export_needs_one_row_method():
         _arm_filter().export(x.float(), u)
     with pytest.raises(ShapeError, match="batch"):
         _arm_filter().export(x[0], u[0])
+    with pytest.raises(ConfigurationError, match="`chunk` to divide"):
+        _arm_filter().export(x, u, chunk=3)
+    with pytest.raises(ConfigurationError, match="`chunk` a positive int"):
+        _arm_filter().export(x, u, chunk=0)
+
+    class ZeroGP(torch.nn.Module):
+        def mean(self, x):
+            return torch.zeros_like(x[..., 7:])
+
+    per_env = tc.GPPHOCBF(_barrier(), Arm7(), ZeroGP(), (1.0, 1.0), torch.ones(2))
+    filt = tc.SafetyFilter([per_env], u_min=-1.0, u_max=1.0)
+    with pytest.raises(ConfigurationError, match="`constraint_modules.0.eta_bar`"):
+        filt.export(x, u, chunk=1)
 
 
 def test_compiled_autograd_chain_equals_eager():
@@ -193,19 +222,21 @@ def test_compiled_autograd_chain_equals_eager():
 
 
 def test_exported_gp_p_hocbf_panda_equals_filter():
-    """The paper's filter on the Panda (GP mean, analytic chain, one-row QP),
-    exported at batch 1, equals the filter's step state by state; an ε that
-    breaks ∂γ/∂ψ < 1 at a later state raises as the filter does."""
+    """The paper's filter on the Panda (a DisturbanceGP's mean, the analytic
+    chain, the one-row QP), exported at batch 1, equals the filter's step state
+    by state, on feasible and infeasible states; a NaN state raises."""
     from barrier_toys import random_panda_states
-    from test_fast_chain import ETA, PandaGP, _barriers
+    from test_fast_chain import ETA, _barriers
+
+    from torchcbf.benchmark import _panda_gp
 
     panda = tc.robots.Panda()
     lim = 0.05 * panda.torque_limits
+    gp = _panda_gp(panda, 40, torch.Generator().manual_seed(8))
 
-    def make(eps=None):
+    def make():
         sphere = _barriers(panda)["sphere"]
-        args = () if eps is None else (eps,)
-        cbf = tc.GPPHOCBF(sphere, panda, PandaGP(), (5.0, 10.0), ETA, *args)
+        cbf = tc.GPPHOCBF(sphere, panda, gp, (5.0, 10.0), ETA)
         return tc.SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
 
     pool = random_panda_states(panda, 64, seed=22)
