@@ -3,6 +3,7 @@ thresholds: the numbers depend on the machine)."""
 
 import json
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -80,10 +81,11 @@ def test_quick_benchmark_writes_every_section(tmp_path):
 def test_benchmark_compiled_and_exported_sections(tmp_path):
     """The torch.compile and export rows (tens of seconds per shape to build)."""
     out = tmp_path / "latest.json"
-    results = run_benchmark(out, progress=False, sizes=TINY)
+    results = run_benchmark(out, progress=False, sizes=replace(TINY, export_chunk=2))
     pf = results["panda_filter"]
     assert set(pf["compiled"]["batched"]) == {"4"}
     assert set(pf["exported"]["batched"]) == {"4"}
+    assert set(pf["exported"]["chunked"]) == {"4"}
     assert pf["exported"]["B1"]["median_ms"] > 0
     cl = results["closed_loop"]
     assert set(cl["envs_exported"]) == {"1", "2"}
@@ -94,3 +96,4 @@ def test_benchmark_compiled_and_exported_sections(tmp_path):
         assert isinstance(v, float) and math.isfinite(v) and v > 0, (path, v)
     table = format_table(results)
     assert "exported step: B=1" in table and "exported step N=1" in table
+    assert "chunks of 2" in table

@@ -102,6 +102,8 @@ class BenchmarkSizes:
         seed: seed of every random draw.
         compiled: also time ``filter.compile()`` / ``panda.compile()``.
         exported: also time ``filter.export()`` (AOTInductor, one per shape).
+        export_chunk: the chunked exported rows use ``export(chunk=...)`` for
+            batches above it (and divisible by it).
     """
 
     filter_steps: int = 1000
@@ -119,9 +121,16 @@ class BenchmarkSizes:
     seed: int = 0
     compiled: bool = True
     exported: bool = True
+    export_chunk: int = 1024
 
     def __post_init__(self) -> None:
-        for name in ("filter_steps", "gp_points", "repeats", "min_repeats"):
+        for name in (
+            "filter_steps",
+            "gp_points",
+            "repeats",
+            "min_repeats",
+            "export_chunk",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigurationError(f"expected `{name}` >= 1")
         for name in (
@@ -457,11 +466,19 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
             exp["batched"][str(B)] = _stats(
                 _adaptive(lambda x=x, u=u, f=exB: f(x.clone(), u), sizes), batch=B
             )
+            if B > sizes.export_chunk and B % sizes.export_chunk == 0:
+                t0 = time.perf_counter()
+                exC = filt_e.export(x, u, chunk=sizes.export_chunk)
+                export_s[f"B{B}_chunked"] = time.perf_counter() - t0
+                exp.setdefault("chunked", {})[str(B)] = _stats(
+                    _adaptive(lambda x=x, u=u, f=exC: f(x.clone(), u), sizes), batch=B
+                )
         exp["export_seconds"] = export_s
         exp["note"] = (
             "filter.export(x, u_nom): torch.export + AOTInductor of the same "
             "step, one library per shape; finiteness and QP checks inside, shape "
-            "and stale-parameter checks in Python"
+            "and stale-parameter checks in Python; chunked: "
+            f"export(chunk={sizes.export_chunk})"
         )
         section["exported"] = exp
         ctx["make_filter_exported"] = make_filter
@@ -844,6 +861,12 @@ def format_table(results: dict) -> str:
             lines.append(
                 f"   exported B={B:<5} {_rate(v['states_per_s']):>10}"
                 f"  ({v['median_ms']:.2f} ms)"
+            )
+        for B, v in exp.get("chunked", {}).items():
+            lines.append(
+                f"   exported B={B:<5} {_rate(v['states_per_s']):>10}"
+                f"  ({v['median_ms']:.2f} ms), chunks of "
+                f"{results['sizes']['export_chunk']}"
             )
     lines += ["", "2. QP, one row + box, s=7 (median ms fwd / bwd)"]
     lines.append(

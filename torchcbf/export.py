@@ -257,6 +257,18 @@ class ExportedFilter:
         return u, FilterInfo(feasible, slack, active, A, b, [diag])
 
 
+def _chunkable(filt, x, u_nom, chunk: int) -> bool:
+    """Whether the eager step on the first ``chunk`` elements gives ``chunk``
+    commands (not so when a per-element tensor broadcasts against them)."""
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", InfeasibleQPWarning)
+            u, _ = filt._eager_forward(x[:chunk], u_nom[:chunk])
+    except (RuntimeError, ValueError):
+        return False
+    return tuple(u.shape) == (chunk, u_nom.shape[-1])
+
+
 def export_filter(
     filt, x, u_nom, *, chunk=None, package_path=None, inductor_configs=None
 ):
@@ -291,13 +303,12 @@ def export_filter(
             raise ConfigurationError(
                 f"expected `chunk` to divide the batch {B}, got {chunk}"
             )
-        if chunk < B:
-            for name, t in [*filt.named_parameters(), *filt.named_buffers()]:
-                if B in t.shape:
-                    raise ConfigurationError(
-                        f"the filter's tensor `{name}` of shape {tuple(t.shape)} "
-                        f"looks per-element (batch {B}); it cannot be chunked"
-                    )
+        if chunk < B and not _chunkable(filt, x, u_nom, chunk):
+            raise ConfigurationError(
+                f"the filter's step at a batch of `chunk` = {chunk} does not give "
+                f"{chunk} commands: it holds per-element tensors (of batch {B}, "
+                f"e.g. one η̄ per environment), so it cannot be chunked"
+            )
     c = filt.constraint_modules[0]
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", InfeasibleQPWarning)  # only an example

@@ -196,7 +196,7 @@ def test_export_needs_one_row_method():
 
     per_env = tc.GPPHOCBF(_barrier(), Arm7(), ZeroGP(), (1.0, 1.0), torch.ones(2))
     filt = tc.SafetyFilter([per_env], u_min=-1.0, u_max=1.0)
-    with pytest.raises(ConfigurationError, match="`constraint_modules.0.eta_bar`"):
+    with pytest.raises(ConfigurationError, match="cannot be chunked"):
         filt.export(x, u, chunk=1)
 
 
