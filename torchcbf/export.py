@@ -215,8 +215,8 @@ class ExportedFilter:
             or u_nom.shape != self.u_shape
             or x.dtype != torch.float64
             or u_nom.dtype != torch.float64
-            or x.device.type != "cpu"
-            or u_nom.device.type != "cpu"
+            or not x.is_cpu
+            or not u_nom.is_cpu
             or ((x.requires_grad or u_nom.requires_grad) and torch.is_grad_enabled())
         ):
             self._check_inputs(x, u_nom)  # raises, naming the argument
