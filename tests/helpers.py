@@ -25,3 +25,14 @@ def assert_close(
     err = (actual - expected).abs().max().item() if actual.numel() else 0.0
     scale = max(expected.abs().max().item(), 1.0) if (rel and expected.numel()) else 1.0
     assert err <= atol * scale, f"max error {err:.3e} > {atol * scale:.3e} {msg}"
+
+
+def pick_feasible_infeasible(filt, x, u_nom, n_feasible: int, n_infeasible: int):
+    """Indices of ``n_feasible`` states whose row is active and feasible, then
+    ``n_infeasible`` infeasible ones, under ``filt`` (asserts there are enough)."""
+    with torch.no_grad():
+        _, info = filt(x, u_nom)
+    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:n_feasible]
+    infeas = torch.nonzero(~info.feasible).flatten()[:n_infeasible]
+    assert feas.numel() == n_feasible and infeas.numel() == n_infeasible
+    return torch.cat([feas, infeas])

@@ -404,34 +404,43 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         "cbf": cbf,
         "make_filter": make_filter,
     }
+
+    def draw(B):
+        x = _panda_states(panda, B, gen)
+        return x, 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
+
+    def fast_rows(build) -> tuple[dict, dict]:
+        """B = 1 (2 threads and 1) and batched timings of ``build(x, u)``'s
+        step, one build per shape (its seconds recorded)."""
+        seconds, out = {}, {}
+        t0 = time.perf_counter()
+        step = build(xs[:1], us[:1])
+        seconds["B1"] = time.perf_counter() - t0
+        out["B1"] = _stats(
+            per_step(lambda i: step(xs[i : i + 1], us[i : i + 1])), p99=True
+        )
+        with torch_threads(1):
+            out["B1_1_thread"] = _stats(
+                per_step(lambda i: step(xs[i : i + 1], us[i : i + 1])), p99=True
+            )
+        out["batched"] = {}
+        for B in sizes.filter_batches:
+            x, u = draw(B)
+            t0 = time.perf_counter()
+            step = build(x, u)
+            seconds[f"B{B}"] = time.perf_counter() - t0
+            out["batched"][str(B)] = _stats(
+                _adaptive(lambda x=x, u=u, f=step: f(x.clone(), u), sizes), batch=B
+            )
+        return out, seconds
+
     if sizes.compiled:
         log("panda filter, compiled step: B = 1 and batched (compiles first)")
-        cbf_c, filt_c = make_filter()
+        _, filt_c = make_filter()
         filt_c(xs[:1], us[:1])  # the validated eager first call
         filt_c.compile(dynamic=False)  # one graph per batch shape, the fastest
-        compile_s = {}
-        t0 = time.perf_counter()
-        filt_c(xs[:1], us[:1])
-        compile_s["B1"] = time.perf_counter() - t0
-        comp = {
-            "B1": _stats(
-                per_step(lambda i: filt_c(xs[i : i + 1], us[i : i + 1])), p99=True
-            )
-        }
-        with torch_threads(1):
-            comp["B1_1_thread"] = _stats(
-                per_step(lambda i: filt_c(xs[i : i + 1], us[i : i + 1])), p99=True
-            )
-        comp["batched"] = {}
-        for B in sizes.filter_batches:
-            x = _panda_states(panda, B, gen)
-            u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
-            t0 = time.perf_counter()
-            filt_c(x.clone(), u)
-            compile_s[f"B{B}"] = time.perf_counter() - t0
-            comp["batched"][str(B)] = _stats(
-                _adaptive(lambda x=x, u=u: filt_c(x.clone(), u), sizes), batch=B
-            )
+        # the first call at a shape compiles it
+        comp, compile_s = fast_rows(lambda x, u: (filt_c(x.clone(), u), filt_c)[1])
         comp["compile_seconds"] = compile_s
         comp["note"] = (
             "filter.compile(dynamic=False): torch.compile of the whole no-grad "
@@ -443,45 +452,24 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     if sizes.exported:
         log("panda filter, exported step (AOTInductor): B = 1 and batched")
         _, filt_e = make_filter()
-        export_s = {}
-        t0 = time.perf_counter()
-        ex1 = filt_e.export(xs[:1], us[:1])
-        export_s["B1"] = time.perf_counter() - t0
-        exp = {
-            "B1": _stats(
-                per_step(lambda i: ex1(xs[i : i + 1], us[i : i + 1])), p99=True
-            )
-        }
-        with torch_threads(1):
-            exp["B1_1_thread"] = _stats(
-                per_step(lambda i: ex1(xs[i : i + 1], us[i : i + 1])), p99=True
-            )
-        exp["batched"] = {}
+        exp, export_s = fast_rows(filt_e.export)
+        c = sizes.export_chunk
         for B in sizes.filter_batches:
-            x = _panda_states(panda, B, gen)
-            u = 0.5 * lim * (2 * torch.rand(B, 7, generator=gen, dtype=F64) - 1)
-            t0 = time.perf_counter()
-            exB = filt_e.export(x, u)
-            export_s[f"B{B}"] = time.perf_counter() - t0
-            exp["batched"][str(B)] = _stats(
-                _adaptive(lambda x=x, u=u, f=exB: f(x.clone(), u), sizes), batch=B
-            )
-            if B > sizes.export_chunk and B % sizes.export_chunk == 0:
+            if B > c and B % c == 0:
+                x, u = draw(B)
                 t0 = time.perf_counter()
-                exC = filt_e.export(x, u, chunk=sizes.export_chunk)
+                step = filt_e.export(x, u, chunk=c)
                 export_s[f"B{B}_chunked"] = time.perf_counter() - t0
                 exp.setdefault("chunked", {})[str(B)] = _stats(
-                    _adaptive(lambda x=x, u=u, f=exC: f(x.clone(), u), sizes), batch=B
+                    _adaptive(lambda x=x, u=u, f=step: f(x.clone(), u), sizes), batch=B
                 )
         exp["export_seconds"] = export_s
         exp["note"] = (
             "filter.export(x, u_nom): torch.export + AOTInductor of the same "
             "step, one library per shape; finiteness and QP checks inside, shape "
-            "and stale-parameter checks in Python; chunked: "
-            f"export(chunk={sizes.export_chunk})"
+            f"and stale-parameter checks in Python; chunked: export(chunk={c})"
         )
         section["exported"] = exp
-        ctx["make_filter_exported"] = make_filter
     return section, ctx
 
 
@@ -677,46 +665,34 @@ def _section_peer(sizes: BenchmarkSizes, gen, log) -> dict:
         row_viol = ((A @ U.unsqueeze(-1)).squeeze(-1) < b).any(-1)
         box_viol = (U.abs() > 10.0).any(-1)
     viol = row_viol | box_viol
+
+    def rate(step, B: int) -> dict:
+        if B > 1:
+            return _stats(_adaptive(partial(step, X[:B], U[:B]), sizes), batch=B)
+        n_pool = min(len(X), 1000)  # B = 1: one state after another
+        for i in range(min(10, n_pool)):
+            step(X[i : i + 1], U[i : i + 1])
+        times = []
+        for k in range(max(sizes.filter_steps, 1)):
+            i = k % n_pool
+            t = time.perf_counter()
+            step(X[i : i + 1], U[i : i + 1])
+            times.append(time.perf_counter() - t)
+        return _stats(times, p99=True)
+
     out = {}
     for B in sizes.peer_batches:
         log(f"peer problem: B = {B}")
-        if B == 1:
-            n_pool = min(len(X), 1000)
-            steps = max(sizes.filter_steps, 1)
-            for i in range(min(10, n_pool)):
-                filt(X[i : i + 1], U[i : i + 1])
-            times = []
-            for k in range(steps):
-                i = k % n_pool
-                t = time.perf_counter()
-                filt(X[i : i + 1], U[i : i + 1])
-                times.append(time.perf_counter() - t)
-            out["1"] = _stats(times, p99=True)
-        else:
-            x, u = X[:B], U[:B]
-            out[str(B)] = _stats(_adaptive(partial(filt, x, u), sizes), batch=B)
+        out[str(B)] = rate(filt, B)
     exported = {}
     if sizes.exported:
         export_s = {}
         for B in sizes.peer_batches:
             log(f"peer problem, exported step: B = {B}")
             t0 = time.perf_counter()
-            ex = filt.export(X[:B], U[:B])
+            step = filt.export(X[:B], U[:B])
             export_s[f"B{B}"] = time.perf_counter() - t0
-            if B == 1:
-                n_pool = min(len(X), 1000)
-                for i in range(min(10, n_pool)):
-                    ex(X[i : i + 1], U[i : i + 1])
-                times = []
-                for k in range(max(sizes.filter_steps, 1)):
-                    i = k % n_pool
-                    t = time.perf_counter()
-                    ex(X[i : i + 1], U[i : i + 1])
-                    times.append(time.perf_counter() - t)
-                exported["1"] = _stats(times, p99=True)
-            else:
-                x, u = X[:B], U[:B]
-                exported[str(B)] = _stats(_adaptive(partial(ex, x, u), sizes), batch=B)
+            exported[str(B)] = rate(step, B)
         exported["export_seconds"] = export_s
     return {
         "torchcbf_exported": exported,
@@ -836,37 +812,28 @@ def format_table(results: dict) -> str:
         lines.append(
             f"   B={B:<5} {_rate(v['states_per_s']):>10}  ({v['median_ms']:.2f} ms)"
         )
-    comp = results["panda_filter"].get("compiled")
-    if comp:
-        c1, c1t = comp["B1"], comp["B1_1_thread"]
+    chunk = results["sizes"].get("export_chunk")
+    for key, label, verb, seconds in (
+        ("compiled", "compiled", "compile", "compile_seconds"),
+        ("exported", "exported", "export", "export_seconds"),
+    ):
+        fast = results["panda_filter"].get(key)
+        if not fast:
+            continue
+        f1, f1t = fast["B1"], fast["B1_1_thread"]
         lines.append(
-            f"   compiled step: B=1 median {c1['median_ms']:.3f} ms "
-            f"(1 thread {c1t['median_ms']:.3f} ms), compile "
-            + ", ".join(f"{k} {v:.0f} s" for k, v in comp["compile_seconds"].items())
+            f"   {label} step: B=1 median {f1['median_ms']:.3f} ms "
+            f"p99 {f1['p99_ms']:.3f} ms (1 thread {f1t['median_ms']:.3f} ms), "
+            f"{verb} " + ", ".join(f"{k} {v:.0f} s" for k, v in fast[seconds].items())
         )
-        for B, v in comp["batched"].items():
+        rows = [(B, v, "") for B, v in fast["batched"].items()]
+        rows += [
+            (B, v, f", chunks of {chunk}") for B, v in fast.get("chunked", {}).items()
+        ]
+        for B, v, note in rows:
             lines.append(
-                f"   compiled B={B:<5} {_rate(v['states_per_s']):>10}"
-                f"  ({v['median_ms']:.2f} ms)"
-            )
-    exp = results["panda_filter"].get("exported")
-    if exp:
-        e1, e1t = exp["B1"], exp["B1_1_thread"]
-        lines.append(
-            f"   exported step: B=1 median {e1['median_ms']:.3f} ms "
-            f"p99 {e1['p99_ms']:.3f} ms (1 thread {e1t['median_ms']:.3f} ms), export "
-            + ", ".join(f"{k} {v:.0f} s" for k, v in exp["export_seconds"].items())
-        )
-        for B, v in exp["batched"].items():
-            lines.append(
-                f"   exported B={B:<5} {_rate(v['states_per_s']):>10}"
-                f"  ({v['median_ms']:.2f} ms)"
-            )
-        for B, v in exp.get("chunked", {}).items():
-            lines.append(
-                f"   exported B={B:<5} {_rate(v['states_per_s']):>10}"
-                f"  ({v['median_ms']:.2f} ms), chunks of "
-                f"{results['sizes']['export_chunk']}"
+                f"   {label} B={B:<5} {_rate(v['states_per_s']):>10}"
+                f"  ({v['median_ms']:.2f} ms){note}"
             )
     lines += ["", "2. QP, one row + box, s=7 (median ms fwd / bwd)"]
     lines.append(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from barrier_toys import random_panda_states
-from helpers import assert_close
+from helpers import assert_close, pick_feasible_infeasible
 from test_fast_chain import ETA, PandaGP, _barriers
 
 import torchcbf.barriers as tb
@@ -87,13 +87,7 @@ def test_compiled_filter_equals_eager(panda):
     g = torch.Generator().manual_seed(5)
     signs = torch.sign(torch.randn(64, 7, generator=g, dtype=torch.float64))
     u_pool = 0.9 * lim * signs
-    probe = make()
-    with torch.no_grad():
-        _, info = probe(pool, u_pool)
-    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:2]
-    infeas = torch.nonzero(~info.feasible).flatten()[:2]
-    assert feas.numel() == 2 and infeas.numel() == 2
-    pick = torch.cat([feas, infeas])
+    pick = pick_feasible_infeasible(make(), pool, u_pool, 2, 2)
     x, u_nom = pool[pick], u_pool[pick]
 
     eager, comp = make(), make()

@@ -7,7 +7,7 @@ import warnings
 
 import pytest
 import torch
-from helpers import assert_close
+from helpers import assert_close, pick_feasible_infeasible
 
 import torchcbf as tc
 from torchcbf.benchmark import Arm7
@@ -66,13 +66,7 @@ def _assert_same_step(out, ref, msg=""):
 def arm():
     """A tight box (some QPs infeasible), exported for a batch of 6."""
     x, u = _arm_states(256, seed=3)
-    probe = _arm_filter(0.5, warn_infeasible=False)
-    with torch.no_grad():
-        _, info = probe(x, u)
-    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:3]
-    infeas = torch.nonzero(~info.feasible).flatten()[:3]
-    assert feas.numel() == 3 and infeas.numel() == 3
-    pick = torch.cat([feas, infeas])
+    pick = pick_feasible_infeasible(_arm_filter(0.5, warn_infeasible=False), x, u, 3, 3)
     filt = _arm_filter(0.5)
     exported = filt.export(x[pick], u[pick])
     return filt, exported, x, u, pick
@@ -243,12 +237,9 @@ def test_exported_gp_p_hocbf_panda_equals_filter():
     g = torch.Generator().manual_seed(5)
     u_pool = 0.9 * lim * torch.sign(torch.randn(64, 7, generator=g, dtype=F64))
     filt, ref = make(), make()
-    with torch.no_grad():
-        _, info = ref(pool, u_pool)
-    feas = torch.nonzero(info.feasible & info.active[:, 0]).flatten()[:4]
-    infeas = torch.nonzero(~info.feasible).flatten()[:2]
-    assert feas.numel() == 4 and infeas.numel() == 2
-    pick = torch.cat([feas, infeas, torch.arange(4)])
+    pick = torch.cat(
+        [pick_feasible_infeasible(ref, pool, u_pool, 4, 2), torch.arange(4)]
+    )
     xs, us = pool[pick], u_pool[pick]
     exported = filt.export(xs[:1], us[:1])
     seen = set()
