@@ -126,7 +126,8 @@ def test_exported_step_rejects_and_hands_back(arm):
         exported(x6, u6.long())
     with pytest.raises(ConfigurationError, match="requires grad"):
         exported(x6.clone().requires_grad_(True), u6)
-    with torch.no_grad():  # no graph asked for: fine
+    with torch.no_grad(), warnings.catch_warnings():  # no graph asked for: fine
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
         exported(x6.clone().requires_grad_(True), u6)
 
 
