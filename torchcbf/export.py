@@ -30,12 +30,14 @@ _INFEASIBLE = 2  # flag bit: some element's hard QP was infeasible
 
 
 class _Step(nn.Module):
-    """The filter's compiled step, with its checks folded into one flag."""
+    """The filter's compiled step, its checks folded into ``stats`` =
+    ``[flag, infeasible count, largest slack]`` (float64)."""
 
-    def __init__(self, filt, box) -> None:
+    def __init__(self, filt, box, info: bool) -> None:
         super().__init__()
         self.filt = filt
         self.box = box
+        self.info = info
 
     def forward(self, x: torch.Tensor, u_nom: torch.Tensor):
         sink: list = []
@@ -45,9 +47,14 @@ class _Step(nn.Module):
         rerun = ~(torch.isfinite(x).all() & torch.isfinite(check).all())
         for bad, _ in sink:
             rerun = rerun | bad.any()
-        feasible = feasible.squeeze(-1)
-        flag = rerun.long() * _RERUN + (~feasible.all()).long() * _INFEASIBLE
-        return (u, feasible, slack.squeeze(-1), active, *rows, flag)
+        feasible, slack = feasible.squeeze(-1), slack.squeeze(-1)
+        n_bad = (~feasible).sum()
+        flag = rerun.long() * _RERUN + (n_bad > 0).long() * _INFEASIBLE
+        stats = torch.stack([flag, n_bad]).to(slack.dtype)
+        stats = torch.cat([stats, slack.amax().reshape(1)])
+        if not self.info:
+            return (u, stats)
+        return (u, feasible, slack, active, *rows, stats)
 
 
 def _tensors(module: nn.Module) -> list:
@@ -94,7 +101,8 @@ class ExportedFilter:
     :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`.
 
     ``exported(x, u_nom)`` returns ``(u, FilterInfo)`` equal to the filter's
-    no-grad step (tested to 1e-10). It keeps no graph: for gradients call the
+    no-grad step (tested to 1e-10), or ``u`` alone when exported with
+    ``info=False``. It keeps no graph: for gradients call the
     filter. Inputs of another shape, dtype or device raise; so does a call
     after a parameter or buffer of the filter was modified in place or
     replaced (export again).
@@ -102,15 +110,18 @@ class ExportedFilter:
     Attributes:
         filter: the filter it was exported from (its eager step handles
             flagged calls).
-        x_shape, u_shape: the shapes it was compiled for.
+        x_shape, u_shape: the shapes it takes.
+        chunk: the batch its library was built for, when it runs chunks.
+        info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
         package_path: the ``.pt2`` package, when one was kept (reload it with
             :meth:`load`).
     """
 
     def __init__(
-        self, filt, x_shape, u_shape, runner, package_path=None, chunk=None
+        self, filt, x_shape, u_shape, runner, package_path=None, chunk=None, info=True
     ) -> None:
         self.filter = filt
+        self.info = bool(info)
         self.x_shape = tuple(x_shape)
         self.u_shape = tuple(u_shape)
         self.chunk = None if chunk is None or chunk == self.x_shape[0] else int(chunk)
@@ -166,6 +177,7 @@ class ExportedFilter:
             runner,
             str(path),
             chunk,
+            meta.get("torchcbf_info", "1") == "1",
         )
 
     def _check_inputs(self, x, u_nom) -> None:
@@ -198,8 +210,9 @@ class ExportedFilter:
         return None
 
     def __call__(self, x: torch.Tensor, u_nom: torch.Tensor):
-        """Filter ``u_nom`` at ``x``: ``(u, FilterInfo)``, as
-        :meth:`SafetyFilter.forward <torchcbf.SafetyFilter.forward>`.
+        """Filter ``u_nom`` at ``x``: ``(u, FilterInfo)`` as
+        :meth:`SafetyFilter.forward <torchcbf.SafetyFilter.forward>`, or ``u``
+        alone (``info=False``).
 
         Raises:
             ShapeError, TypeError: ``x`` or ``u_nom`` of another shape, dtype
@@ -231,28 +244,34 @@ class ExportedFilter:
         if not u_nom.is_contiguous():
             u_nom = u_nom.contiguous()
         if self.chunk is None:
-            u, feasible, slack, active, A, b, psi, psi_star, h_star, flag = self._run(
-                [x, u_nom]
-            )
-            code = int(flag)
+            out = self._run([x, u_nom])
+            code, n_bad, worst = out[-1].tolist()
         else:  # one library call per chunk of the batch, then joined
             c = self.chunk
             parts = [
                 self._run([x[i : i + c], u_nom[i : i + c]])
                 for i in range(0, x.shape[0], c)
             ]
+            stats = torch.stack([p[-1] for p in parts])
             code = 0
-            for part in parts:
-                code |= int(part[-1])
-            u, feasible, slack, active, A, b, psi, psi_star, h_star = (
+            for part_code in stats[:, 0].tolist():
+                code |= int(part_code)
+            n_bad, worst = float(stats[:, 1].sum()), float(stats[:, 2].max())
+            out = [
                 torch.cat(pieces)
                 for pieces in zip(*(p[:-1] for p in parts), strict=True)
-            )
+            ]
+            out.append(None)
+        code = int(code)
         if code & _RERUN:
             with torch.no_grad():
-                return self.filter._eager_forward(x, u_nom)
+                u, info = self.filter._eager_forward(x, u_nom)
+            return (u, info) if self.info else u
         if code & _INFEASIBLE:
-            self.filter._warn(feasible, slack)
+            self.filter._warn_counts(int(n_bad), x.shape[0], worst)
+        if not self.info:
+            return out[0]
+        u, feasible, slack, active, A, b, psi, psi_star, h_star, _ = out
         diag = {"psi": psi, "psi_star": psi_star, "h": psi[..., 0], "h_star": h_star}
         return u, FilterInfo(feasible, slack, active, A, b, [diag])
 
@@ -270,7 +289,7 @@ def _chunkable(filt, x, u_nom, chunk: int) -> bool:
 
 
 def export_filter(
-    filt, x, u_nom, *, chunk=None, package_path=None, inductor_configs=None
+    filt, x, u_nom, *, chunk=None, info=True, package_path=None, inductor_configs=None
 ):
     """Export and AOT-compile ``filt``'s no-grad step at the shapes of ``x``
     and ``u_nom``; see :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`."""
@@ -322,7 +341,7 @@ def export_filter(
     if chunk is not None:  # the library is built for one chunk
         x, u_nom = x[:chunk].contiguous(), u_nom[:chunk].contiguous()
     _, _, box = filt._bounds(u_nom.dtype, u_nom.shape[-1])
-    step = _Step(filt, box)
+    step = _Step(filt, box, bool(info))
     configs = dict(inductor_configs or {})
     configs["aot_inductor.metadata"] = {
         **configs.get("aot_inductor.metadata", {}),
@@ -330,6 +349,7 @@ def export_filter(
         "torchcbf_x_shape": _shape_text(full_x),
         "torchcbf_u_shape": _shape_text(full_u),
         "torchcbf_chunk": str(chunk or 0),
+        "torchcbf_info": "1" if info else "0",
     }
     with torch.no_grad(), tracing_autograd(), warnings.catch_warnings():
         # torch's own deprecation notices from inside export / AOTInductor
@@ -355,4 +375,4 @@ def export_filter(
                 program, package_path=kept, inductor_configs=configs
             )
             runner = torch._inductor.aoti_load_package(path)
-    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk)
+    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)

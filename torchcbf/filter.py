@@ -165,6 +165,7 @@ class SafetyFilter(nn.Module):
         u_nom: torch.Tensor,
         *,
         chunk: int | None = None,
+        info: bool = True,
         package_path=None,
         inductor_configs: dict | None = None,
     ):
@@ -191,6 +192,10 @@ class SafetyFilter(nn.Module):
                 ``B = 4096`` in chunks of 1024). Not for filters with
                 per-element tensors (a parameter or buffer with a dimension
                 ``B``).
+            info: ``False`` builds a library that returns the command alone
+                (``exported(x, u_nom) -> u``), as a control loop uses it:
+                fewer outputs, the cheapest call. Checks, the flagged-call
+                fallback and the infeasibility warning are the same.
             package_path: where to keep the ``.pt2`` package (default: none
                 kept); :meth:`ExportedFilter.load
                 <torchcbf.export.ExportedFilter.load>` reloads it without
@@ -211,6 +216,7 @@ class SafetyFilter(nn.Module):
             x,
             u_nom,
             chunk=chunk,
+            info=info,
             package_path=package_path,
             inductor_configs=inductor_configs,
         )
@@ -279,11 +285,17 @@ class SafetyFilter(nn.Module):
         if self.warn_infeasible and not bool(feasible.all()):
             n_bad = int((~feasible).sum())
             worst = float(slack.detach().max())
+            self._warn_counts(n_bad, feasible.numel(), worst, stacklevel=4)
+
+    def _warn_counts(
+        self, n_bad: int, n_total: int, worst: float, stacklevel: int = 3
+    ) -> None:
+        if self.warn_infeasible and n_bad:
             warnings.warn(
-                f"{n_bad} of {feasible.numel()} safety-filter QPs were infeasible; "
+                f"{n_bad} of {n_total} safety-filter QPs were infeasible; "
                 f"the relaxed solution was used (max slack {worst:.3g})",
                 InfeasibleQPWarning,
-                stacklevel=3,
+                stacklevel=stacklevel,
             )
 
     def rows(self, x: torch.Tensor):

@@ -95,6 +95,41 @@ def test_exported_step_equals_filter(arm):
         assert_close(exported(xt, u[pick])[0], u1, "exact")
 
 
+def test_command_only_export_equals_filter(arm, tmp_path):
+    """``export(..., info=False)``: the library returns the command alone; the
+    same command, warning and fallbacks as the filter."""
+    filt, _, x, u, pick = arm
+    package = tmp_path / "u.pt2"
+    command = filt.export(x[pick], u[pick], info=False, package_path=package)
+    ref = _arm_filter(0.5, warn_infeasible=False)
+    for shift in (0, 11):
+        idx = (pick + shift) % len(x)
+        with torch.no_grad():
+            expected = ref(x[idx], u[idx])[0]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", InfeasibleQPWarning)
+            out = command(x[idx], u[idx])
+        assert isinstance(out, torch.Tensor)
+        assert_close(out, expected, "tight", rel=True)
+    with pytest.warns(InfeasibleQPWarning, match="3 of 6.*max slack"):
+        command(x[pick], u[pick])
+    bad_x = x[pick].clone()
+    bad_x[1, 2] = float("nan")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
+        u_bad = command(bad_x, u[pick])
+    assert isinstance(u_bad, torch.Tensor) and bool(torch.isfinite(u_bad).all())
+    bad_u = u[pick].clone()
+    bad_u[0, 0] = float("nan")
+    with pytest.raises(NonFiniteError, match="`u_nom`"):
+        command(x[pick], bad_u)
+    loaded = tc.ExportedFilter.load(package, _arm_filter(0.5))
+    assert not loaded.info
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
+        assert_close(loaded(x[pick], u[pick]), command(x[pick], u[pick]), "exact")
+
+
 def test_exported_step_rejects_and_hands_back(arm):
     filt, exported, x, u, pick = arm
     x6, u6 = x[pick], u[pick]
