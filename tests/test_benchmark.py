@@ -91,9 +91,10 @@ def test_benchmark_compiled_and_exported_sections(tmp_path):
     assert set(cl["envs_exported"]) == {"1", "2"}
     assert cl["envs_exported"]["1"]["real_time_factor"] > 0
     pe = results["peer_problem"]["torchcbf_exported"]
-    assert {"1", "8"} <= set(pe)
+    assert {"1", "8", "1_command"} <= set(pe)
+    assert pf["exported"]["B1_command"]["median_ms"] > 0
     for path, v in _timings(results):
         assert isinstance(v, float) and math.isfinite(v) and v > 0, (path, v)
     table = format_table(results)
     assert "exported step: B=1" in table and "exported step N=1" in table
-    assert "chunks of 2" in table
+    assert "chunks of 2" in table and "exported, command only" in table

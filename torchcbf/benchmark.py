@@ -453,6 +453,12 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         log("panda filter, exported step (AOTInductor): B = 1 and batched")
         _, filt_e = make_filter()
         exp, export_s = fast_rows(filt_e.export)
+        t0 = time.perf_counter()
+        command = filt_e.export(xs[:1], us[:1], info=False)
+        export_s["B1_command"] = time.perf_counter() - t0
+        exp["B1_command"] = _stats(
+            per_step(lambda i: command(xs[i : i + 1], us[i : i + 1])), p99=True
+        )
         c = sizes.export_chunk
         for B in sizes.filter_batches:
             if B > c and B % c == 0:
@@ -467,7 +473,8 @@ def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
         exp["note"] = (
             "filter.export(x, u_nom): torch.export + AOTInductor of the same "
             "step, one library per shape; finiteness and QP checks inside, shape "
-            f"and stale-parameter checks in Python; chunked: export(chunk={c})"
+            f"and stale-parameter checks in Python; chunked: export(chunk={c}); "
+            "B1_command: export(info=False), the command alone"
         )
         section["exported"] = exp
     return section, ctx
@@ -693,6 +700,11 @@ def _section_peer(sizes: BenchmarkSizes, gen, log) -> dict:
             step = filt.export(X[:B], U[:B])
             export_s[f"B{B}"] = time.perf_counter() - t0
             exported[str(B)] = rate(step, B)
+        log("peer problem, exported step returning the command alone: B = 1")
+        t0 = time.perf_counter()
+        command = filt.export(X[:1], U[:1], info=False)
+        export_s["B1_command"] = time.perf_counter() - t0
+        exported["1_command"] = rate(command, 1)
         exported["export_seconds"] = export_s
     return {
         "torchcbf_exported": exported,
@@ -826,6 +838,12 @@ def format_table(results: dict) -> str:
             f"p99 {f1['p99_ms']:.3f} ms (1 thread {f1t['median_ms']:.3f} ms), "
             f"{verb} " + ", ".join(f"{k} {v:.0f} s" for k, v in fast[seconds].items())
         )
+        if "B1_command" in fast:
+            fc = fast["B1_command"]
+            lines.append(
+                f"   {label} step, command only (info=False): B=1 median "
+                f"{fc['median_ms']:.3f} ms p99 {fc['p99_ms']:.3f} ms"
+            )
         rows = [(B, v, "") for B, v in fast["batched"].items()]
         rows += [
             (B, v, f", chunks of {chunk}") for B, v in fast.get("chunked", {}).items()
@@ -894,15 +912,20 @@ def format_table(results: dict) -> str:
         f"   {'torchcbf (this run): HOCBF + box QP':<40}"
         + "".join(f"{_rate(pp['torchcbf'][b]['states_per_s']):>15}" for b in batches)
     )
-    pe = {b: v for b, v in pp.get("torchcbf_exported", {}).items() if b in batches}
-    if pe:
-        lines.append(
-            f"   {'torchcbf (this run): exported step':<40}"
-            + "".join(
-                f"{_rate(pe[b]['states_per_s']) if b in pe else '-':>15}"
-                for b in batches
+    pe_all = pp.get("torchcbf_exported", {})
+    for suffix, label in (
+        ("", "exported step"),
+        ("_command", "exported, command only"),
+    ):
+        pe = {b: pe_all[b + suffix] for b in batches if b + suffix in pe_all}
+        if pe:
+            lines.append(
+                f"   {'torchcbf (this run): ' + label:<40}"
+                + "".join(
+                    f"{_rate(pe[b]['states_per_s']) if b in pe else '-':>15}"
+                    for b in batches
+                )
             )
-        )
     for row in pp["peers"]["rows"]:
         lines.append(f"   {row['library']}: {row['what']}")
         cells = []
