@@ -12,6 +12,7 @@ after a parameter or buffer was changed or replaced raises.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import tempfile
 import warnings
@@ -23,7 +24,7 @@ from torch import nn
 from torchcbf._compile import tracing_autograd
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
-from torchcbf.filter import FilterInfo
+from torchcbf.filter import step_info
 
 _RERUN = 1  # flag bit: non-finite input or QP check, or an ε check failed
 _INFEASIBLE = 2  # flag bit: some element's hard QP was infeasible
@@ -91,6 +92,13 @@ def fingerprint(filt) -> str:
     return digest.hexdigest()
 
 
+def _require_float64_cpu(value, name: str, who: str) -> None:
+    if value.dtype != torch.float64 or value.device.type != "cpu":
+        raise TypeError(
+            f"{who} takes float64 CPU `{name}`, got {value.dtype} on {value.device}"
+        )
+
+
 def _shape_text(shape) -> str:
     return ",".join(str(int(d)) for d in shape)
 
@@ -127,7 +135,6 @@ class ExportedFilter:
         self.chunk = None if chunk is None or chunk == self.x_shape[0] else int(chunk)
         self.package_path = package_path
         self._run = runner.loader.run
-        self._runner = runner
         self._tensors = _tensors(filt)
 
     @classmethod
@@ -192,11 +199,7 @@ class ExportedFilter:
                     f"{tuple(value.shape)}; export again for another shape or "
                     f"call the filter"
                 )
-            if value.dtype != torch.float64 or value.device.type != "cpu":
-                raise TypeError(
-                    f"this exported filter takes float64 CPU `{name}`, got "
-                    f"{value.dtype} on {value.device}"
-                )
+            _require_float64_cpu(value, name, "this exported filter")
             if value.requires_grad and torch.is_grad_enabled():
                 raise ConfigurationError(
                     f"`{name}` requires grad, but an exported filter keeps no "
@@ -271,9 +274,8 @@ class ExportedFilter:
             self.filter._warn_counts(int(n_bad), x.shape[0], worst)
         if not self.info:
             return out[0]
-        u, feasible, slack, active, A, b, psi, psi_star, h_star, _ = out
-        diag = {"psi": psi, "psi_star": psi_star, "h": psi[..., 0], "h_star": h_star}
-        return u, FilterInfo(feasible, slack, active, A, b, [diag])
+        u, *fields, _ = out
+        return u, step_info(*fields)
 
 
 def _chunkable(filt, x, u_nom, chunk: int) -> bool:
@@ -301,11 +303,7 @@ def export_filter(
         )
     for value, name in ((x, "x"), (u_nom, "u_nom")):
         check_tensor(value, name)
-        if value.dtype != torch.float64 or value.device.type != "cpu":
-            raise TypeError(
-                f"export() takes float64 CPU `{name}`, got {value.dtype} on "
-                f"{value.device}"
-            )
+        _require_float64_cpu(value, name, "export()")
         if value.dim() < 2:
             raise ShapeError(
                 f"expected `{name}` of shape (B, ...) with a batch dimension, got "
@@ -360,19 +358,15 @@ def export_filter(
             "ignore", message=".*torch.jit.*deprecated.*", category=DeprecationWarning
         )
         program = torch.export.export(step, (x, u_nom), strict=True)
-        if package_path is None:
-            with tempfile.TemporaryDirectory() as tmp:
-                path = torch._inductor.aoti_compile_and_package(
-                    program,
-                    package_path=str(Path(tmp) / "step.pt2"),
-                    inductor_configs=configs,
-                )
-                runner = torch._inductor.aoti_load_package(path)
-            kept = None
-        else:
-            kept = str(Path(package_path))
+        with contextlib.ExitStack() as scratch:
+            if package_path is None:  # none kept: built in a temporary directory
+                tmp = scratch.enter_context(tempfile.TemporaryDirectory())
+                target = Path(tmp) / "step.pt2"
+            else:
+                target = Path(package_path)
             path = torch._inductor.aoti_compile_and_package(
-                program, package_path=kept, inductor_configs=configs
+                program, package_path=str(target), inductor_configs=configs
             )
             runner = torch._inductor.aoti_load_package(path)
+    kept = None if package_path is None else str(Path(package_path))
     return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)

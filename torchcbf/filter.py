@@ -47,6 +47,13 @@ class FilterInfo:
     diag: list
 
 
+def step_info(feasible, slack, active, A, b, psi, psi_star, h_star) -> FilterInfo:
+    """The :class:`FilterInfo` of a one-constraint step from its outputs (the
+    compiled and the exported step)."""
+    diag = {"psi": psi, "psi_star": psi_star, "h": psi[..., 0], "h_star": h_star}
+    return FilterInfo(feasible, slack, active, A, b, [diag])
+
+
 class SafetyFilter(nn.Module):
     """Minimally modify a nominal input so that every constraint holds.
 
@@ -270,16 +277,9 @@ class SafetyFilter(nn.Module):
             c._raise_gamma(bad, value)
         if not math.isfinite(check.sum()):
             return None  # the eager step validates and raises the precise error
-        A, b, psi, psi_star, h_star = rows
         feasible, slack = feasible.squeeze(-1), slack.squeeze(-1)
-        diag = {
-            "psi": psi,
-            "psi_star": psi_star,
-            "h": psi[..., 0],
-            "h_star": h_star,
-        }
         self._warn(feasible, slack)
-        return u, FilterInfo(feasible, slack, active, A, b, [diag])
+        return u, step_info(feasible, slack, active, *rows)
 
     def _warn(self, feasible: torch.Tensor, slack: torch.Tensor) -> None:
         if self.warn_infeasible and not bool(feasible.all()):
@@ -334,9 +334,9 @@ class SafetyFilter(nn.Module):
         Raises:
             ShapeError: ``u_nom`` does not match ``x``'s batch or the rows' width.
         """
-        check_tensor(x, "x")
-        check_tensor(u_nom, "u_nom")
         if self._compiled_step is not None:
+            check_tensor(x, "x")
+            check_tensor(u_nom, "u_nom")
             out = self._try_compiled_step(x, u_nom)
             if out is not None:
                 return out

@@ -38,21 +38,24 @@ class RecordingLoop(ev.MujocoLoop):
         RecordingLoop.scales.append(self.disturbance_scale.clone())
 
 
+#: the fixture's run_evaluation settings (the tests that compare against it reuse them)
+FIXTURE_SETTINGS = dict(
+    episodes=EPISODES,
+    horizon=HORIZON,
+    gp_seeds=GROUPS,
+    scenario=SCENARIO,
+    progress=False,
+    fault_episodes=[FAULT],
+)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("evaluate")
     RecordingLoop.scales = []
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(ev, "MujocoLoop", RecordingLoop)
-        result = ev.run_evaluation(
-            out,
-            episodes=EPISODES,
-            horizon=HORIZON,
-            gp_seeds=GROUPS,
-            scenario=SCENARIO,
-            progress=False,
-            fault_episodes=[FAULT],
-        )
+        result = ev.run_evaluation(out, **FIXTURE_SETTINGS)
     return out, result, list(RecordingLoop.scales)
 
 
@@ -352,15 +355,7 @@ def test_rollout_stepper_gives_the_same_evaluation(run):
     stepper at 8 environments) to 1e-10, the injected fault included."""
     out, result, _ = run
     again = ev.run_evaluation(
-        out,
-        episodes=EPISODES,
-        horizon=HORIZON,
-        gp_seeds=GROUPS,
-        scenario=SCENARIO,
-        methods="gp-rhocbf",
-        progress=False,
-        fault_episodes=[FAULT],
-        stepper="rollout",
+        out, methods="gp-rhocbf", stepper="rollout", **FIXTURE_SETTINGS
     )
     assert result["settings"]["stepper"] == "loop"
     assert again["settings"]["stepper"] == "rollout"
@@ -378,15 +373,7 @@ def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
     import multiprocessing
 
     out, result, _ = run  # same directory: the GP transitions come from its cache
-    kwargs = dict(
-        episodes=EPISODES,
-        horizon=HORIZON,
-        gp_seeds=GROUPS,
-        scenario=SCENARIO,
-        methods="hocbf,gp-rhocbf",
-        progress=False,
-        fault_episodes=[FAULT],
-    )
+    kwargs = dict(methods="hocbf,gp-rhocbf", **FIXTURE_SETTINGS)
     again = ev.run_evaluation(out, workers=2, **kwargs)
     assert again["settings"]["workers"] == 2
     assert list(again["methods"]) == ["hocbf", "gp-rhocbf"]
