@@ -19,9 +19,8 @@ from test_fast_chain import (
 )
 
 import torchcbf.barriers as tb
+from torchcbf import robots
 from torchcbf.barriers.chain import analytic_chain_applies
-
-robots = pytest.importorskip("torchcbf.robots")
 
 
 @pytest.fixture(scope="module")

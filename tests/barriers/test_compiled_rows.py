@@ -9,9 +9,8 @@ from helpers import assert_close, pick_feasible_infeasible
 from test_fast_chain import ETA, PandaGP, _barriers
 
 import torchcbf.barriers as tb
+from torchcbf import robots
 from torchcbf.errors import ConfigurationError, NonFiniteError
-
-robots = pytest.importorskip("torchcbf.robots")
 
 
 @pytest.fixture(scope="module")

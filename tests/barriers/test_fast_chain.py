@@ -8,10 +8,9 @@ from barrier_toys import DoubleIntegrator2D, random_panda_states
 from helpers import assert_close
 
 import torchcbf.barriers as tb
+from torchcbf import robots
 from torchcbf.classk import Linear
 from torchcbf.errors import ConfigurationError
-
-robots = pytest.importorskip("torchcbf.robots")
 
 CENTER, RADIUS, ETA = (0.295, 0.038, 0.458), 0.02, 3.56
 N_STATES = 100

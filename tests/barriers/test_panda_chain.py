@@ -8,14 +8,16 @@ from barrier_toys import random_panda_states
 from helpers import assert_close
 
 import torchcbf.barriers as tb
+from torchcbf import robots
 from torchcbf.classk import Linear
 
-robots = pytest.importorskip("torchcbf.robots")
-if not hasattr(robots, "Panda"):
-    pytest.skip("torchcbf.robots.Panda not available", allow_module_level=True)
-
 CENTER, RADIUS, K1 = (0.295, 0.038, 0.458), 0.02, 5.0
-N_STATES, TAU = 100, 1e-4
+# Fourth-order central differences, nested twice (ψ_1 and then its derivative):
+# truncation ~τ⁴ and rounding ~1e-16/τ² meet near 1e-10 at τ = 1e-3 (the
+# second-order stencil at its best step, 1e-4, stays near 2e-8).
+N_STATES, TAU = 100, 1e-3
+# The README's Panda chain agreement (1e-8 relative) with a margin; measured 3e-10.
+FD_TOL = 2e-8
 
 
 @pytest.fixture(scope="module")
@@ -28,18 +30,26 @@ def states(panda):
     return random_panda_states(panda, N_STATES, seed=7)
 
 
+def _d(fn, x, d):
+    """Fourth-order central difference of ``fn`` at ``x`` along ``d``."""
+    return (
+        -fn(x + 2 * TAU * d)
+        + 8 * fn(x + TAU * d)
+        - 8 * fn(x - TAU * d)
+        + fn(x - 2 * TAU * d)
+    ) / (12 * TAU)
+
+
 def _psi1_fd(h, sys, x):
     """``ψ_1 = L_f h + k_1 h`` with ``L_f h`` a central difference along ``f``."""
-    f = sys.f(x)
-    return (h(x + TAU * f) - h(x - TAU * f)) / (2 * TAU) + K1 * h(x)
+    return _d(h, x, sys.f(x)) + K1 * h(x)
 
 
 def _directional(fn, x, dirs):
     """Central differences of ``fn`` at ``x`` `(B, n)` along ``dirs`` `(B, k, n)`."""
     B, k, n = dirs.shape
-    xp = (x.unsqueeze(1) + TAU * dirs).reshape(-1, n)
-    xm = (x.unsqueeze(1) - TAU * dirs).reshape(-1, n)
-    return ((fn(xp) - fn(xm)) / (2 * TAU)).reshape(B, k)
+    xs = x.unsqueeze(1).expand(B, k, n).reshape(-1, n)
+    return _d(fn, xs, dirs.reshape(-1, n)).reshape(B, k)
 
 
 def test_chain_matches_finite_differences(panda, states):
@@ -54,10 +64,10 @@ def test_chain_matches_finite_differences(panda, states):
         lie_f = _directional(fn, x, panda.f(x).unsqueeze(1))[:, 0]
         lie_g = _directional(fn, x, panda.g(x).transpose(-1, -2))
     assert_close(c.psi[:, 0], h(x), "exact")
-    assert_close(c.psi[:, 1], psi1, "fd", rel=True)
-    assert_close(c.grad, grad, "fd", rel=True)
-    assert_close(c.lie_f, lie_f, "fd", rel=True)
-    assert_close(c.lie_g, lie_g, "fd", rel=True)
+    assert_close(c.psi[:, 1], psi1, FD_TOL, rel=True)
+    assert_close(c.grad, grad, FD_TOL, rel=True)
+    assert_close(c.lie_f, lie_f, FD_TOL, rel=True)
+    assert_close(c.lie_g, lie_g, FD_TOL, rel=True)
     assert_close(c.grad_D, c.grad[:, 7:], "exact")
 
 

@@ -8,10 +8,9 @@ import pytest
 import torch
 from helpers import assert_close
 
+from torchcbf import robots
 from torchcbf.dynamics.rigid_body import SitePosition
 from torchcbf.errors import ModelError
-
-robots = pytest.importorskip("torchcbf.robots")
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +37,13 @@ def test_site_position_matches_mujoco(panda, site):
             data.qpos[:] = qi
             mujoco.mj_kinematics(model, data)
             ref.append(data.site_xpos[model.site(name).id].copy())
-        assert_close(fk(q), torch.as_tensor(np.array(ref)), "exact", msg=name)
+        # the README's 1e-15 m with a margin (measured: 7e-16 m)
+        assert_close(fk(q), torch.as_tensor(np.array(ref)), 1e-14, msg=name)
 
 
 def test_ee_position_matches_pytorch_kinematics(panda):
     q = _q(panda).reshape(4, 25, 7)
-    assert_close(panda.ee_position(q), panda._ee_position_pk(q), "exact")
+    assert_close(panda.ee_position(q), panda._ee_position_pk(q), 1e-14)
 
 
 def test_site_position_second_derivatives(panda):

@@ -20,6 +20,9 @@ from torchcbf.robots.panda import DEFAULT_MJCF
 
 Q0 = [0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, 3 * math.pi / 4, math.pi / 4]
 N_STATES = 200
+# The README's agreement figures with MuJoCo, with a small margin (measured on
+# these states: site 6e-16 m, M 7e-15, bias 6e-14, qacc 2.5e-12).
+SITE_TOL, M_TOL, BIAS_TOL, QACC_TOL = 1e-14, 2e-14, 2e-13, 1e-11
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +85,7 @@ def test_ee_position_matches_mujoco_site(panda):
         ref.append(data.site("tcp").xpos.copy())
     ee = panda.ee_position(torch.as_tensor(q).reshape(4, N_STATES // 4, 7))
     assert ee.shape == (4, N_STATES // 4, 3)
-    assert_close(ee.reshape(-1, 3), np.stack(ref), "tight")
+    assert_close(ee.reshape(-1, 3), np.stack(ref), SITE_TOL)
 
 
 def test_ee_position_second_derivatives(panda):
@@ -105,8 +108,8 @@ def test_mass_matrix_and_bias_match_mujoco(panda):
         M_ref.append(M)
         b_ref.append(data.qfrc_bias.copy())
     qt, qdt = torch.as_tensor(q), torch.as_tensor(qd)
-    assert_close(panda.mass_matrix(qt), np.stack(M_ref), 1e-8)
-    assert_close(panda.bias(qt, qdt), np.stack(b_ref), 1e-8)
+    assert_close(panda.mass_matrix(qt), np.stack(M_ref), M_TOL)
+    assert_close(panda.bias(qt, qdt), np.stack(b_ref), BIAS_TOL)
 
 
 @pytest.mark.parametrize("scale", [0.0, 0.2])
@@ -135,7 +138,7 @@ def test_one_step_accelerations_match_mujoco(panda, scale):
     xdot = f + (g @ ut.unsqueeze(-1)).squeeze(-1)
     xdot = xdot + (panda.D(x) @ delta.unsqueeze(-1)).squeeze(-1)
     assert_close(xdot[..., :7], x[..., 7:], "exact")
-    assert_close(xdot[..., 7:], np.stack(qacc), 1e-8)
+    assert_close(xdot[..., 7:], np.stack(qacc), QACC_TOL)
     assert_close(panda.dynamics(x, ut, delta), xdot, 1e-10)
     if scale == 0.0:
         assert_close(panda.forward_dynamics(x, ut), xdot[..., 7:], 1e-10)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 
 import mujoco
@@ -13,6 +12,7 @@ from arm2 import Arm2
 from helpers import assert_close
 
 from torchcbf.errors import ConfigurationError, ShapeError
+from torchcbf.robots import Panda
 from torchcbf.sim import (
     PANDA_Q0,
     PANDA_Q_MID,
@@ -21,8 +21,6 @@ from torchcbf.sim import (
     QuinticReference,
 )
 
-HAS_PANDA = importlib.util.find_spec("torchcbf.robots.panda") is not None
-needs_panda = pytest.mark.skipif(not HAS_PANDA, reason="torchcbf.robots.Panda missing")
 OBSTACLE = (0.295, 0.038, 0.458)
 
 
@@ -169,12 +167,9 @@ def test_computed_torque_bad_inputs():
 # ---------------------------------------------------------------------- Panda
 @pytest.fixture(scope="module")
 def panda():
-    from torchcbf.robots import Panda
-
     return Panda()
 
 
-@needs_panda
 def test_panda_reference_passes_obstacle(panda):
     ref = QuinticReference()
     t = torch.linspace(0.0, 4.0, 4001, dtype=torch.float64)
@@ -187,7 +182,6 @@ def test_panda_reference_passes_obstacle(panda):
     assert dist[k] < 1e-3 and abs(t[k].item() - 2.364) < 0.01
 
 
-@needs_panda
 def test_panda_closed_loop_tracking(panda):
     """Env 0: no disturbance; env 1: 0.2 (C q' + G), uncompensated; env 2:
     the same disturbance with the perfect acceleration-level model."""
