@@ -7,17 +7,16 @@ import torch
 from helpers import assert_close
 from problems import U_MAX, random_problems, ref_one_row, ref_rows
 
+import torchcbf.qp.qpth_backend as qb
 from torchcbf.qp import solve_cbf_qp
 from torchcbf.qp.solve import solve_cbf_qp_with_report
 
 f64 = torch.float64
-CAUGHT = {}  # qpth answers the KKT check caught, reported at the end
 
 
 def test_one_row_matches_bisection_and_exact():
     u_nom, A, b, _ = random_problems(1200, 1, seed=11)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
-    CAUGHT["1 row"] = (rep.stats["n_check_failed"], rep.stats["n_qpth"])
     assert bool(rep.reliable.all()) and bool(sol.feasible.all())
     assert_close(sol.u, ref_one_row(u_nom, A[:, 0], b[:, 0]), 1e-6)
     exact = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
@@ -27,7 +26,6 @@ def test_one_row_matches_bisection_and_exact():
 def test_three_rows_match_dual_reference():
     u_nom, A, b, _ = random_problems(500, 3, seed=12)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
-    CAUGHT["3 rows"] = (rep.stats["n_check_failed"], rep.stats["n_qpth"])
     ref, ok = ref_rows(u_nom, A, b)
     assert bool(ok.all()) and bool(sol.feasible.all())
     assert_close(sol.u, ref, 1e-6)
@@ -63,10 +61,31 @@ def test_gradcheck_qpth_and_agreement(r):
         assert_close(gq, ge, 1e-4)
 
 
-def test_report_caught(capsys):
-    # not a check: prints how many qpth answers the KKT check caught above
-    with capsys.disabled():
-        print(f"\nqpth answers caught by the KKT check (caught, solved): {CAUGHT}")
+@pytest.mark.parametrize("r", [1, 3])
+def test_kkt_check_catches_a_wrong_answer(r, monkeypatch):
+    """qpth's first answer is spoiled for two members (moved by 1e-3 along u_1):
+    the KKT check counts exactly those two, the re-solve fixes them, and the
+    returned command equals the exact backend's."""
+    u_nom, A, b, _ = random_problems(40, r, seed=15)
+    original, spoiled = qb._qpth, [2, 17]
+    calls = {"n": 0}
+
+    def first_call_wrong(z_nom, A_, b_, lb, ub):
+        z = original(z_nom, A_, b_, lb, ub)
+        calls["n"] += 1
+        if calls["n"] == 1:  # the batched solve: spoil two members
+            z = z.clone()
+            z[spoiled, 0] += 1e-3
+        return z
+
+    monkeypatch.setattr(qb, "_qpth", first_call_wrong)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
+    assert rep.stats["n_check_failed"] == len(spoiled)
+    assert rep.stats["n_fixed_by_retry"] == len(spoiled)
+    assert calls["n"] == (2 if r > 1 else 1) + len(spoiled)
+    assert bool(rep.reliable.all()) and bool(sol.feasible.all())
+    exact = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
+    assert_close(sol.u, exact.u, 1e-6)
 
 
 @pytest.mark.slow
