@@ -118,8 +118,10 @@ class FrankaScenario:
 
     Our choices (the paper does not give them): the reference is
     ``q_d(t) = q0 + overshoot · s(t) (q_mid − q0)`` with a quintic ``s`` over
-    ``duration`` seconds, ``q_mid`` the IK solution putting the TCP at the
-    obstacle centre; the nominal is computed-torque PD ``M(q)(q̈_d − K_p e −
+    ``duration`` seconds, ``q_mid`` a constant joint configuration (rounded to
+    4 decimals) whose TCP lies within 5e-5 m of the obstacle centre (3.1e-5 m;
+    tested in ``tests/experiments/test_q_mid.py``; it was found once by a
+    position-only inverse-kinematics solve that is not part of the package); the nominal is computed-torque PD ``M(q)(q̈_d − K_p e −
     K_d ė − μ(x)) + C q' + G`` with the GP mean ``μ`` as compensation; the RKHS
     bound ``B`` is the data-driven estimate times ``rkhs_safety_factor`` unless
     ``rkhs_bound`` is given; GP data come from ``collection_rounds`` episodes
@@ -143,6 +145,8 @@ class FrankaScenario:
         3 * math.pi / 4,
         math.pi / 4,
     )
+    # A constant, not computed at run time: a joint configuration whose TCP site
+    # is at the obstacle centre to within 5e-5 m (see the class docstring).
     q_mid: tuple[float, ...] = (
         0.0658,
         -1.1579,

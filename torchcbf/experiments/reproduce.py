@@ -70,8 +70,18 @@ def _sweep(metrics: dict, labels) -> list[tuple[str, float, bool]]:
     return rows
 
 
+def _ratio(v) -> str:
+    """A torque ratio as the claim texts print it (``—`` when not recorded)."""
+    return "—" if v is None else f"{v:.3f}"
+
+
 def evaluate_claims(metrics: dict, gp_check: dict) -> dict:
-    """SPEC §7's five claims, each with whether it holds here and the numbers."""
+    """The paper's five claims, each with whether it holds here and the numbers.
+
+    Shrink order ``s = 0`` (shrinking ``h`` itself) is reported as a heuristic:
+    it is not the paper's construction and no proof covers it when ``λ > 0``
+    (``docs/method.md``).
+    """
     claims = {}
     if "hocbf" in metrics:
         m = metrics["hocbf"]
@@ -88,7 +98,7 @@ def evaluate_claims(metrics: dict, gp_check: dict) -> dict:
             "detail": f"min_h = {m['min_h']:.3e}, infeasible_steps = {m['infeasible_steps']}",
         }
     parts, holds = [], True
-    for name, labels in (("s=1", SWEEP_S1), ("s=0", SWEEP_S0)):
+    for name, labels in (("s=1", SWEEP_S1), ("s=0 (heuristic)", SWEEP_S0)):
         rows = [r for r in _sweep(metrics, labels) if r[2]]
         dists = [d for _, d, _ in rows]
         mono = all(b <= a + 1e-6 for a, b in zip(dists, dists[1:], strict=False))
@@ -129,9 +139,9 @@ def evaluate_claims(metrics: dict, gp_check: dict) -> dict:
             "detail": (
                 f"gp-rhocbf: infeasible_steps = {r['infeasible_steps']}, peak |u2| = "
                 f"{r['max_abs_torque'][1]:.2f} Nm, max torque ratio (unboxed QP) = "
-                f"{r['max_torque_ratio_unboxed']}; gp-p-hocbf λ=0: infeasible_steps = "
+                f"{_ratio(r['max_torque_ratio_unboxed'])}; gp-p-hocbf λ=0: infeasible_steps = "
                 f"{z['infeasible_steps']}, peak |u2| = {z['max_abs_torque'][1]:.2f} Nm, "
-                f"ratio (unboxed) = {z['max_torque_ratio_unboxed']}. With constant ε the "
+                f"ratio (unboxed) = {_ratio(z['max_torque_ratio_unboxed'])}. With constant ε the "
                 "GP-P-HOCBF row is pointwise at least as demanding as GP-rHOCBF's (their "
                 "right-hand sides differ by (‖a_D‖ − η̄/2)² ≥ 0), so any feasibility "
                 "advantage can only come from the path."
