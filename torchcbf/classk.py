@@ -20,11 +20,60 @@ import torch
 from torch import nn
 
 from torchcbf._validation import check_positive
-from torchcbf.errors import ConfigurationError
+from torchcbf.errors import ConfigurationError, NonFiniteError
 
 __all__ = ["ClassK", "Linear", "as_class_k"]
 
 _GRID = (-5.0, 5.0, 201)
+
+
+def _named_tensors(module: nn.Module) -> list[tuple[str, torch.Tensor]]:
+    return [*module.named_parameters(), *module.named_buffers()]
+
+
+def all_finite(module: nn.Module) -> torch.Tensor:
+    """A 0-d bool tensor: every floating parameter and buffer of ``module`` is
+    finite. Builds no graph and does not synchronise with the device."""
+    flags = [
+        torch.isfinite(t.detach()).all()
+        for _, t in _named_tensors(module)
+        if t.is_floating_point()
+    ]
+    if not flags:
+        return torch.tensor(True)
+    device = flags[0].device
+    return torch.stack([f.to(device) for f in flags]).all()
+
+
+def check_finite_tensors(
+    module: nn.Module, name: str, meaning: dict[str, str] | None = None
+) -> None:
+    """Raise :class:`NonFiniteError` naming the first non-finite parameter or
+    buffer of ``module`` as ``name.<attribute>`` (one synchronisation when all
+    are finite).
+
+    Args:
+        module: the module whose parameters and buffers are checked.
+        name: how the caller calls ``module``.
+        meaning: optional ``{attribute: what it sets}`` added to the message,
+            e.g. ``{"lam_raw": "λ = softplus(lam_raw)"}``.
+    """
+    if bool(all_finite(module)):
+        return
+    meaning = meaning or {}
+    for attr, t in _named_tensors(module):
+        if not t.is_floating_point():
+            continue
+        bad = ~torch.isfinite(t.detach())
+        if not bool(bad.any()):
+            continue
+        first = float(t.detach()[bad].reshape(-1)[0])
+        what = f" (it sets {meaning[attr]})" if attr in meaning else ""
+        if t.numel() == 1:
+            state = f"is {first}"
+        else:
+            state = f"holds {int(bad.sum())} non-finite entries (first: {first})"
+        raise NonFiniteError(f"`{name}.{attr}`{what} {state}; expected a finite value")
 
 
 class ClassK(nn.Module):
@@ -48,6 +97,23 @@ class ClassK(nn.Module):
             s_ = s if s.requires_grad else s.detach().requires_grad_(True)
             (d,) = torch.autograd.grad(self(s_).sum(), s_, create_graph=s.requires_grad)
         return d
+
+    def all_finite(self) -> torch.Tensor:
+        """A 0-d bool tensor: every parameter and buffer is finite (no host
+        synchronisation, so a compiled step can carry it out of its graph)."""
+        return all_finite(self)
+
+    def check_finite(self, name: str = "alpha") -> None:
+        """Raise if a parameter or buffer holds NaN or inf (one synchronisation).
+
+        Args:
+            name: how the caller calls this function in the message.
+
+        Raises:
+            NonFiniteError: naming ``name.<parameter>``, e.g. "`alpha.log_k`
+                (it sets k = exp(log_k)) is nan; expected a finite value".
+        """
+        check_finite_tensors(self, name, getattr(self, "_meaning", {}))
 
     def check(self, name: str = "alpha") -> None:
         """Check ``α(0) = 0``, strict increase and the inverse on a grid on [-5, 5].
@@ -135,6 +201,9 @@ class _FunctionClassK(ClassK):
 class Linear(ClassK):
     """``α(s) = k s`` with ``k > 0``.
 
+    Learnable, ``log k`` is the ``nn.Parameter``: every real value an
+    optimiser can reach gives ``k > 0``, a valid class-K gain.
+
     Args:
         k: the gain.
         learnable: store ``log k`` as an ``nn.Parameter`` (keeps ``k > 0``).
@@ -142,6 +211,8 @@ class Linear(ClassK):
     Raises:
         ConfigurationError: ``k`` is not a finite number > 0.
     """
+
+    _meaning = {"log_k": "k = exp(log_k)"}
 
     def __init__(self, k: float, *, learnable: bool = False) -> None:
         super().__init__()
