@@ -1,4 +1,8 @@
-"""``ConstraintMethod.compile()``: the torch.compile hot path equals the eager rows."""
+"""``ConstraintMethod.compile()``: the torch.compile hot path equals the eager rows.
+
+The Panda compiles build C++ for several graphs (minutes from a cold inductor
+cache on a slow machine): they run under ``-m slow``; the default run's compile
+test is ``test_export.py::test_compiled_autograd_chain_equals_eager``."""
 
 from __future__ import annotations
 
@@ -18,6 +22,7 @@ def panda():
     return robots.Panda()
 
 
+@pytest.mark.slow
 def test_compiled_rows_equal_eager(panda):
     x = random_panda_states(panda, 8, seed=21)
     bars = _barriers(panda)
@@ -65,6 +70,7 @@ def test_compiled_rows_equal_eager(panda):
             rising.constraints(x.clone())
 
 
+@pytest.mark.slow
 def test_compiled_filter_equals_eager(panda):
     """``filter.compile()`` runs rows and the one-row QP as one graph: the step
     equals the eager one (command, feasibility, slack, active rows, rows,

@@ -1,5 +1,11 @@
 """``SafetyFilter.export()``: the AOTInductor step equals the filter's no-grad
-step, and flags, rejects or hands back what the filter would refuse."""
+step, and flags, rejects or hands back what the filter would refuse.
+
+Each export or compile builds C++ (tens of seconds, minutes from a cold inductor
+cache on a slow machine), so the default run keeps one export (the ``arm``
+fixture, a batch of 6 on a user system) and one compile
+(``test_compiled_autograd_chain_equals_eager``); the other builds are under
+``-m slow``."""
 
 from __future__ import annotations
 
@@ -95,6 +101,7 @@ def test_exported_step_equals_filter(arm):
         assert_close(exported(xt, u[pick])[0], u1, "exact")
 
 
+@pytest.mark.slow
 def test_command_only_export_equals_filter(arm, tmp_path):
     """``export(..., info=False)``: the library returns the command alone; the
     same command, warning and fallbacks as the filter."""
@@ -166,6 +173,7 @@ def test_exported_step_rejects_and_hands_back(arm):
         exported(x6.clone().requires_grad_(True), u6)
 
 
+@pytest.mark.slow
 def test_exported_step_refuses_a_changed_filter(tmp_path):
     x, u = _arm_states(4, seed=4)
     filt = _arm_filter(10.0)
@@ -251,6 +259,7 @@ def test_compiled_autograd_chain_equals_eager():
     assert not torch._dynamo.config.trace_autograd_ops  # restored after the call
 
 
+@pytest.mark.slow
 def test_exported_gp_p_hocbf_panda_equals_filter():
     """The paper's filter on the Panda (a DisturbanceGP's mean, the analytic
     chain, the one-row QP), exported at batch 1, equals the filter's step state
@@ -293,6 +302,7 @@ def test_exported_gp_p_hocbf_panda_equals_filter():
         exported(bad, us[:1])
 
 
+@pytest.mark.slow
 def test_exported_step_raises_the_epsilon_check():
     """An ε with ∂γ/∂ψ ≥ 1 at a later state (not at the example): the compiled
     check flags it and the filter raises, as it would."""

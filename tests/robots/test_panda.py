@@ -266,6 +266,7 @@ def test_other_mjcf_path_and_site(tmp_path):
     assert_close(panda.ee_position(q), np.stack(ref), "tight")
 
 
+@pytest.mark.slow
 def test_compiled_kinematics_pass_equals_eager():
     """``Panda.compile()``: the no-grad float64 ``second_order_terms`` run one
     compiled graph (the elementwise Cholesky included) equal to the eager pass
