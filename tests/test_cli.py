@@ -37,3 +37,63 @@ def test_evaluate_rejects_zero_counts(flag, tmp_path, capsys):
         main(["evaluate", "--out", str(tmp_path), flag, "0"])
     assert exc.value.code == 2
     assert flag in capsys.readouterr().err
+
+
+def test_version(capsys):
+    import importlib.metadata
+
+    import torchcbf
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"torchcbf {torchcbf.__version__}"
+    # The package's version and the installed metadata agree.
+    assert torchcbf.__version__ == importlib.metadata.version("torchcbf")
+
+
+def _evaluate_help(capsys) -> str:
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_evaluate_help_lists_the_names_methods_accepts(capsys):
+    from torchcbf.cli import build_parser
+    from torchcbf.experiments.evaluate import DEFAULT_METHODS, EVALUATION_METHODS
+
+    text = _evaluate_help(capsys)
+    # Printed whole (no line break inside a hyphenated name) ...
+    assert f"(default: {','.join(DEFAULT_METHODS)})" in text
+    for name in EVALUATION_METHODS:
+        assert name in text
+    # ... and the printed default list is what --methods takes.
+    default = text.split("(default: ")[1].split(")")[0]
+    args = build_parser().parse_args(["evaluate", "--out", ".", "--methods", default])
+    assert args.methods == ",".join(DEFAULT_METHODS)
+
+
+def test_evaluate_help_percent(capsys):
+    text = _evaluate_help(capsys)
+    assert "95% Wilson interval" in text
+    assert "%%" not in text
+
+
+def test_evaluate_rejects_unknown_method(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(
+            ["evaluate", "--out", str(tmp_path), "--methods", "hocbf,gp-p-hocbf lam=0"]
+        )
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--methods" in err
+    assert "unknown method(s) gp-p-hocbf lam=0" in err
+    assert "gp-p-hocbf-lam0" in err  # the accepted names are listed
+
+
+def test_evaluation_method_table_is_the_evaluations():
+    # The command line reads the torch-free table; the evaluation runs the same.
+    from torchcbf.experiments import evaluate, evaluation_methods
+
+    assert evaluate.EVALUATION_METHODS == evaluation_methods.EVALUATION_METHODS
+    assert evaluate.DEFAULT_METHODS == evaluation_methods.DEFAULT_METHODS

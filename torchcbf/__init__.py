@@ -3,64 +3,88 @@
 A GP learns the unknown disturbance with a deterministic error bound, HOCBF
 chains are built by autograd, and a differentiable QP safety filter turns a
 nominal command into a safe one.
+
+The public names below are imported on first use (PEP 562): ``import torchcbf``
+itself imports neither torch nor anything else heavy, so the command line prints
+its help at once, and a program pays only for what it touches (the eager
+filter never imports ``torch._dynamo`` or pytorch-kinematics; compiling,
+exporting and the Panda's kinematic chain import them when they run).
+
+Example:
+    >>> import torchcbf as tc
+    >>> tc.SafetyFilter.__name__
+    'SafetyFilter'
+    >>> tc.__version__
+    '0.1.0'
 """
 
-from torchcbf import errors, robots, sim
-from torchcbf.barriers import (
-    GPHOCBF,
-    GPPHOCBF,
-    GPRHOCBF,
-    HOCBF,
-    Barrier,
-    BoundedExpEpsilon,
-    ConstantEpsilon,
-    ExpEpsilon,
-    ISSfHOCBF,
-    JointLimitBarrier,
-    SphereBarrier,
-    method_from_name,
-)
-from torchcbf.classk import ClassK, Linear
-from torchcbf.export import ExportedFilter
-from torchcbf.filter import FilterInfo, SafetyFilter
-from torchcbf.gp import (
-    DisturbanceDataset,
-    DisturbanceGP,
-    disturbance_targets,
-    estimate_rkhs_bound,
-)
-from torchcbf.qp import QPSolution, solve_cbf_qp
-from torchcbf.systems import ControlAffineSystem
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "GPHOCBF",
-    "GPPHOCBF",
-    "GPRHOCBF",
-    "HOCBF",
-    "Barrier",
-    "BoundedExpEpsilon",
-    "ClassK",
-    "ConstantEpsilon",
-    "ControlAffineSystem",
-    "DisturbanceDataset",
-    "DisturbanceGP",
-    "ExpEpsilon",
-    "ExportedFilter",
-    "FilterInfo",
-    "ISSfHOCBF",
-    "JointLimitBarrier",
-    "Linear",
-    "QPSolution",
-    "SafetyFilter",
-    "SphereBarrier",
-    "__version__",
-    "disturbance_targets",
-    "errors",
-    "estimate_rkhs_bound",
-    "method_from_name",
-    "robots",
-    "sim",
-    "solve_cbf_qp",
-]
+# Public name -> the module that defines it.
+_NAMES: dict[str, str] = {
+    "GPHOCBF": "torchcbf.barriers",
+    "GPPHOCBF": "torchcbf.barriers",
+    "GPRHOCBF": "torchcbf.barriers",
+    "HOCBF": "torchcbf.barriers",
+    "Barrier": "torchcbf.barriers",
+    "BoundedExpEpsilon": "torchcbf.barriers",
+    "ConstantEpsilon": "torchcbf.barriers",
+    "ExpEpsilon": "torchcbf.barriers",
+    "ISSfHOCBF": "torchcbf.barriers",
+    "JointLimitBarrier": "torchcbf.barriers",
+    "SphereBarrier": "torchcbf.barriers",
+    "method_from_name": "torchcbf.barriers",
+    "ClassK": "torchcbf.classk",
+    "Linear": "torchcbf.classk",
+    "ExportedFilter": "torchcbf.export",
+    "FilterInfo": "torchcbf.filter",
+    "SafetyFilter": "torchcbf.filter",
+    "DisturbanceDataset": "torchcbf.gp",
+    "DisturbanceGP": "torchcbf.gp",
+    "disturbance_targets": "torchcbf.gp",
+    "estimate_rkhs_bound": "torchcbf.gp",
+    "QPSolution": "torchcbf.qp",
+    "solve_cbf_qp": "torchcbf.qp",
+    "ControlAffineSystem": "torchcbf.systems",
+}
+
+# Subpackages reachable as attributes (``tc.robots.Panda``, ``tc.barriers.Epsilon``)
+# without importing them first, as when this file imported them eagerly.
+_SUBMODULES = frozenset(
+    {
+        "barriers",
+        "classk",
+        "dynamics",
+        "errors",
+        "experiments",
+        "export",
+        "filter",
+        "gp",
+        "qp",
+        "robots",
+        "sim",
+        "systems",
+    }
+)
+
+__all__ = sorted([*_NAMES, "__version__", "errors", "robots", "sim"])
+
+
+def __getattr__(name: str):
+    """Import a public name or subpackage the first time it is asked for."""
+    if name in _NAMES:
+        value = getattr(importlib.import_module(_NAMES[name]), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__) | _SUBMODULES)

@@ -5,15 +5,16 @@ from __future__ import annotations
 import contextlib
 import functools
 
-import torch
-import torch._dynamo
-
 
 @contextlib.contextmanager
 def tracing_autograd():
     """Let dynamo trace ``torch.autograd.grad`` into the graph (instead of a
     graph break): the autograd chain of a barrier without analytic terms then
     compiles and exports as one graph. Restores the previous setting."""
+    # Imported here, not at module level: torch._dynamo takes seconds to import
+    # and only the compile and export paths need it.
+    import torch._dynamo
+
     cfg = torch._dynamo.config
     old = cfg.trace_autograd_ops
     cfg.trace_autograd_ops = True
@@ -38,11 +39,13 @@ def compile_fn(fn, options: dict):
         inner = dict(opts.get("options") or {})
         inner.setdefault("cpp_wrapper", True)
         opts["options"] = inner
+    import torch._dynamo  # here, not at module level: see tracing_autograd
+
     compiled = torch.compile(fn, **opts)
+    cfg = torch._dynamo.config
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        cfg = torch._dynamo.config
         if cfg.trace_autograd_ops:
             return compiled(*args, **kwargs)
         with tracing_autograd():

@@ -1,18 +1,27 @@
-"""Command line: ``torchcbf reproduce | evaluate | benchmark``."""
+"""Command line: ``torchcbf reproduce | evaluate | benchmark``.
+
+Printing help, the version or an argument error imports no torch (about a
+second by itself): the commands import what they run inside their functions.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import os
+import re
 import sys
+import textwrap
 from pathlib import Path
 
-from torchcbf._validation import ensure_writable_dir
+from torchcbf import __version__
 from torchcbf.errors import ConfigurationError, TorchCBFError
+from torchcbf.experiments.evaluation_methods import DEFAULT_METHODS, EVALUATION_METHODS
 
 
 def _writable_dir(value: str) -> Path:
+    from torchcbf._validation import ensure_writable_dir  # imports torch
+
     try:
         return ensure_writable_dir(value, "--out")
     except ConfigurationError as e:
@@ -33,15 +42,53 @@ def _positive_int(value: str) -> int:
     return v
 
 
+def _method_names(value: str) -> str:
+    """Check a comma-separated ``--methods`` list against the evaluation's names."""
+    names = [m.strip() for m in value.split(",") if m.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected at least one method name")
+    unknown = [m for m in names if m not in EVALUATION_METHODS]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown method(s) {', '.join(unknown)}; expected names from "
+            f"{', '.join(EVALUATION_METHODS)}"
+        )
+    return ",".join(names)
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """argparse's formatter, wrapping lines at spaces only, so that hyphenated
+    method names (``gp-p-hocbf-lam0``) print whole and can be copied."""
+
+    def _split_lines(self, text, width):
+        return textwrap.wrap(
+            re.sub(r"\s+", " ", text).strip(), width, break_on_hyphens=False
+        )
+
+    def _fill_text(self, text, width, indent):
+        return textwrap.fill(
+            re.sub(r"\s+", " ", text).strip(),
+            width,
+            initial_indent=indent,
+            subsequent_indent=indent,
+            break_on_hyphens=False,
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="torchcbf",
+        formatter_class=_HelpFormatter,
         description="torchcbf: GP-P-HOCBF safety filters. Reproduce the paper's Franka "
         "experiment, evaluate, benchmark.",
+    )
+    parser.add_argument(
+        "--version", action="version", version=f"torchcbf {__version__}"
     )
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser(
         "reproduce",
+        formatter_class=_HelpFormatter,
         help="run the paper's Franka experiment (GP data, GP fit, every method in MuJoCo)",
         description="Collect GP data in MuJoCo, fit the GP, compute eta_bar^2, run every "
         "method of the scenario as one batch of environments with the disturbance on, and "
@@ -81,12 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser(
         "evaluate",
+        formatter_class=_HelpFormatter,
         help="Monte-Carlo safety evaluation over randomised episodes",
         description="Split the episodes into GP groups, each with its own "
         "disturbance scale (spread over 0.1-0.3), its own GP data collection at that "
         "scale and its own eta_bar; randomise the obstacle centre and q(0); run each "
         "method over all episodes as one batch; write evaluation.json (safety rate "
-        "with a 95%% Wilson interval, worst min_h, infeasible-step rate, clearance, "
+        "with a 95% Wilson interval, worst min_h, infeasible-step rate, clearance, "
         "tracking, GP bound checks) and min_h.png. Results are rewritten after each "
         "method, so an interrupted run keeps them.",
     )
@@ -106,9 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument(
         "--methods",
+        type=_method_names,
         default=None,
-        help="comma-separated method names (default: hocbf, gp-p-hocbf "
-        "lam=0, bounded eps lam=100, gp-rhocbf)",
+        help=f"comma-separated method names, from {', '.join(EVALUATION_METHODS)} "
+        f"(default: {','.join(DEFAULT_METHODS)})",
     )
     ev.add_argument(
         "--horizon",
@@ -156,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser(
         "benchmark",
+        formatter_class=_HelpFormatter,
         help="time the filter, QP backends, closed loop, GP and the peer problem",
         description="Measure, in one run on this machine: the Panda filter step "
         "(B = 1 latency and batched throughput), exact QP vs qpth, closed-loop MuJoCo "

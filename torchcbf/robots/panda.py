@@ -15,12 +15,10 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import mujoco
 import numpy as np
-import pytorch_kinematics as pk
-import pytorch_kinematics.transforms as pk_tf
 import torch
 
 from torchcbf._compile import compile_fn
@@ -34,6 +32,10 @@ from torchcbf.dynamics.rigid_body import (
 from torchcbf.errors import ModelError, ShapeError
 from torchcbf.systems.control_affine import ControlAffineSystem
 
+if TYPE_CHECKING:
+    import pytorch_kinematics as pk
+    import pytorch_kinematics.transforms as pk_tf
+
 DEFAULT_MJCF = Path(__file__).with_name("panda.xml")
 
 
@@ -44,6 +46,11 @@ def _build_kinematic_chain(path: Path, model: mujoco.MjModel) -> pk.Chain:
     ~1e-8 m); they are replaced by the float64 numbers of the compiled model
     before the chain is rebuilt in float64.
     """
+    # Imported here: pytorch-kinematics takes seconds to import and only the
+    # Panda's MJCF loading needs it, not ``import torchcbf``.
+    import pytorch_kinematics as pk
+    import pytorch_kinematics.transforms as pk_tf
+
     try:
         chain = pk.build_chain_from_mjcf(path.read_text())
     except Exception as e:
