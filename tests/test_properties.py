@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import assert_close
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -34,7 +35,11 @@ def panda():
 def test_filter_properties(panda, seed, radius, lam, shrink, scale):
     """For random states, obstacles, nominals and ε: the command is finite and
     in the box; a feasible element meets its row; a nominal that already meets
-    the row and the box is returned unchanged."""
+    the row and the box is returned unchanged; and where the clipped nominal
+    breaks a row that the box can meet (made so for every element whose row
+    allows it, at least one per example), the element is feasible, its row
+    active, and the command the one-row QP's KKT point ``clip(u_nom + ν a)``,
+    ``ν > 0``."""
     g = torch.Generator().manual_seed(seed)
     n = 16
     lo, hi = panda.q_min, panda.q_max
@@ -42,6 +47,11 @@ def test_filter_properties(panda, seed, radius, lam, shrink, scale):
     qd = torch.randn(n, 7, generator=g, dtype=F64)
     x = torch.cat([q, qd], -1)
     centre = 0.5 * torch.randn(n, 3, generator=g, dtype=F64)
+    # half the obstacles just beyond the end effector: rows the box can meet
+    d = torch.randn(n, 3, generator=g, dtype=F64)
+    d = d / d.norm(dim=-1, keepdim=True)
+    dist = radius + 0.05 * torch.rand(n, 1, generator=g, dtype=F64)
+    centre[n // 2 :] = (panda.ee_position(q) + dist * d)[n // 2 :]
     lim = panda.torque_limits
     cbf = tc.GPPHOCBF(
         tc.SphereBarrier(panda, centre, radius),
@@ -54,6 +64,17 @@ def test_filter_properties(panda, seed, radius, lam, shrink, scale):
     )
     filt = tc.SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
     u_nom = scale * lim * (2 * torch.rand(n, 7, generator=g, dtype=F64) - 1)
+    # The rows do not depend on the nominal: where -0.9 max_box <= b <= 0.9
+    # max_box, t lim sign(a) (t = b / max_box) meets the row with equality inside
+    # the box, and (t - 0.1) lim sign(a) breaks it.
+    with torch.no_grad():
+        _, info0 = filt(x, u_nom)
+    a, b = info0.A[:, 0], info0.b[:, 0]
+    box_max = (a.abs() * lim).sum(-1)
+    cut = b.abs() <= 0.9 * box_max
+    assert int(cut.sum()) >= 1
+    t = (b / box_max).unsqueeze(-1)
+    u_nom = torch.where(cut.unsqueeze(-1), (t - 0.1) * lim * torch.sign(a), u_nom)
     with torch.no_grad():
         u, info = filt(x, u_nom)
     assert bool(torch.isfinite(u).all())
@@ -65,6 +86,18 @@ def test_filter_properties(panda, seed, radius, lam, shrink, scale):
     u_clip = u_nom.clamp(-lim, lim)
     meets = ((info.A @ u_clip.unsqueeze(-1)).squeeze(-1) >= info.b).all(-1)
     assert torch.equal(u[meets], u_clip[meets])
+    # the cut elements: feasible, row active, the KKT point of the one-row QP
+    assert not bool(meets[cut].any())
+    assert bool(info.feasible[cut].all()) and bool(info.active[cut, 0].all())
+    row_scale = 1 + b[cut].abs()
+    assert bool((gap[cut, 0].abs() <= 1e-9 * row_scale).all())
+    for i in torch.nonzero(cut).flatten().tolist():
+        free = u[i].abs() < lim - 1e-9 * lim
+        assert bool(free.any())
+        nu = ((u[i] - u_nom[i])[free] @ a[i][free]) / (a[i][free] @ a[i][free])
+        assert nu > 0
+        kkt = (u_nom[i] + nu * a[i]).clamp(-lim, lim)
+        assert_close(u[i], kkt, 1e-9, rel=True, msg=f"element {i}")
 
 
 def _rkhs_target(d, p, n_centres, gen, lengthscale):

@@ -64,8 +64,10 @@ def test_double_integrator_hocbf_family(di):
         assert_close(A, A_ref, "exact", msg=method.name)
         assert_close(b, b_ref, "exact", rel=True, msg=method.name)
         assert_close(diag["psi"], torch.stack([h, psi1], -1), "exact")
-        assert_close(diag["psi_star"], diag["psi"], 0.0)
-        assert_close(diag["h_star"], h, 0.0)
+        # no shrinking in these methods: ψ* and h* are the closed-form ψ and h
+        # (not the code's own ψ, which the code copies into ψ*)
+        assert_close(diag["psi_star"], torch.stack([h, psi1], -1), "exact")
+        assert_close(diag["h_star"], h, "exact")
 
 
 def test_double_integrator_gpphocbf_s1(di):
