@@ -1,41 +1,22 @@
-"""Print the README's Markdown metrics table from a reproduction's metrics.json.
+"""Print the reproduction's Markdown table and claims from a metrics.json.
+
+The README's copy is written by ``scripts/readme_tables.py`` (which this
+script shares its renderer with); this one prints any run's file, e.g. a
+``--quick`` run's.
 
 Usage: python scripts/metrics_table.py results/metrics.json
 """
 
 from __future__ import annotations
 
-import json
 import sys
+from pathlib import Path
 
-
-def fmt(v, spec):
-    return "—" if v is None else format(v, spec)
+from readme_tables import render_reproduction
 
 
 def main(path: str) -> None:
-    r = json.loads(open(path).read())
-    print(f"η̄² = {r['eta_bar_sq']:.4g} (η̄ = {r['eta_bar']:.4g}); ", end="")
-    print(f"GP bound violations along all runs: {r['bound_violation_fraction']:.3g}\n")
-    print(
-        "| method | min h (m²) | min dist. (m) | viol. steps | infeas. steps "
-        "| max τ/τ_max (box) | max τ/τ_max (no box) | tracking RMSE (rad) "
-        "| η̄ exceeded | out of GP region | filter ms/step |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for label, m in r["methods"].items():
-        print(
-            f"| {label} | {m['min_h']:.2e} | {m['min_distance']:.4f} "
-            f"| {m['violation_steps']} | {m['infeasible_steps']} "
-            f"| {m['max_torque_ratio']:.2f} | {fmt(m['max_torque_ratio_unboxed'], '.2f')} "
-            f"| {m['tracking_rmse']:.3f} | {m['gp_error_above_eta_bar_fraction']:.2f} "
-            f"| {m['outside_gp_region_fraction']:.2f} | {m['filter_ms_per_step']:.2f} |"
-        )
-    print()
-    for name, c in r["claims"].items():
-        print(
-            f"- **{name}**: {'holds' if c['holds'] else 'does NOT hold'}. {c['detail']}"
-        )
+    print(render_reproduction(Path(path)))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,492 @@
+"""Render every results table of the README from the committed JSON files.
+
+Each table sits between two marker comments in ``README.md``::
+
+    <!-- begin: NAME -->
+    ...generated text...
+    <!-- end: NAME -->
+
+and is rendered from one committed file:
+
+- ``reproduction``: ``results/metrics.json`` (``torchcbf reproduce``); the claim
+  lines are the current :func:`torchcbf.experiments.reproduce.evaluate_claims`
+  applied to the committed metrics, and must agree with the committed verdicts;
+- ``evaluation``: ``results/evaluation/evaluation.json`` (``torchcbf evaluate``);
+- ``perf-panda``, ``perf-qp``, ``perf-closed-loop``, ``perf-gp``, ``perf-peer``,
+  ``perf-targets``: ``benchmarks/latest.json`` (``torchcbf benchmark``).
+
+Usage::
+
+    python scripts/readme_tables.py            # rewrite the tables in README.md
+    python scripts/readme_tables.py --check    # exit 1 (with a diff) if README.md differs
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+METRICS = Path("results/metrics.json")
+EVALUATION = Path("results/evaluation/evaluation.json")
+BENCHMARK = Path("benchmarks/latest.json")
+
+_BLOCK = re.compile(
+    r"(<!-- begin: (?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)",
+    re.S,
+)
+
+
+# ---------------------------------------------------------------- formatting
+
+
+def _fmt(v, spec: str) -> str:
+    return "—" if v is None else format(v, spec)
+
+
+def _rate(v) -> str:
+    """States (or env-steps) per second: 468, 6.3k, 315.7k, 1.47M."""
+    if v is None:
+        return "—"
+    if v >= 1e6:
+        return f"{v / 1e6:.2f}M"
+    if v >= 1e3:
+        return f"{v / 1e3:.1f}k"
+    return f"{v:.0f}"
+
+
+def _ms(v) -> str:
+    """Milliseconds: two significant figures below 1 ms, three up to 100 ms."""
+    if v is None:
+        return "—"
+    if v >= 100:
+        return f"{v:.0f}"
+    return f"{v:.3g}" if v >= 1 else f"{v:.2g}"
+
+
+def _sci(v) -> str:
+    """``-4.00e-4`` style (no leading zero in the exponent)."""
+    if v is None:
+        return "—"
+    mant, exp = f"{v:.2e}".split("e")
+    return f"{mant}e{int(exp)}"
+
+
+def _frac(v) -> str:
+    """A fraction: ``0``, ``0.0436``, or ``4e-5`` for very small ones."""
+    if v is None:
+        return "—"
+    if v == 0 or v >= 1e-3:
+        return f"{v:.3g}"
+    mant, exp = f"{v:.1e}".split("e")
+    return f"{float(mant):g}e{int(exp)}"
+
+
+def _get(d, *path):
+    for key in path:
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return d
+
+
+def _label(label: str) -> str:
+    """Method label as the README shows it: shrink order 0 is marked a heuristic
+    (no proof covers it; see docs/method.md)."""
+    return f"{label} (heuristic)" if " s=0 " in f" {label} " else label
+
+
+# -------------------------------------------------------------- reproduction
+
+
+def render_reproduction(path: Path) -> str:
+    """The reproduction's η̄ line, per-method table and claim lines."""
+    from torchcbf.experiments.reproduce import evaluate_claims
+
+    r = json.loads(path.read_text())
+    lines = [
+        f"η̄² = {r['eta_bar_sq']:.4g} (η̄ = {r['eta_bar']:.4g}); GP bound violations "
+        f"along all runs: {r['bound_violation_fraction']:.3g}",
+        "",
+        "| method | min h (m²) | min dist. (m) | viol. steps | infeas. steps "
+        "| max τ/τ_max (box) | max τ/τ_max (no box) | tracking RMSE (rad) "
+        "| η̄ exceeded | out of GP region | filter ms/step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, m in r["methods"].items():
+        lines.append(
+            f"| {_label(label)} | {m['min_h']:.2e} | {m['min_distance']:.4f} "
+            f"| {m['violation_steps']} | {m['infeasible_steps']} "
+            f"| {m['max_torque_ratio']:.2f} | {_fmt(m['max_torque_ratio_unboxed'], '.2f')} "
+            f"| {m['tracking_rmse']:.3f} | {m['gp_error_above_eta_bar_fraction']:.2f} "
+            f"| {m['outside_gp_region_fraction']:.2f} | {m['filter_ms_per_step']:.2f} |"
+        )
+    lines.append("")
+    claims = evaluate_claims(r["methods"], r["gp_bound_check"])
+    stored = r.get("claims", {})
+    for name, c in claims.items():
+        if name in stored and bool(stored[name]["holds"]) != bool(c["holds"]):
+            raise SystemExit(
+                f"claim {name}: the committed metrics.json says holds="
+                f"{stored[name]['holds']}, the current evaluate_claims says "
+                f"{c['holds']}; rerun `torchcbf reproduce`"
+            )
+        verdict = "holds" if c["holds"] else "does NOT hold"
+        lines.append(f"- **{name}**: {verdict}. {c['detail']}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- evaluation
+
+
+def _eval_label(spec: dict) -> str:
+    if spec["kind"] != "gp-p-hocbf":
+        return spec["kind"]
+    lam = f"λ = {spec['lam']:g}"
+    if spec.get("epsilon") == "bounded-exp":
+        return f"gp-p-hocbf bounded ε (ε_min = {spec['eps_min']:g}), {lam}"
+    if spec.get("shrink_order") == 0:
+        return f"gp-p-hocbf s = 0 (heuristic), {lam}"
+    return f"gp-p-hocbf {lam}"
+
+
+def render_evaluation(path: Path) -> str:
+    """The Monte-Carlo table, η̄ per GP group and the number of checked states."""
+    r = json.loads(path.read_text())
+    lines = [
+        "| method | episodes | safety rate | 95 % Wilson CI | worst min h (m²) "
+        "| infeasible-step rate | mean clearance (m) | ‖μ−δ‖ > η(x) (states) "
+        "| ‖μ−δ‖ > η̄ (states) | outside region (states) | unsafe episodes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in r["methods"].values():
+        lo, hi = m["safety_rate_ci95"]
+        lines.append(
+            f"| {_eval_label(m['spec'])} | {m['episodes']} | {m['safety_rate']:.3f} "
+            f"| [{lo:.3f}, {hi:.3f}] | {_sci(m['worst_min_h'])} "
+            f"| {_frac(m['infeasible_step_rate'])} | {m['mean_clearance']:.3f} "
+            f"| {_frac(m['gp_bound_violation_fraction'])} "
+            f"| {_frac(m['gp_error_above_eta_bar_fraction'])} "
+            f"| {_frac(m['outside_gp_region_fraction'])} | {m['unsafe_episodes']} |"
+        )
+    gps = r["gps"]
+    scales = " / ".join(f"{g['disturbance_scale']:.3g}" for g in gps)
+    etas = " / ".join(f"{g['eta_bar']:.2f}" for g in gps)
+    checked = {m["gp_states_checked"] for m in r["methods"].values()}
+    stride = r["settings"]["gp_check_stride_steps"] * r["settings"]["dt"] * 1e3
+    lines += [
+        "",
+        f"η̄ per GP group (scale {scales}): {etas}. "
+        f"{', '.join(f'{c:,}' for c in sorted(checked))} states checked per method "
+        f"(every {stride:g} ms of every episode).",
+    ]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------- performance
+
+
+def render_perf_panda(b: dict) -> str:
+    p = b["panda_filter"]
+    B1, c, e = p["B1"], p.get("compiled", {}), p.get("exported", {})
+    t = _get(b, "machine", "torch_threads")
+    med = lambda d, *k: _ms(_get(d, *k, "median_ms"))  # noqa: E731
+    p99 = lambda d, *k: _ms(_get(d, *k, "p99_ms"))  # noqa: E731
+    rate = lambda d, *k: _rate(_get(d, *k, "states_per_s"))  # noqa: E731
+    rows = [
+        "| | eager | compiled step (`filter.compile()`) | exported step (`filter.export()`) |",
+        "|---|---|---|---|",
+        f"| B = 1, median ({t} threads) | {med(B1, 'full_step')} ms | {med(c, 'B1')} ms "
+        f"| {med(e, 'B1')} ms; command only (`info=False`): {med(e, 'B1_command')} ms |",
+        f"| B = 1, median (1 thread) | {med(B1, 'full_step_1_thread')} ms "
+        f"| {med(c, 'B1_1_thread')} ms | {med(e, 'B1_1_thread')} ms |",
+        f"| B = 1, p99 ({t} threads) | {p99(B1, 'full_step')} ms | {p99(c, 'B1')} ms "
+        f"| {p99(e, 'B1')} ms; command only {p99(e, 'B1_command')} ms |",
+        f"| B = 1, stages: GP mean / QP | {med(B1, 'stages', 'gp_mean')} / "
+        f"{med(B1, 'stages', 'qp')} ms | | |",
+    ]
+    for n in sorted(p["batched"], key=int):
+        last = rate(e, "batched", n)
+        if _get(e, "chunked", n) is not None:
+            last += (
+                f"; in chunks of {b['sizes']['export_chunk']}: {rate(e, 'chunked', n)}"
+            )
+        rows.append(
+            f"| B = {n} (states/s) | {rate(p, 'batched', n)} "
+            f"| {rate(c, 'batched', n)} | {last} |"
+        )
+    return "\n".join(rows)
+
+
+def render_perf_qp(b: dict) -> str:
+    rows = [
+        "| B | exact | qpth, checked | checked qpth / exact, forward "
+        "| raw qpth / exact, forward |",
+        "|---|---|---|---|---|",
+    ]
+    for n, d in sorted(b["qp_backends"]["batches"].items(), key=lambda kv: int(kv[0])):
+        ex = f"{_ms(d['exact']['forward']['median_ms'])} / {_ms(d['exact']['backward']['median_ms'])}"
+        qp = f"{_ms(d['qpth']['forward']['median_ms'])} / {_ms(d['qpth']['backward']['median_ms'])}"
+        rows.append(
+            f"| {n} | {ex} | {qp} | {d['qpth_over_exact_forward']:.0f}× "
+            f"| {d['qpth_raw_over_exact_forward']:.0f}× |"
+        )
+    return "\n".join(rows)
+
+
+_LOOP_ROWS = (
+    ("envs", "eager"),
+    ("envs_compiled", "`filter.compile()`"),
+    ("envs_compiled_pass", "`panda.compile()`"),
+    ("envs_compiled_both", "`panda.compile()` + `filter.compile()`"),
+    ("envs_exported", "`panda.compile()` + `filter.export()`"),
+)
+
+
+def render_perf_closed_loop(b: dict) -> str:
+    loop = b["closed_loop"]
+    rows = ["| N | variant | env-steps/s |", "|---|---|---|"]
+    entries = []
+    for key, what in _LOOP_ROWS:
+        for n, d in loop.get(key, {}).items():
+            entries.append((int(n), what, d))
+    for n, what, d in sorted(entries, key=lambda e: e[0]):
+        cell = _rate(d["env_steps_per_s"])
+        if "real_time_factor" in d:
+            cell += f" (real-time factor {d['real_time_factor']:.2f})"
+        rows.append(f"| {n} | {what} | {cell} |")
+    return "\n".join(rows)
+
+
+def render_perf_gp(b: dict) -> str:
+    rows = ["| query points | torchcbf | GPyTorch |", "|---|---|---|"]
+    for n, d in sorted(b["gp"]["queries"].items(), key=lambda kv: int(kv[0])):
+        ours = f"{_ms(d['mean']['torchcbf']['median_ms'])} / {_ms(d['mean_variance']['torchcbf']['median_ms'])}"
+        theirs = f"{_ms(d['mean']['gpytorch']['median_ms'])} / {_ms(d['mean_variance']['gpytorch']['median_ms'])}"
+        rows.append(f"| {n} | {ours} | {theirs} |")
+    return "\n".join(rows)
+
+
+def render_perf_peer(b: dict) -> str:
+    peer = b["peer_problem"]
+    sizes = [str(n) for n in b["sizes"]["peer_batches"]]
+    rows = [
+        "| | " + " | ".join(f"B = {n}" for n in sizes) + " |",
+        "|---" * (len(sizes) + 1) + "|",
+    ]
+
+    def ours(what, key, suffix=""):
+        d = peer.get(key, {})
+        cells = [_rate(_get(d, n + suffix, "states_per_s")) for n in sizes]
+        if all(cell == "—" for cell in cells):
+            return
+        rows.append(f"| {what} (this run) | " + " | ".join(cells) + " |")
+
+    ours("torchcbf, eager", "torchcbf")
+    ours("torchcbf, `filter.export()`", "torchcbf_exported")
+    ours(
+        "torchcbf, `filter.export(info=False)`, the command alone",
+        "torchcbf_exported",
+        "_command",
+    )
+    for r in _get(peer, "peers", "rows") or []:
+        cells = [_rate(_get(r, "states_per_s", n)) for n in sizes]
+        rows.append(
+            f"| {r['library']}, {r['what']} (peers' figures) | "
+            + " | ".join(cells)
+            + " |"
+        )
+    return "\n".join(rows)
+
+
+def render_perf_targets(b: dict) -> str:
+    """The performance targets, each judged on this one run."""
+    p, loop, peer = b["panda_filter"], b["closed_loop"], b["peer_problem"]
+    g = _get
+    ex, cmd = (
+        g(p, "exported", "B1", "median_ms"),
+        g(p, "exported", "B1_command", "median_ms"),
+    )
+    comp, eager = (
+        g(p, "compiled", "B1", "median_ms"),
+        g(p, "B1", "full_step", "median_ms"),
+    )
+    chunk = b["sizes"].get("export_chunk")
+    peers = g(peer, "peers", "rows") or []
+    cbfpy = next((r for r in peers if "qpax" in r["library"]), None)
+    closed = next((r for r in peers if "closed form" in r["what"]), None)
+    cbfpy1 = g(cbfpy, "states_per_s", "1")
+    cbfpy4k = g(cbfpy, "states_per_s", "4096")
+    closed4k = g(closed, "states_per_s", "4096")
+
+    def best(pairs, better):
+        pairs = [(v, w) for v, w in pairs if v is not None]
+        return (min if better == "low" else max)(pairs) if pairs else (None, None)
+
+    targets = []
+    v, w = best(
+        [
+            (ex, "`filter.export()`"),
+            (cmd, "`filter.export(info=False)`"),
+            (comp, "`filter.compile()`"),
+            (eager, "eager"),
+        ],
+        "low",
+    )
+    targets.append(
+        (
+            "Panda B = 1 full step ≤ 0.25 ms median",
+            f"exported {_ms(ex)} ms (command only {_ms(cmd)}); compiled {_ms(comp)}; eager {_ms(eager)}",
+            v is not None and v <= 0.25,
+            w,
+        )
+    )
+    r4 = [
+        (
+            g(p, "exported", "chunked", "4096", "states_per_s"),
+            f"`filter.export(chunk={chunk})`",
+        ),
+        (g(p, "exported", "batched", "4096", "states_per_s"), "`filter.export()`"),
+        (g(p, "compiled", "batched", "4096", "states_per_s"), "`filter.compile()`"),
+        (g(p, "batched", "4096", "states_per_s"), "eager"),
+    ]
+    v, w = best(r4, "high")
+    targets.append(
+        (
+            "Panda B = 4096 ≥ 300k states/s",
+            f"exported in chunks of {chunk}: {_rate(r4[0][0])}; unchunked {_rate(r4[1][0])}; "
+            f"compiled {_rate(r4[2][0])}; eager {_rate(r4[3][0])}",
+            v is not None and v >= 300e3,
+            w,
+        )
+    )
+    rl = [(g(loop, k, "256", "env_steps_per_s"), what) for k, what in _LOOP_ROWS]
+    v, w = best(rl, "high")
+    targets.append(
+        (
+            "closed loop N = 256 ≥ 50k env-steps/s",
+            "; ".join(f"{what} {_rate(x)}" for x, what in rl if x is not None),
+            v is not None and v >= 50e3,
+            w,
+        )
+    )
+    rp1 = [
+        (g(peer, "torchcbf_exported", "1", "states_per_s"), "`filter.export()`"),
+        (
+            g(peer, "torchcbf_exported", "1_command", "states_per_s"),
+            "`filter.export(info=False)`",
+        ),
+        (g(peer, "torchcbf", "1", "states_per_s"), "eager"),
+    ]
+    v, w = best(rp1, "high")
+    targets.append(
+        (
+            f"peer problem B = 1 ≥ CBFpy's {_rate(cbfpy1)} states/s",
+            f"exported {_rate(rp1[0][0])}; command only {_rate(rp1[1][0])}; eager {_rate(rp1[2][0])}",
+            v is not None and cbfpy1 is not None and v >= cbfpy1,
+            w,
+        )
+    )
+    rp4 = [
+        (g(peer, "torchcbf_exported", "4096", "states_per_s"), "`filter.export()`"),
+        (g(peer, "torchcbf", "4096", "states_per_s"), "eager"),
+    ]
+    v, w = best(rp4, "high")
+    targets.append(
+        (
+            f"peer problem B = 4096 ≥ 5× CBFpy ({_rate(None if cbfpy4k is None else 5 * cbfpy4k)})",
+            f"exported {_rate(rp4[0][0])}; eager {_rate(rp4[1][0])}",
+            v is not None and cbfpy4k is not None and v >= 5 * cbfpy4k,
+            w,
+        )
+    )
+    targets.append(
+        (
+            f"peer problem B = 4096 > cbftorch's closed form ({_rate(closed4k)}, box not enforced)",
+            f"exported {_rate(rp4[0][0])} with the box enforced; eager {_rate(rp4[1][0])}",
+            v is not None and closed4k is not None and v > closed4k,
+            w,
+        )
+    )
+    rows = ["| target | measured | met? |", "|---|---|---|"]
+    for what, measured, met, how in targets:
+        rows.append(
+            f"| {what} | {measured} | {'**yes**, with ' + how if met else 'no'} |"
+        )
+    return "\n".join(rows)
+
+
+# -------------------------------------------------------------------- driver
+
+
+def render_all(root: Path = ROOT) -> dict[str, str]:
+    """Every generated block, by marker name."""
+    bench = json.loads((root / BENCHMARK).read_text())
+    return {
+        "reproduction": render_reproduction(root / METRICS),
+        "evaluation": render_evaluation(root / EVALUATION),
+        "perf-panda": render_perf_panda(bench),
+        "perf-qp": render_perf_qp(bench),
+        "perf-closed-loop": render_perf_closed_loop(bench),
+        "perf-gp": render_perf_gp(bench),
+        "perf-peer": render_perf_peer(bench),
+        "perf-targets": render_perf_targets(bench),
+    }
+
+
+def update(text: str, blocks: dict[str, str]) -> str:
+    """``text`` with every marked block replaced by its rendering.
+
+    Raises:
+        SystemExit: a block in ``blocks`` has no markers in ``text``, or a
+            marker names a block this script does not render.
+    """
+    found = {m.group("name") for m in _BLOCK.finditer(text)}
+    missing = sorted(set(blocks) - found)
+    unknown = sorted(found - set(blocks))
+    if missing or unknown:
+        raise SystemExit(
+            f"README markers: missing {missing or 'none'}, unknown {unknown or 'none'}; "
+            "expected `<!-- begin: NAME -->` … `<!-- end: NAME -->` for each of "
+            f"{sorted(blocks)}"
+        )
+    return _BLOCK.sub(
+        lambda m: m.group(1) + blocks[m.group("name")] + "\n" + m.group(4), text
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--check", action="store_true", help="exit 1 if README.md differs"
+    )
+    parser.add_argument("--root", type=Path, default=ROOT, help="repository root")
+    args = parser.parse_args(argv)
+    readme = args.root / "README.md"
+    old = readme.read_text()
+    new = update(old, render_all(args.root))
+    if args.check:
+        if new != old:
+            sys.stdout.writelines(
+                difflib.unified_diff(
+                    old.splitlines(True), new.splitlines(True), "README.md", "rendered"
+                )
+            )
+            print(
+                "README.md tables differ from the committed JSON; run "
+                "`python scripts/readme_tables.py`",
+                file=sys.stderr,
+            )
+            return 1
+        return 0
+    if new != old:
+        readme.write_text(new)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
