@@ -7,7 +7,7 @@ import torch
 from helpers import assert_close
 
 from torchcbf.classk import ClassK, Linear, as_class_k
-from torchcbf.errors import ConfigurationError
+from torchcbf.errors import ConfigurationError, NonFiniteError
 
 S = torch.linspace(-3, 3, 25, dtype=torch.float64)
 
@@ -79,3 +79,43 @@ def test_subclass_is_checked_when_used():
 
     with pytest.raises(ConfigurationError, match="increasing"):
         as_class_k(Bad())
+
+
+def test_learnable_gain_stays_positive_under_adam():
+    a = Linear(2.0, learnable=True)
+    opt = torch.optim.Adam(a.parameters(), lr=0.2)
+    for _ in range(300):
+        opt.zero_grad()
+        a.k.backward()  # rewards k → 0 (and past it, were k stored raw)
+        opt.step()
+        assert float(a.k.detach()) > 0
+        a.check()
+        a.check_finite()
+        assert bool((a.derivative(S) > 0).all())
+    assert float(a.k.detach()) < 0.01 * 2.0  # pushed hard against k = 0
+
+
+def test_check_finite_names_the_gain():
+    a = Linear(2.0, learnable=True)
+    a.check_finite()
+    assert bool(a.all_finite())
+    with torch.no_grad():
+        a.log_k.fill_(float("nan"))
+    assert not bool(a.all_finite())
+    with pytest.raises(
+        NonFiniteError,
+        match=r"`alphas\.1\.log_k` \(it sets k = exp\(log_k\)\) is nan; "
+        r"expected a finite value",
+    ):
+        a.check_finite("alphas.1")
+    fixed = Linear(3.0)
+    with torch.no_grad():
+        fixed.log_k.fill_(float("-inf"))
+    with pytest.raises(NonFiniteError, match=r"`alpha\.log_k` .* is -inf"):
+        fixed.check_finite()
+
+
+def test_check_finite_of_a_function_without_parameters():
+    a = ClassK.from_functions(lambda s: s**3, _cbrt)
+    a.check_finite()
+    assert bool(a.all_finite())
