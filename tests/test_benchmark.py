@@ -3,11 +3,18 @@ thresholds: the numbers depend on the machine)."""
 
 import json
 import math
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
-from torchcbf.benchmark import BenchmarkSizes, format_table, run_benchmark
+from torchcbf.benchmark import (
+    BenchmarkSizes,
+    _section_startup,
+    format_table,
+    run_benchmark,
+)
 
 TINY = BenchmarkSizes(
     filter_steps=5,
@@ -22,9 +29,17 @@ TINY = BenchmarkSizes(
     min_repeats=1,
     budget_s=0.01,
     warmup=1,
+    startup_repeats=1,
 )
 
-TIMING_KEYS = ("median_ms", "p99_ms", "states_per_s", "env_steps_per_s", "wall_s")
+TIMING_KEYS = (
+    "median_ms",
+    "p99_ms",
+    "states_per_s",
+    "env_steps_per_s",
+    "wall_s",
+    "median_s",
+)
 
 
 def _timings(node, path=""):
@@ -37,13 +52,35 @@ def _timings(node, path=""):
                 yield from _timings(v, f"{path}/{k}")
 
 
+def _strings(node):
+    """Every string (keys included) in the nested results."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield k
+            yield from _strings(v)
+    elif isinstance(node, list):
+        for v in node:
+            yield from _strings(v)
+    elif isinstance(node, str):
+        yield node
+
+
+def _assert_no_absolute_path(data, *roots: Path):
+    for text in _strings(data):
+        assert not text.startswith(("/", "~")), text
+        for root in roots:
+            assert str(root) not in text, (root, text)
+
+
 def test_quick_benchmark_writes_every_section(tmp_path):
     out = tmp_path / "bench" / "latest.json"
     results = run_benchmark(out, quick=True, progress=False, sizes=TINY)
     data = json.loads(out.read_text())
     assert data == json.loads(json.dumps(results))
+    _assert_no_absolute_path(data, Path.cwd(), tmp_path, Path.home())
     for section in (
         "machine",
+        "startup",
         "panda_filter",
         "qp_backends",
         "closed_loop",
@@ -73,7 +110,8 @@ def test_quick_benchmark_writes_every_section(tmp_path):
         assert isinstance(v, float) and math.isfinite(v) and v > 0, (path, v)
 
     table = format_table(results)
-    for heading in ("1. Panda", "2. QP", "3. Closed loop", "4. GP", "5. Shared"):
+    headings = ("0. Start-up", "1. Panda", "2. QP", "3. Closed loop", "4. GP")
+    for heading in (*headings, "5. Shared"):
         assert heading in table
 
 
@@ -98,3 +136,17 @@ def test_benchmark_compiled_and_exported_sections(tmp_path):
     table = format_table(results)
     assert "exported step: B=1" in table and "exported step N=1" in table
     assert "chunks of 2" in table and "exported, command only" in table
+
+
+def test_startup_rows():
+    st = _section_startup(replace(TINY, startup_repeats=2), log=lambda _: None)
+    for key in ("python", "import_torchcbf", "import_filter", "help"):
+        assert st[key]["n"] == 2
+        assert 0 < st[key]["min_s"] <= st[key]["median_s"] <= st[key]["max_s"]
+    assert st["help"]["command"] in ("torchcbf --help", "python -m torchcbf.cli --help")
+    # Neither the import nor the eager filter's modules pull in the heavy ones.
+    assert st["heavy_modules_imported"] == {
+        "import torchcbf": [],
+        "import torchcbf; torchcbf.SafetyFilter": [],
+    }
+    _assert_no_absolute_path(st, Path.cwd(), Path(sys.executable).parent)

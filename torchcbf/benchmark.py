@@ -6,9 +6,13 @@ repeated ``time.perf_counter`` measurements after warm-up, under
 ``torch.no_grad()`` except where a backward pass is what is measured. States/s
 is ``B / median`` of one batched call.
 
-Sections: (1) the Panda GP-P-HOCBF filter step and its stages, (2) the exact QP
+Sections: (0) start-up: ``import torchcbf`` and ``torchcbf --help`` in fresh
+interpreters, (1) the Panda GP-P-HOCBF filter step and its stages, (2) the exact QP
 backend against qpth, (3) the closed MuJoCo loop, (4) the GP fast path against
-GPyTorch, (5) the shared 7-DOF peer problem of ``facts/peer_benchmark.md``.
+GPyTorch, (5) the shared 7-DOF peer problem of ``docs/peer_problem.md``.
+
+The JSON holds no absolute path (the repository's files are named relative to
+its root), so that it can be committed from any machine.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import subprocess
+import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -42,10 +48,10 @@ ETA_BAR = 1.0
 RKHS_BOUND = 50.0  # fixed, large enough that every β_i > 0 on the synthetic data
 DISTURBANCE_SCALE = 0.2
 
-#: The peers on the shared 7-DOF problem, copied from facts/peer_benchmark.md
+#: The peers on the shared 7-DOF problem, as given in docs/peer_problem.md
 #: (medians, states/s; measured elsewhere on this machine kind, NOT in this run).
 PEER_RESULTS = {
-    "source": "/work/shared/facts/peer_benchmark.md",
+    "source": "docs/peer_problem.md",
     "note": (
         "measured elsewhere on this machine kind (2 cores, float64), not in this "
         "run; the machine is shared, runs vary by about ±30%"
@@ -104,6 +110,7 @@ class BenchmarkSizes:
         exported: also time ``filter.export()`` (AOTInductor, one per shape).
         export_chunk: the chunked exported rows use ``export(chunk=...)`` for
             batches above it (and divisible by it).
+        startup_repeats: fresh interpreters timed per start-up row.
     """
 
     filter_steps: int = 1000
@@ -122,6 +129,7 @@ class BenchmarkSizes:
     compiled: bool = True
     exported: bool = True
     export_chunk: int = 1024
+    startup_repeats: int = 5
 
     def __post_init__(self) -> None:
         for name in (
@@ -130,6 +138,7 @@ class BenchmarkSizes:
             "repeats",
             "min_repeats",
             "export_chunk",
+            "startup_repeats",
         ):
             if getattr(self, name) < 1:
                 raise ConfigurationError(f"expected `{name}` >= 1")
@@ -157,6 +166,7 @@ class BenchmarkSizes:
             qp_batches=tuple(b for b in self.qp_batches if b <= 256),
             repeats=10,
             budget_s=0.3,
+            startup_repeats=min(self.startup_repeats, 3),
             compiled=False,
             exported=False,
         )
@@ -271,7 +281,7 @@ def _qpth_raw(u_nom, A, b, lo, hi):
 # ----------------------------------------------------------- the 7-DOF peer problem
 
 
-class Arm7(tc.ControlAffineSystem):  # n = 14, s = 7 (SPEC §8, verbatim)
+class Arm7(tc.ControlAffineSystem):  # n = 14, s = 7 (docs/peer_problem.md)
     # x = [q, q'], f = [q'; 0], g = [0; I]: declared, so the chain differentiates
     # the kinematics only (checked on the filter's first, validated call)
     second_order = True
@@ -310,6 +320,82 @@ def _peer_problem(n: int, gen: torch.Generator):
 
 
 # ----------------------------------------------------------------------- sections
+# Imports that take seconds and that neither ``import torchcbf``, printing help
+# nor the eager filter needs (compile/export and the Panda's kinematic chain do).
+HEAVY_MODULES = ("torch._dynamo", "pytorch_kinematics")
+
+# Run in a fresh interpreter: ``code``, then one JSON line naming the heavy
+# modules it imported.
+_MODULES_PROBE = (
+    "import json, sys\n{code}\n"
+    f"print(json.dumps([m for m in {HEAVY_MODULES!r} if m in sys.modules]))"
+)
+
+
+def _help_command() -> tuple[list[str], str]:
+    """The ``torchcbf`` entry point next to this interpreter (as a user runs it),
+    else the module it calls; and how to name it in the results (no paths)."""
+    script = Path(sys.executable).with_name("torchcbf")
+    if script.is_file():
+        return [str(script), "--help"], "torchcbf --help"
+    module = [sys.executable, "-m", "torchcbf.cli", "--help"]
+    return module, "python -m torchcbf.cli --help"
+
+
+def _process_wall(argv: list[str], n: int) -> dict:
+    """Wall seconds of ``n`` fresh processes of ``argv`` (each must succeed)."""
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        done = subprocess.run(argv, capture_output=True, text=True, check=False)
+        times.append(time.perf_counter() - t0)
+        if done.returncode != 0:
+            raise RuntimeError(
+                f"start-up row {argv[1:]!r} exited {done.returncode}: {done.stderr}"
+            )
+    return {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "max_s": max(times),
+        "n": n,
+    }
+
+
+def _heavy_imports(code: str) -> list[str]:
+    """The :data:`HEAVY_MODULES` that a fresh interpreter running ``code`` imports."""
+    probe = _MODULES_PROBE.format(code=code)
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _section_startup(sizes: BenchmarkSizes, log) -> dict:
+    """Wall time of fresh processes: the interpreter alone, ``import torchcbf``,
+    the first use of the filter (which imports torch) and ``torchcbf --help``."""
+    n = sizes.startup_repeats
+    py = sys.executable
+    help_argv, help_name = _help_command()
+    rows = {
+        "python": ([py, "-c", "pass"], "python -c pass"),
+        "import_torchcbf": ([py, "-c", "import torchcbf"], "import torchcbf"),
+        "import_filter": (
+            [py, "-c", "import torchcbf; torchcbf.SafetyFilter"],
+            "import torchcbf; torchcbf.SafetyFilter",
+        ),
+        "help": (help_argv, help_name),
+    }
+    out: dict = {"what": "wall seconds of a fresh process (median of n)"}
+    for key, (argv, name) in rows.items():
+        log(f"start-up: {name}")
+        out[key] = {"command": name, **_process_wall(argv, n)}
+    out["heavy_modules_imported"] = {
+        "import torchcbf": _heavy_imports("import torchcbf"),
+        "import torchcbf; torchcbf.SafetyFilter": _heavy_imports(
+            "import torchcbf; torchcbf.SafetyFilter"
+        ),
+    }
+    return out
 
 
 def _section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
@@ -708,7 +794,7 @@ def _section_peer(sizes: BenchmarkSizes, gen, log) -> dict:
         exported["export_seconds"] = export_s
     return {
         "torchcbf_exported": exported,
-        "problem": "facts/peer_benchmark.md: Arm7 (f = [qd, 0], g = [0; I7]), "
+        "problem": "docs/peer_problem.md: Arm7 (f = [qd, 0], g = [0; I7]), "
         "tc.Barrier h = |p(q) - p0|² - r² (position_only=True; Arm7 declares "
         "second_order, nq = 7), tc.HOCBF alphas (1, 1), "
         "tc.SafetyFilter box ±10, "
@@ -767,6 +853,8 @@ def run_benchmark(
     }
     with warnings.catch_warnings(record=True) as caught, torch.no_grad():
         warnings.simplefilter("always")
+        # Fresh processes: what this one has imported does not count there.
+        results["startup"] = _section_startup(sizes, log)
         panda, ctx = _section_panda(sizes, gen, log)
         results["panda_filter"] = panda
         results["qp_backends"] = _section_qp(sizes, gen, log)
@@ -802,6 +890,20 @@ def format_table(results: dict) -> str:
         f"torchcbf {m['torchcbf']}  torch {m['torch']}  mujoco {m['mujoco']}  "
         f"{m['cpu']} ({m['cores']} cores, {m['torch_threads']} threads)"
         + ("  [quick]" if results.get("quick") else ""),
+    ]
+    st = results.get("startup")  # absent from files written before it existed
+    if st:
+        lines += ["", "0. Start-up, fresh process (median wall s)"]
+        for key in ("python", "import_torchcbf", "import_filter", "help"):
+            r = st[key]
+            lines.append(
+                f"   {r['command']:<40} {r['median_s']:7.3f} s"
+                f"  (min {r['min_s']:.3f}, max {r['max_s']:.3f}, n = {r['n']})"
+            )
+        neither = "neither " + " nor ".join(HEAVY_MODULES)
+        for code, mods in st["heavy_modules_imported"].items():
+            lines.append(f"   {code}: imports {', '.join(mods) or neither}")
+    lines += [
         "",
         "1. Panda GP-P-HOCBF filter (M = "
         f"{results['panda_filter']['config']['gp_points']})",
@@ -935,12 +1037,13 @@ def format_table(results: dict) -> str:
             if lo is not None:
                 cell = f"{_rate(lo)[:-2]}-{cell}"
             cells.append(f"{cell:>15}")
-        lines.append(f"   {'  (facts file)':<40}" + "".join(cells))
+        label = "  (peers' figures)"
+        lines.append(f"   {label:<40}" + "".join(cells))
     lines.append("   (peer rows: " + pp["peers"]["note"] + ")")
     nv = pp["nominal_violation"]
     lines.append(
         f"   nominal breaks row or box on {100 * nv['row_or_box']:.1f}% of "
-        f"{nv['states']} states (facts: {100 * nv['facts_say']:.0f}%)"
+        f"{nv['states']} states (peers' figure: {100 * nv['facts_say']:.0f}%)"
     )
     if results.get("warnings"):
         lines.append("\nwarnings during the run:")
