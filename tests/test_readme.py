@@ -14,6 +14,10 @@ DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 # A block preceded by this comment builds C++ (export): run with `-m slow`.
 SLOW_MARK = "<!-- readme-test: slow -->"
 _BLOCK = re.compile(r"(?P<before>[^\n]*)\n```python\n(?P<code>.*?)\n```", re.S)
+# A block followed by this text and a ```text block must print exactly that.
+_PRINTED = re.compile(
+    r"\s*On this repository's machine it printed:\n\n```text\n(.*?)\n```", re.S
+)
 
 
 def _blocks():
@@ -24,9 +28,11 @@ def _blocks():
             line = text[: m.start("code")].count("\n") + 1
             slow = m.group("before").strip() == SLOW_MARK
             marks = [pytest.mark.slow] if slow else []
+            printed = _PRINTED.match(text, m.end())
             out.append(
                 pytest.param(
                     m.group("code"),
+                    printed.group(1) if printed else None,
                     id=f"{path.relative_to(ROOT)}:{line}",
                     marks=marks,
                 )
@@ -43,8 +49,8 @@ def test_every_doc_has_its_blocks_found():
     assert len(readme) >= 4
 
 
-@pytest.mark.parametrize("code", BLOCKS)
-def test_python_block_runs_as_written(code, tmp_path):
+@pytest.mark.parametrize("code,expected", BLOCKS)
+def test_python_block_runs_as_written(code, expected, tmp_path):
     # a fresh interpreter per block: each must be a complete program
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     result = subprocess.run(
@@ -56,6 +62,8 @@ def test_python_block_runs_as_written(code, tmp_path):
         timeout=900,
     )
     assert result.returncode == 0, result.stderr[-4000:]
+    if expected is not None:  # the output the document quotes
+        assert result.stdout.strip() == expected.strip()
 
 
 def test_readme_tables_match_committed_json():
