@@ -180,8 +180,11 @@ def test_filter_one_row_equals_general_solve():
     gap = (A @ ref.u.unsqueeze(-1)).squeeze(-1) - b
     assert torch.equal(info.active, gap <= 1e-7 * (1.0 + b.abs()))
     assert info.A is A and info.b is b  # one module: its rows, not a copy
-    # float32 nominal: bounds rounded to float32 first, as before
-    u32, info32 = filt(x, u_nom.float())
+    # a float32 nominal with float64 states is refused, naming both
+    with pytest.raises(TypeError, match="expected `u_nom` of the dtype.*float64"):
+        filt(x, u_nom.float())
+    # float32 states and nominal: bounds rounded to float32 first
+    u32, info32 = filt(x.float(), u_nom.float())
     ref32, _ = solve_cbf_qp_with_report(
         u_nom.float(), A, b, -lim.float(), lim.float(), one_row=False
     )

@@ -35,11 +35,20 @@ def check_last_dim(value: torch.Tensor, size: int, name: str) -> torch.Tensor:
 def check_finite(value: torch.Tensor, name: str) -> torch.Tensor:
     """Raise :class:`NonFiniteError` if ``value`` holds NaN or inf."""
     if not bool(torch.isfinite(value).all()):
-        bad = int((~torch.isfinite(value)).sum())
-        raise NonFiniteError(
-            f"`{name}` holds {bad} NaN/inf entries; expected finite values"
-        )
+        raise_non_finite(value, name)
     return value
+
+
+def raise_non_finite(value: torch.Tensor, name: str):
+    """Raise :class:`NonFiniteError` naming ``name``, the count of bad entries
+    and the first one (index and value); ``value`` must hold one."""
+    mask = ~torch.isfinite(value.detach())
+    first = tuple(int(i) for i in torch.nonzero(mask)[0]) if value.dim() else ()
+    where = f" at index {first}" if first else ""
+    raise NonFiniteError(
+        f"`{name}` holds {int(mask.sum())} NaN/inf entries (first{where}: "
+        f"{float(value.detach()[first])}); expected finite values"
+    )
 
 
 def check_positive(value: float, name: str) -> float:

@@ -37,3 +37,29 @@ class InfeasibleQPWarning(UserWarning):
 
 class NumericalWarning(UserWarning):
     """A numerical safeguard changed a result (e.g. jitter added to a Cholesky)."""
+
+
+class FallbackWarning(UserWarning):
+    """A faster or intended path was not taken: the compiled step ran eagerly
+    (a gradient was needed), or another QP solver answered some elements."""
+
+
+def warn_caller(message: str, category: type[Warning]) -> None:
+    """``warnings.warn`` pointing at the first frame outside torchcbf and
+    ``torch.nn``'s module call machinery: the user's line, so that the default
+    warning filter shows it once per call site."""
+    import os
+    import sys
+    import warnings
+
+    package = os.path.dirname(os.path.abspath(__file__))
+    level, frame = 1, sys._getframe(1)
+    while frame is not None:
+        name = os.path.abspath(frame.f_code.co_filename)
+        internal = name.startswith(package + os.sep) or (
+            os.sep.join(("torch", "nn", "modules")) in name
+        )
+        if not internal:
+            break
+        level, frame = level + 1, frame.f_back
+    warnings.warn(message, category, stacklevel=level + 1)

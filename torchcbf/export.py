@@ -27,12 +27,13 @@ from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
 from torchcbf.filter import step_info
 
 _RERUN = 1  # flag bit: non-finite input or QP check, or an ε check failed
-_INFEASIBLE = 2  # flag bit: some element's hard QP was infeasible
+_REPORT = 2  # flag bit: some element infeasible, uncertified or with a repaired row
 
 
 class _Step(nn.Module):
     """The filter's compiled step, its checks folded into ``stats`` =
-    ``[flag, infeasible count, largest slack]`` (float64)."""
+    ``[flag, infeasible, uncertified, repaired, largest slack]`` (float64;
+    the middle three are counts of elements)."""
 
     def __init__(self, filt, box, info: bool) -> None:
         super().__init__()
@@ -42,20 +43,19 @@ class _Step(nn.Module):
 
     def forward(self, x: torch.Tensor, u_nom: torch.Tensor):
         sink: list = []
-        u, feasible, slack, check, active, rows = self.filt._hot_step(
-            x, u_nom, self.box, sink, None
-        )
-        rerun = ~(torch.isfinite(x).all() & torch.isfinite(check).all())
+        u, check, fields = self.filt._hot_step(x, u_nom, self.box, sink, None)
+        finite = torch.isfinite(x).all() & torch.isfinite(u_nom).all()
+        rerun = ~(finite & torch.isfinite(check).all())
         for bad, _ in sink:
             rerun = rerun | bad.any()
-        feasible, slack = feasible.squeeze(-1), slack.squeeze(-1)
-        n_bad = (~feasible).sum()
-        flag = rerun.long() * _RERUN + (n_bad > 0).long() * _INFEASIBLE
-        stats = torch.stack([flag, n_bad]).to(slack.dtype)
+        feasible, slack, certified, repaired = (fields[i] for i in (0, 1, 3, -1))
+        counts = [(~feasible).sum(), (~certified).sum(), repaired.sum()]
+        flag = rerun.long() * _RERUN + (sum(counts) > 0).long() * _REPORT
+        stats = torch.stack([flag, *counts]).to(slack.dtype)
         stats = torch.cat([stats, slack.amax().reshape(1)])
         if not self.info:
             return (u, stats)
-        return (u, feasible, slack, active, *rows, stats)
+        return (u, *fields, stats)
 
 
 def _tensors(module: nn.Module) -> list:
@@ -247,35 +247,41 @@ class ExportedFilter:
         if not u_nom.is_contiguous():
             u_nom = u_nom.contiguous()
         if self.chunk is None:
-            out = self._run([x, u_nom])
-            code, n_bad, worst = out[-1].tolist()
+            *out, stats = self._run([x, u_nom])
         else:  # one library call per chunk of the batch, then joined
             c = self.chunk
             parts = [
                 self._run([x[i : i + c], u_nom[i : i + c]])
                 for i in range(0, x.shape[0], c)
             ]
-            stats = torch.stack([p[-1] for p in parts])
+            per_chunk = torch.stack([p[-1] for p in parts])
             code = 0
-            for part_code in stats[:, 0].tolist():
+            for part_code in per_chunk[:, 0].tolist():
                 code |= int(part_code)
-            n_bad, worst = float(stats[:, 1].sum()), float(stats[:, 2].max())
+            stats = torch.cat(
+                [torch.tensor([float(code)]), per_chunk[:, 1:-1].sum(0)]
+                + [per_chunk[:, -1].amax().reshape(1)]
+            )
             out = [
                 torch.cat(pieces)
                 for pieces in zip(*(p[:-1] for p in parts), strict=True)
             ]
-            out.append(None)
-        code = int(code)
+        code = int(stats[0])
         if code & _RERUN:
             with torch.no_grad():
                 u, info = self.filter._eager_forward(x, u_nom)
             return (u, info) if self.info else u
-        if code & _INFEASIBLE:
-            self.filter._warn_counts(int(n_bad), x.shape[0], worst)
         if not self.info:
+            if code & _REPORT:
+                n_infeasible, n_uncertified, n_repaired = stats[1:4].tolist()
+                self.filter.warn_about(
+                    n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0
+                )
             return out[0]
-        u, *fields, _ = out
-        return u, step_info(*fields)
+        info = step_info(*out[1:], "exported")
+        if code & _REPORT:
+            self.filter.report(info)
+        return out[0], info
 
 
 def _chunkable(filt, x, u_nom, chunk: int) -> bool:

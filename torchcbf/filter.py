@@ -9,7 +9,6 @@ and the constraints' parameters. Infeasible elements get the relaxed solution,
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import torch
@@ -18,25 +17,66 @@ from torch import nn
 from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.barriers.chain import shared_terms
-from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
-from torchcbf.qp.one_row import solve_one_row
+from torchcbf.errors import (
+    ConfigurationError,
+    FallbackWarning,
+    InfeasibleQPWarning,
+    NumericalWarning,
+    ShapeError,
+    warn_caller,
+)
+from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
 
 ACTIVE_TOL = 1e-7  # a row counts as active when A u − b ≤ ACTIVE_TOL (1 + |b|)
 
+INFEASIBLE_MESSAGE = (
+    "some safety-filter QPs were infeasible; the relaxed solution was used "
+    "(a box corner where the rows cannot be met, with no gradient with respect to "
+    "u_nom). Read info.feasible, info.infeasible_fraction and info.slack; in a "
+    "training loop add a penalty on info.slack (differentiable in the parameters "
+    "and x) to keep a gradient signal, or pass warn_infeasible=False"
+)
+UNCERTIFIED_MESSAGE = (
+    "some safety-filter QP answers failed their KKT certificate and are "
+    "returned as they are (info.certified is False there)"
+)
+FALLBACK_MESSAGE = (
+    "another QP solver than the backend's answered some elements "
+    "(info.fallback is True there)"
+)
+REPAIRED_MESSAGE = (
+    "some constraint rows could not be formed in floating point (non-finite, "
+    "replaced by the infeasible row 0·u ≥ 1) or had |b| capped; "
+    "info.rows_repaired is True there"
+)
+GRAPH_MESSAGE = (
+    "the compiled step was not taken because a gradient is needed (x, u_nom or a "
+    "parameter the rows use requires grad); the eager step ran (info.path). Call "
+    "under torch.no_grad() for the compiled step"
+)
 
-@dataclass
+
+@dataclass(frozen=True)
 class FilterInfo:
     """What the filter did, per batch element.
 
     Attributes:
         feasible: `...` bool, whether the hard QP had a feasible point.
-        slack: `...` largest row slack of the relaxed problem (0 if feasible).
+        slack: `...` largest row slack of the relaxed problem (0 if feasible);
+            differentiable, a training loss can penalise it.
         active: `... x rows` bool, rows met with equality (within tolerance).
         A: `... x rows x s` the stacked rows (a single constraint's own
             tensor when it needs no broadcasting).
         b: `... x rows` the stacked right-hand sides (likewise).
         diag: one diagnostics dict per constraint (e.g. ``psi``, ``h_star``).
+        certified: `...` bool, the answer met the QP's KKT conditions within
+            tolerance (a :class:`~torchcbf.errors.NumericalWarning` where not).
+        fallback: `...` bool, another solver than the backend's answered
+            (a :class:`~torchcbf.errors.FallbackWarning` where so).
+        rows_repaired: `...` bool, some row of the element was not formable
+            in floating point (replaced by ``0·u ≥ 1``) or had ``|b|`` capped.
+        path: which step ran: ``"eager"``, ``"compiled"`` or ``"exported"``.
     """
 
     feasible: torch.Tensor
@@ -45,13 +85,35 @@ class FilterInfo:
     A: torch.Tensor
     b: torch.Tensor
     diag: list
+    certified: torch.Tensor | None = None
+    fallback: torch.Tensor | None = None
+    rows_repaired: torch.Tensor | None = None
+    path: str = "eager"
+
+    @property
+    def infeasible_fraction(self) -> float:
+        """The fraction of batch elements whose hard QP was infeasible."""
+        n = self.feasible.numel()
+        return float((~self.feasible).sum()) / n if n else 0.0
 
 
-def step_info(feasible, slack, active, A, b, psi, psi_star, h_star) -> FilterInfo:
+def step_info(
+    feasible, slack, active, certified, A, b, psi, psi_star, h_star, repaired, path
+) -> FilterInfo:
     """The :class:`FilterInfo` of a one-constraint step from its outputs (the
-    compiled and the exported step)."""
-    diag = {"psi": psi, "psi_star": psi_star, "h": psi[..., 0], "h_star": h_star}
-    return FilterInfo(feasible, slack, active, A, b, [diag])
+    compiled and the exported step), in the order ``SafetyFilter._hot_step``
+    returns them."""
+    diag = {
+        "psi": psi,
+        "psi_star": psi_star,
+        "h": psi[..., 0],
+        "h_star": h_star,
+        "rows_repaired": repaired,
+    }
+    no_fallback = torch.zeros_like(feasible)
+    return FilterInfo(
+        feasible, slack, active, A, b, [diag], certified, no_fallback, repaired, path
+    )
 
 
 class SafetyFilter(nn.Module):
@@ -239,64 +301,88 @@ class SafetyFilter(nn.Module):
         )
 
     def _hot_step(self, x, u_nom, box, sink: list, terms=None):
+        """Rows and the one-row QP without graph or Python checks: ``(u,
+        check, fields)`` with ``check`` finite exactly when every input is and
+        ``fields`` the arguments of :func:`step_info` but the path."""
         c = self.constraint_modules[0]
-        A, b, psi, psi_star, h_star = c._hot_rows(x, sink, terms)
+        A, b, psi, psi_star, h_star, repaired = c._hot_rows(x, sink, terms)
         A, b = A.unsqueeze(-2), b.unsqueeze(-1)
         res = solve_one_row(u_nom, A, b, box, self.slack_penalty)
+        certified = certify_one_row(res, u_nom, A, b, box)
         gap = res.value[..., :1] - b
         active = torch.add(gap, b.abs(), alpha=-ACTIVE_TOL) <= ACTIVE_TOL
-        rows = (A, b, psi, psi_star, h_star)
-        return res.u, res.feasible, res.slack, res.check, active, rows
+        feasible, slack = res.feasible.squeeze(-1), res.slack.squeeze(-1)
+        fields = (feasible, slack, active, certified, A, b, psi, psi_star, h_star)
+        return res.u, res.check, (*fields, repaired)
 
-    def _try_compiled_step(self, x: torch.Tensor, u_nom: torch.Tensor):
-        """``(u, FilterInfo)`` from the compiled step, or ``None`` where it does
-        not apply (the eager step then runs)."""
+    def _compiled_step_applies(self, x: torch.Tensor, u_nom: torch.Tensor) -> bool:
         c = self.constraint_modules[0]
-        if not (
+        return (
             x.dtype == torch.float64
             and u_nom.dtype == torch.float64
-            and u_nom.device == x.device
             and x.dim() >= 1
             and u_nom.shape[:-1] == x.shape[:-1]
             and u_nom.shape[-1] == getattr(c.system, "input_dim", None)
             and c.hot_path_applies(x)
             and not (torch.is_grad_enabled() and u_nom.requires_grad)
-        ):
+        )
+
+    def _try_compiled_step(self, x: torch.Tensor, u_nom: torch.Tensor):
+        """``(u, FilterInfo)`` from the compiled step, or ``None`` where it does
+        not apply (the eager step then runs; a :class:`FallbackWarning` says so
+        when the reason is a gradient)."""
+        if not self._compiled_step_applies(x, u_nom):
+            if torch.is_grad_enabled() and (
+                u_nom.requires_grad or self.constraint_modules[0].needs_graph(x)
+            ):
+                warn_caller(GRAPH_MESSAGE, FallbackWarning)
             return None
         lo, hi, box = self._bounds(u_nom.dtype, u_nom.shape[-1])
         if box is None:
             return None
+        c = self.constraint_modules[0]
         sink: list = []
         # the system's pass already made at this x (e.g. by the nominal) is
         # an input of the graph instead of being recomputed in it
         terms = shared_terms(c.system, x)
-        u, feasible, slack, check, active, rows = self._compiled_step(
-            x, u_nom, box, sink, terms
-        )
+        u, check, fields = self._compiled_step(x, u_nom, box, sink, terms)
         for bad, value in sink:
             c._raise_gamma(bad, value)
         if not math.isfinite(check.sum()):
             return None  # the eager step validates and raises the precise error
-        feasible, slack = feasible.squeeze(-1), slack.squeeze(-1)
-        self._warn(feasible, slack)
-        return u, step_info(feasible, slack, active, *rows)
+        info = step_info(*fields, "compiled")
+        self.report(info)
+        return u, info
 
-    def _warn(self, feasible: torch.Tensor, slack: torch.Tensor) -> None:
-        if self.warn_infeasible and not bool(feasible.all()):
-            n_bad = int((~feasible).sum())
-            worst = float(slack.detach().max())
-            self._warn_counts(n_bad, feasible.numel(), worst, stacklevel=4)
+    def report(self, info: FilterInfo) -> None:
+        """Warn about what ``info`` records (see :meth:`warn_about`); one
+        synchronising read for every flag."""
+        flags = (
+            ~info.feasible,
+            ~info.certified,
+            info.fallback,
+            info.rows_repaired,
+        )
+        hits = torch.stack([f.any() for f in flags]).tolist()
+        self.warn_about(*hits)
 
-    def _warn_counts(
-        self, n_bad: int, n_total: int, worst: float, stacklevel: int = 3
+    def warn_about(
+        self, infeasible: bool, uncertified: bool, fallback: bool, repaired: bool
     ) -> None:
-        if self.warn_infeasible and n_bad:
-            warnings.warn(
-                f"{n_bad} of {n_total} safety-filter QPs were infeasible; "
-                f"the relaxed solution was used (max slack {worst:.3g})",
-                InfeasibleQPWarning,
-                stacklevel=stacklevel,
-            )
+        """Warn: infeasible elements (:class:`InfeasibleQPWarning`, when
+        ``warn_infeasible``), uncertified answers and repaired rows
+        (:class:`NumericalWarning`), solver fallbacks
+        (:class:`FallbackWarning`). Each warning points at the caller's line
+        and reads the same every time, so Python's default filter shows it
+        once per call site; the numbers are in :class:`FilterInfo`."""
+        if infeasible and self.warn_infeasible:
+            warn_caller(INFEASIBLE_MESSAGE, InfeasibleQPWarning)
+        if uncertified:
+            warn_caller(UNCERTIFIED_MESSAGE, NumericalWarning)
+        if fallback:
+            warn_caller(FALLBACK_MESSAGE, FallbackWarning)
+        if repaired:
+            warn_caller(REPAIRED_MESSAGE, NumericalWarning)
 
     def rows(self, x: torch.Tensor):
         """Stacked rows ``(A `... x rows x s`, b `... x rows`, diags)`` at ``x``."""
@@ -326,25 +412,32 @@ class SafetyFilter(nn.Module):
 
         Args:
             x: `... x n` states.
-            u_nom: `... x s` nominal inputs, same leading shape as ``x``.
+            u_nom: `... x s` nominal inputs, same leading shape and dtype as
+                ``x``.
 
         Returns:
             ``(u `... x s`, FilterInfo)``.
 
         Raises:
             ShapeError: ``u_nom`` does not match ``x``'s batch or the rows' width.
+            TypeError: ``x`` or ``u_nom`` not a floating tensor, or of
+                different dtypes or devices.
+            NonFiniteError: NaN or inf in ``x`` or ``u_nom`` (every call).
         """
+        if torch.is_inference_mode_enabled() or x.is_inference():
+            # the barrier chain runs autograd, which inference tensors refuse:
+            # normal copies, no graph kept
+            with torch.inference_mode(False), torch.no_grad():
+                return self.forward(x.clone(), u_nom.clone())
+        check_inputs(x, u_nom)
         if self._compiled_step is not None:
-            check_tensor(x, "x")
-            check_tensor(u_nom, "u_nom")
             out = self._try_compiled_step(x, u_nom)
             if out is not None:
                 return out
         return self._eager_forward(x, u_nom)
 
-    def _eager_forward(self, x: torch.Tensor, u_nom: torch.Tensor):
-        check_tensor(x, "x")
-        check_tensor(u_nom, "u_nom")
+    def _eager_forward(self, x: torch.Tensor, u_nom: torch.Tensor, path="eager"):
+        check_inputs(x, u_nom)
         A, b, diags = self.rows(x)
         s = A.shape[-1]
         if u_nom.shape != (*x.shape[:-1], s):
@@ -353,7 +446,7 @@ class SafetyFilter(nn.Module):
                 f"got {tuple(u_nom.shape)}"
             )
         lo, hi, box = self._bounds(u_nom.dtype, s)
-        sol, active = solve_in_box(
+        sol, active, rep = solve_in_box(
             u_nom,
             A,
             b,
@@ -363,7 +456,44 @@ class SafetyFilter(nn.Module):
             backend=self.backend,
             slack_penalty=self.slack_penalty,
             active_tol=ACTIVE_TOL,
+            report=True,
         )
-        self._warn(sol.feasible, sol.slack)
-        info = FilterInfo(sol.feasible, sol.slack, active, A, b, diags)
+        info = FilterInfo(
+            sol.feasible,
+            sol.slack,
+            active,
+            A,
+            b,
+            diags,
+            rep.reliable,
+            rep.fallback,
+            _rows_repaired(diags, sol.feasible),
+            path,
+        )
+        self.report(info)
         return sol.u, info
+
+
+def check_inputs(x: torch.Tensor, u_nom: torch.Tensor) -> None:
+    """The checks of every filter call: floating tensors of one dtype and
+    device, finite (naming the argument and the first bad element)."""
+    check_tensor(x, "x")
+    check_tensor(u_nom, "u_nom")
+    if u_nom.dtype != x.dtype or u_nom.device != x.device:
+        raise TypeError(
+            f"expected `u_nom` of the dtype and device of `x` ({x.dtype} on "
+            f"{x.device}), got {u_nom.dtype} on {u_nom.device}; convert one "
+            f"(e.g. u_nom.to(x))"
+        )
+    check_finite(x, "x")
+    check_finite(u_nom, "u_nom")
+
+
+def _rows_repaired(diags, like: torch.Tensor) -> torch.Tensor:
+    """`...` bool: some constraint reported a repaired row for the element."""
+    out = torch.zeros_like(like, dtype=torch.bool)
+    for d in diags:
+        flag = d.get("rows_repaired") if isinstance(d, dict) else None
+        if flag is not None:
+            out = out | flag
+    return out

@@ -245,18 +245,28 @@ def check_fast_structure(h, system, x: torch.Tensor, name: str = "h") -> None:
         eye = torch.eye(nq, dtype=x.dtype, device=x.device)
         D_ref = torch.cat([torch.zeros_like(eye), eye], -2)
         sys_name = type(system).__name__
-        checks = (
-            ("f[..., :nq] = q'", fx[..., :nq] - xd[..., nq:], xd[..., nq:]),
-            ("g[..., :nq, :] = 0", gx[..., :nq, :], gx),
-            ("D = [0; I]", Dx - D_ref if Dx.shape[-2:] == D_ref.shape else None, Dx),
+        d_hint = (
+            f"define {sys_name}.D(x) to return [0; I_nq] of shape (..., {2 * nq}, "
+            f"{nq}) (the default D is I_n)"
         )
-        for what, err, ref in checks:
+        checks = (
+            ("f[..., :nq] = q'", fx[..., :nq] - xd[..., nq:], xd[..., nq:], None),
+            ("g[..., :nq, :] = 0", gx[..., :nq, :], gx, None),
+            (
+                "D = [0; I]",
+                Dx - D_ref if Dx.shape[-2:] == D_ref.shape else None,
+                Dx,
+                d_hint,
+            ),
+        )
+        for what, err, ref, hint in checks:
             if err is None or bool(
                 (err.abs().amax() > rtol * (1.0 + ref.abs().amax())).item()
             ):
+                fix = f"{hint}, or set" if hint else "fix it or set"
                 raise ConfigurationError(
                     f"{sys_name} declares `second_order` (nq = {nq}) but "
-                    f"{what} does not hold; set second_order=False"
+                    f"{what} does not hold; {fix} second_order=False"
                 )
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "METHOD_NAMES",
     "method_from_name",
     "normalise_rows",
+    "normalise_rows_flagged",
 ]
 
 
@@ -56,9 +57,7 @@ def normalise_rows(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale ``A u ≥ b`` to unit ``‖A‖`` where ``‖A‖ > 0``; always finite.
 
-    A row that could not be formed in floating point (non-finite entries) becomes
-    ``0·u ≥ 1`` (infeasible); ``|b|`` is capped at ``sqrt(finfo.max)`` so that the QP
-    can square it.
+    See :func:`normalise_rows_flagged`, which also says which rows it repaired.
 
     Args:
         A: `(..., s)`; b: `(...,)`.
@@ -66,13 +65,28 @@ def normalise_rows(
     Returns:
         ``(A, b)`` of the same shapes.
     """
+    A, b, _ = normalise_rows_flagged(A, b)
+    return A, b
+
+
+def normalise_rows_flagged(A: torch.Tensor, b: torch.Tensor):
+    """:func:`normalise_rows` and ``repaired`` `(...,)` bool: the rows changed
+    beyond scaling.
+
+    A row that could not be formed in floating point (non-finite entries, e.g.
+    ``1/ε`` overflowing) becomes ``0·u ≥ 1`` (infeasible); ``|b|`` is capped at
+    ``sqrt(finfo.max)`` so that the QP can square it. Both are flagged, so that
+    the filter can report them (``FilterInfo.rows_repaired``).
+    """
     bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
     A = torch.where(bad.unsqueeze(-1), torch.zeros_like(A), A)
     b = torch.where(bad, torch.ones_like(b), b)
     norm = torch.linalg.vector_norm(A, dim=-1)
     safe = torch.where(norm > 0, norm, torch.ones_like(norm))
     cap = math.sqrt(torch.finfo(b.dtype).max)
-    return A / safe.unsqueeze(-1), (b / safe).clamp(-cap, cap)
+    b = b / safe
+    repaired = bad | (b.abs() > cap)
+    return A / safe.unsqueeze(-1), b.clamp(-cap, cap), repaired
 
 
 def _check_eta_bar(eta_bar) -> torch.Tensor:
@@ -153,10 +167,39 @@ class ConstraintMethod(nn.Module):
         """``m``."""
         return len(self.alphas)
 
-    def _needs_graph(self, x: torch.Tensor) -> bool:
+    def row_parameters(self):
+        """The parameters the rows depend on, named: every parameter of this
+        method but those of a GP that declares its mean depends on none
+        (:meth:`DisturbanceGP.mean_parameters
+        <torchcbf.gp.DisturbanceGP.mean_parameters>`: GPyTorch's
+        ``raw_lengthscale`` is a reference copy the mean never reads)."""
+        gp = getattr(self, "gp", None)
+        mean_parameters = getattr(gp, "mean_parameters", None)
+        skip = set()
+        if isinstance(gp, nn.Module) and callable(mean_parameters):
+            used = {id(p) for p in mean_parameters()}
+            skip = {id(p) for p in gp.parameters() if id(p) not in used}
+        return [(n, p) for n, p in self.named_parameters() if id(p) not in skip]
+
+    def needs_graph(self, x: torch.Tensor) -> bool:
+        """Whether rows at ``x`` need an autograd graph: grad mode is on and
+        ``x`` or a parameter the rows depend on (:meth:`row_parameters`)
+        requires grad."""
         if not torch.is_grad_enabled():
             return False
-        return x.requires_grad or any(p.requires_grad for p in self.parameters())
+        return x.requires_grad or any(p.requires_grad for _, p in self.row_parameters())
+
+    def check_parameters(self) -> None:
+        """Raise :class:`~torchcbf.errors.NonFiniteError` naming the first
+        parameter the rows use that holds NaN or inf (e.g. after a diverged
+        optimiser step); one synchronising read for all of them."""
+        params = self.row_parameters()
+        if not params:
+            return
+        finite = torch.stack([torch.isfinite(p.detach()).all() for _, p in params])
+        if not bool(finite.all()):
+            name, p = params[int((~finite).nonzero()[0, 0])]
+            check_finite(p, f"{type(self).__name__}.{name}")
 
     def _chain(self, x, graph, check, shrink=None, terms=None):
         return hocbf_chain(
@@ -175,6 +218,15 @@ class ConstraintMethod(nn.Module):
         )
 
     def _mean(self, x, graph, grad_D):
+        d = getattr(self.gp, "input_dim", None)
+        if isinstance(d, int) and d != x.shape[-1]:
+            raise ShapeError(
+                f"the GP of {type(self).__name__} takes inputs of size {d} (its "
+                f"train_x is M x {d}), but the constraint passes it the state `x` "
+                f"of size {x.shape[-1]}; train the GP on the full state "
+                f"(train_x of shape (M, {x.shape[-1]})) or give an object whose "
+                f"mean(x) takes the state"
+            )
         if graph:
             mu = self.gp.mean(x)
         else:
@@ -204,16 +256,10 @@ class ConstraintMethod(nn.Module):
     def hot_path_applies(self, x: torch.Tensor, validate: bool | None = None) -> bool:
         """Whether :meth:`constraints` at ``x`` (with ``validate``) would take the
         compiled no-grad path (after :meth:`compile`): no validation due, no
-        graph needed. Runs the checks that path runs (shape, and finiteness for
-        a robot that validates its inputs)."""
-        check_tensor(x, "x")
-        if self.system.state_dim is not None:
-            check_last_dim(x, self.system.state_dim, "x")
-        if self._validation_due(validate) or self._needs_graph(x):
-            return False
-        if getattr(self.system, "validate_inputs", False):
-            check_finite(x, "x")  # the compiled graph skips the robot's checks
-        return True
+        graph needed. Runs the checks of every call first (the compiled graph
+        runs none)."""
+        self._check_call(x)
+        return not (self._validation_due(validate) or self.needs_graph(x))
 
     def constraints(
         self, x: torch.Tensor, *, validate: bool | None = None
@@ -240,37 +286,49 @@ class ConstraintMethod(nn.Module):
             RelativeDegreeError: control or disturbance enters below order ``m``.
             ConfigurationError: (GP-P-HOCBF) ``∂γ/∂ψ ≥ 1`` at some state.
         """
+        if torch.is_inference_mode_enabled() or x.is_inference():
+            # the chain runs autograd, which inference tensors refuse: a
+            # normal copy, no graph kept
+            with torch.inference_mode(False), torch.no_grad():
+                return self.constraints(x.clone(), validate=validate)
         if self._compiled is not None and self.hot_path_applies(x, validate):
             sink: list = []
-            A, b, psi, psi_star, h_star = self._compiled(
+            A, b, psi, psi_star, h_star, repaired = self._compiled(
                 x, sink, shared_terms(self.system, x)
             )
             for bad, value in sink:
                 self._raise_gamma(bad, value)
         else:
-            check_tensor(x, "x")
-            if self.system.state_dim is not None:
-                check_last_dim(x, self.system.state_dim, "x")
+            self._check_call(x)
             check = self._validation_due(validate)
             if check:
-                check_finite(x, "x")
                 self.system.ensure_validated(x)
                 if self.fast and fast_chain_applies(
                     self.h, self.system, self.relative_degree
                 ):
                     check_fast_structure(self.h, self.system, x, self.h.name)
-            graph = self._needs_graph(x)
+            graph = self.needs_graph(x)
             A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
             if check:
                 self._checked = True
-            A, b = normalise_rows(A, b)
+            A, b, repaired = normalise_rows_flagged(A, b)
         diag = {
             "psi": psi.detach(),
             "psi_star": psi_star.detach(),
             "h": psi[..., 0].detach(),
             "h_star": h_star.detach(),
+            "rows_repaired": repaired,
         }
         return A.unsqueeze(-2), b.unsqueeze(-1), diag
+
+    def _check_call(self, x: torch.Tensor) -> None:
+        """The checks of every call: ``x`` a finite `(..., n)` floating
+        tensor, every parameter the rows use finite."""
+        check_tensor(x, "x")
+        if self.system.state_dim is not None:
+            check_last_dim(x, self.system.state_dim, "x")
+        check_finite(x, "x")
+        self.check_parameters()
 
     def forward(self, x: torch.Tensor):
         """Same as :meth:`constraints`."""
@@ -297,8 +355,8 @@ class ConstraintMethod(nn.Module):
 
     def _hot_rows(self, x: torch.Tensor, sink: list, terms=None):
         A, b, psi, psi_star, h_star = self._rows(x, False, False, sink, terms)
-        A, b = normalise_rows(A, b)
-        return A, b, psi, psi_star, h_star
+        A, b, repaired = normalise_rows_flagged(A, b)
+        return A, b, psi, psi_star, h_star, repaired
 
 
 class HOCBF(ConstraintMethod):

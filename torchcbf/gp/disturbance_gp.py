@@ -427,6 +427,16 @@ class DisturbanceGP(nn.Module):
         V = torch.linalg.solve_triangular(self._chol, kx.mT, upper=False)
         return (1.0 - (V * V).sum(-2)).clamp_min(0.0)
 
+    def mean_parameters(self) -> list:
+        """The parameters :meth:`mean` depends on: none. The control-loop path
+        reads the fixed lengthscale (a float) and buffers; GPyTorch's
+        ``raw_lengthscale`` belongs to the reference model and
+        :meth:`fit_hyperparameters`, which refreshes the buffers. A
+        constraint method therefore needs no graph for the GP
+        (:meth:`ConstraintMethod.needs_graph
+        <torchcbf.barriers.ConstraintMethod.needs_graph>`)."""
+        return []
+
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Posterior mean ``μ(x)``; O(M·p) per state, differentiable in ``x``.
 

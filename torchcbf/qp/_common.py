@@ -24,13 +24,15 @@ class FlatResult:
     """What a backend returns for a flat batch of ``N`` problems.
 
     ``u`` `N x s`, ``feasible`` and ``reliable`` `N` bool; ``stats`` counts
-    (e.g. how many qpth answers the KKT check caught).
+    (e.g. how many qpth answers the KKT check caught); ``fallback`` `N` bool,
+    the elements another solver than this backend answered (None: none).
     """
 
     u: torch.Tensor
     feasible: torch.Tensor
     reliable: torch.Tensor
     stats: dict = field(default_factory=dict)
+    fallback: torch.Tensor | None = None
 
 
 def clip(w: torch.Tensor, lb: torch.Tensor, ub: torch.Tensor) -> torch.Tensor:

@@ -114,13 +114,15 @@ def solve_exact(u_nom, A, b, lb, ub, *, rho: float) -> C.FlatResult:
     Feasibility: one row in closed form (``max_box aᵀu ≥ b``); several rows
     from the hard solve's certificate, else a Farkas certificate read off the
     relaxed solution. Infeasible elements get the relaxed solution. Elements
-    the dual method cannot certify go to qpth (checked there).
+    the dual method cannot certify, and infeasible ones with several rows, go
+    to qpth (checked there) and are marked in ``fallback``.
     """
     N, r, s = A.shape
     tol = C.KKT_TOL * C.problem_scale(u_nom, A, b, lb, ub)
     u = u_nom.new_zeros(N, s)
     feasible = torch.ones(N, dtype=torch.bool, device=A.device)
     reliable = torch.ones(N, dtype=torch.bool, device=A.device)
+    fallback = torch.zeros(N, dtype=torch.bool, device=A.device)
     stats = {"n": N, "n_infeasible": 0, "n_uncertified": 0, "n_to_qpth": 0}
     with torch.no_grad():
         feas_tol = (C.FEAS_TOL / C.KKT_TOL) * tol
@@ -165,8 +167,9 @@ def solve_exact(u_nom, A, b, lb, ub, *, rho: float) -> C.FlatResult:
             u = u.index_put(i, sub.u)
             feasible[idx] = sub.feasible
             reliable[idx] = sub.reliable
+            fallback[idx] = True
             stats["n_to_qpth"] = int(idx.numel())
             stats["qpth"] = sub.stats
         stats["n_infeasible"] = int((~feasible).sum())
     stats["n_unreliable"] = int((~reliable).sum())
-    return C.FlatResult(u, feasible, reliable, stats)
+    return C.FlatResult(u, feasible, reliable, stats, fallback)

@@ -51,7 +51,8 @@ def _check(z, z_nom, A, b, lb, ub, scale, weight, agree=AGREE_TOL):
 
 
 def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
-    """qpth on a batch, then the check; returns ``(z, reliable)``.
+    """qpth on a batch, then the check; returns ``(z, reliable, by_exact)``
+    (``by_exact`` `N` bool: answered by the exact solver after qpth failed).
 
     With ``rho`` the problem is an augmented (relaxed) one, ``z = (u, t)``.
     """
@@ -69,6 +70,7 @@ def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
     stats["n_qpth"] += z.shape[0]
     stats["n_check_failed"] += int(bad.numel())
     reliable = good.clone()
+    by_exact = torch.zeros_like(good)
     for j in bad.tolist():  # rare: a Python loop over the failures only
         i = slice(j, j + 1)
         zj = _qpth(z_nom[i], A[i], b[i], lb[i], ub[i])
@@ -82,11 +84,12 @@ def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
             if not bool(ok):
                 continue
             stats["n_fixed_by_exact"] += 1
+            by_exact[j] = True
         else:
             continue
         z = z.index_put((torch.tensor([j], device=z.device),), zj)
         reliable[j] = True
-    return z, reliable
+    return z, reliable, by_exact
 
 
 def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
@@ -105,33 +108,37 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
         infeasible = ((b - C.box_max(A, lb, ub)) > feas_tol.unsqueeze(-1)).any(-1)
     u = u_nom.new_zeros(N, s)
     reliable = torch.ones(N, dtype=torch.bool, device=A.device)
+    fallback = torch.zeros(N, dtype=torch.bool, device=A.device)
     relaxed = None
     if r > 1:
         aug = C.augment(u_nom, A, b, lb, ub, rho)
-        z, rel_ok = _solve_checked(*aug, stats, fallback_exact, rho)
+        z, rel_ok, rel_exact = _solve_checked(*aug, stats, fallback_exact, rho)
         with torch.no_grad():
             sigma = z.detach()[:, s:] * rho**-0.5
             infeasible |= C.farkas_margin(sigma, A, b, lb, ub) > feas_tol
-        relaxed = (z[:, :s], rel_ok)
+        relaxed = (z[:, :s], rel_ok, rel_exact)
     hard = torch.nonzero(~infeasible).squeeze(-1)
     if hard.numel():
         i = (hard,)
-        z, ok = _solve_checked(
+        z, ok, by_exact = _solve_checked(
             u_nom[i], A[i], b[i], lb[i], ub[i], stats, fallback_exact
         )
         u = u.index_put(i, z)
         reliable[hard] = ok
+        fallback[hard] = by_exact
     soft = torch.nonzero(infeasible).squeeze(-1)
     if soft.numel():
         i = (soft,)
         if relaxed is not None:
             u = u.index_put(i, relaxed[0][i])
             reliable[soft] = relaxed[1][i]
+            fallback[soft] = relaxed[2][i]
         else:
             aug = C.augment(u_nom[i], A[i], b[i], lb[i], ub[i], rho)
-            z, ok = _solve_checked(*aug, stats, fallback_exact, rho)
+            z, ok, by_exact = _solve_checked(*aug, stats, fallback_exact, rho)
             u = u.index_put(i, z[:, :s])
             reliable[soft] = ok
+            fallback[soft] = by_exact
     # an interior point lands a hair outside the box: put it back (`where`, not
     # `clamp`, so that a point on the bound keeps its full gradient)
     u = torch.where(u > ub, ub, torch.where(u < lb, lb, u))
@@ -143,4 +150,4 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
             NumericalWarning,
             stacklevel=3,
         )
-    return C.FlatResult(u, ~infeasible, reliable, stats)
+    return C.FlatResult(u, ~infeasible, reliable, stats, fallback)

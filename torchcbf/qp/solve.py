@@ -50,8 +50,10 @@ class QPSolution(NamedTuple):
 class SolveReport:
     """Diagnostics of one :func:`solve_cbf_qp` call (internal, for tests and tools).
 
-    ``reliable`` `...` bool: False where no certified answer was found (a
-    :class:`~torchcbf.errors.NumericalWarning` was issued). ``stats`` holds the
+    ``reliable`` `...` bool: False where no certified answer was found.
+    ``fallback`` `...` bool: True where another solver than ``backend``
+    answered (exact → qpth for uncertified or infeasible several-row elements,
+    qpth → exact where qpth's answer failed its check). ``stats`` holds the
     backend's counts, e.g. ``n_check_failed`` (qpth answers the KKT check caught).
     """
 
@@ -59,6 +61,7 @@ class SolveReport:
     reliable: torch.Tensor
     n_active: int
     stats: dict = field(default_factory=dict)
+    fallback: torch.Tensor | None = None
 
 
 class Box(NamedTuple):
@@ -235,14 +238,19 @@ def solve_in_box(
     backend: str = "auto",
     slack_penalty: float = 1e6,
     active_tol: float = 1e-7,
-) -> tuple[QPSolution, torch.Tensor]:
+    report: bool = False,
+):
     """:func:`solve_cbf_qp` with the bounds prepared once (``make_box``).
 
     For callers that solve many times in the same box (the filter); ``box`` is
-    ``make_box(u_min, u_max, ...)`` or None. Also returns which rows are active,
-    ``A u − b ≤ active_tol (1 + |b|)``, `... x r` bool.
+    ``make_box(u_min, u_max, ...)`` or None. Returns ``(solution, active)``
+    with which rows are active, ``A u − b ≤ active_tol (1 + |b|)``, `... x r`
+    bool; ``report=True`` adds the :class:`SolveReport` (certificates and
+    solver fallbacks per element).
     """
-    sol, res, _ = _solve(u_nom, A, b, u_min, u_max, box, backend, slack_penalty)
+    sol, res, rep = _solve(
+        u_nom, A, b, u_min, u_max, box, backend, slack_penalty, report
+    )
     with torch.no_grad():
         # one row: where the row cuts the clipped nominal it is met (A u − b is
         # 0, or −σ relaxed), elsewhere u is that clipped nominal
@@ -251,7 +259,7 @@ def solve_in_box(
         )
         gap = gap - b
         active = torch.add(gap, b.abs(), alpha=-active_tol) <= active_tol
-    return sol, active
+    return (sol, active, rep) if report else (sol, active)
 
 
 def _one_row_case(u_nom, A, b, backend) -> bool:
@@ -329,7 +337,10 @@ def _solve_one_row(u_nom, A, b, box, rho, report):
         stats = {"n": n_active, "n_infeasible": int((~res.feasible).sum())}
         stats |= {"n_uncertified": 0, "n_to_qpth": 0}
         stats["n_unreliable"] = int((~reliable).sum())
-        rep = SolveReport("exact", reliable, n_active, stats if n_active else {})
+        fallback = torch.zeros_like(reliable)
+        rep = SolveReport(
+            "exact", reliable, n_active, stats if n_active else {}, fallback
+        )
     return sol, res, rep
 
 
@@ -353,6 +364,7 @@ def _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty):
     u = C.clip(un, lbn, ubn)
     feasible = torch.ones(N, dtype=torch.bool, device=un.device)
     reliable = torch.ones(N, dtype=torch.bool, device=un.device)
+    fallback = torch.zeros(N, dtype=torch.bool, device=un.device)
     stats: dict = {}
     if r:
         with torch.no_grad():
@@ -364,6 +376,8 @@ def _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty):
             u = u.index_put(i, res.u)
             feasible[act] = res.feasible
             reliable[act] = res.reliable
+            if res.fallback is not None:
+                fallback[act] = res.fallback
             stats = res.stats
         viol = (bn - C.matvec(An, u)).clamp(min=0.0).amax(-1)
         slack = torch.where(feasible, torch.zeros_like(viol), viol)
@@ -375,5 +389,7 @@ def _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty):
         feasible.reshape(batch),
         slack.reshape(batch).to(out_dtype),
     )
-    rep = SolveReport(used, reliable.reshape(batch), int(act.numel()), stats)
+    rep = SolveReport(
+        used, reliable.reshape(batch), int(act.numel()), stats, fallback.reshape(batch)
+    )
     return sol, None, rep

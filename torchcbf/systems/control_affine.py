@@ -85,23 +85,36 @@ class ControlAffineSystem(nn.Module):
         check_finite(x, "x")
         n = x.shape[-1]
         batch = tuple(x.shape[:-1])
+        name = type(self).__name__
+        maps = {}
         with torch.no_grad():
-            fx, gx, Dx = self.f(x), self.g(x), self.D(x)
+            for key in ("f", "g", "D"):
+                try:
+                    maps[key] = getattr(self, key)(x)
+                except (RuntimeError, IndexError) as e:
+                    raise ShapeError(
+                        f"{name}.{key} failed on `x` of shape {tuple(x.shape)}: {e}; "
+                        f"is `x` of the state size {name} expects?"
+                    ) from e
+        fx, gx, Dx = maps["f"], maps["g"], maps["D"]
         if tuple(fx.shape) != batch + (n,):
+            hint = ""
+            if tuple(fx.shape[:-1]) == batch:
+                hint = (
+                    f"; f gives {fx.shape[-1]} entries per state, so either `x` "
+                    f"(last size {n}) is not the state {name} expects or f is wrong"
+                )
             raise ShapeError(
-                f"{type(self).__name__}.f: expected output of shape {batch + (n,)}, "
-                f"got {tuple(fx.shape)}"
+                f"{name}.f: expected output of the shape of `x` {batch + (n,)}, "
+                f"got {tuple(fx.shape)}{hint}"
             )
-        if gx.dim() != len(batch) + 2 or tuple(gx.shape[:-1]) != batch + (n,):
-            raise ShapeError(
-                f"{type(self).__name__}.g: expected output of shape {batch + (n, 's')}, "
-                f"got {tuple(gx.shape)}"
-            )
-        if Dx.dim() != len(batch) + 2 or tuple(Dx.shape[:-1]) != batch + (n,):
-            raise ShapeError(
-                f"{type(self).__name__}.D: expected output of shape {batch + (n, 'p')}, "
-                f"got {tuple(Dx.shape)}"
-            )
+        for key, out, last in (("g", gx, "s"), ("D", Dx, "p")):
+            if out.dim() != len(batch) + 2 or tuple(out.shape[:-1]) != batch + (n,):
+                raise ShapeError(
+                    f"{name}.{key}: expected output of shape {batch + (n, last)} "
+                    f"for `x` of shape {tuple(x.shape)}, got {tuple(out.shape)}; "
+                    f"is `x` of the state size {name} expects?"
+                )
         for name, dim, got in (
             ("input_dim", self.input_dim, gx.shape[-1]),
             ("disturbance_dim", self.disturbance_dim, Dx.shape[-1]),
