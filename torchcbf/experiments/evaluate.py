@@ -57,6 +57,7 @@ from torchcbf._validation import ensure_writable_dir
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 from torchcbf.experiments.franka import (
+    SOLVER_FLAGS,
     _dataset,
     _transitions_inside_limits,
     build_filter,
@@ -64,6 +65,7 @@ from torchcbf.experiments.franka import (
     fit_gp,
     progress_bar,
     reference,
+    solver_flags,
     true_disturbance,
 )
 from torchcbf.filter import SafetyFilter
@@ -591,6 +593,7 @@ class EvaluationController:
             "feasible": torch.ones(n, dtype=torch.float64),
             "slack": torch.zeros(n, dtype=torch.float64),
             "h_star": torch.full((n,), float("nan"), dtype=torch.float64),
+            "solver_flags": torch.zeros(n, dtype=torch.float64),
         }
         finite = torch.isfinite(x).all(-1)
         if not bool(finite.all()):
@@ -632,8 +635,18 @@ class EvaluationController:
             extras["feasible"][rj] = info.feasible.to(torch.float64)
             extras["slack"][rj] = info.slack.to(torch.float64)
             extras["h_star"][rj] = info.diag[0]["h_star"].to(torch.float64)
+            extras["solver_flags"][rj] = solver_flags(info)
         self.step += 1
         return u.detach(), extras
+
+
+def _solver_flag_steps(log, valid) -> dict:
+    """Valid steps with each :data:`SOLVER_FLAGS` bit set, over all episodes."""
+    flags = log.extras["solver_flags"].to(torch.int64)
+    return {
+        f"{name}_steps": int(((flags & bit) > 0)[valid].sum())
+        for name, bit in SOLVER_FLAGS.items()
+    }
 
 
 def _method_result(spec, scenario, panda, log, ctrl, episodes, gps, seconds) -> dict:
@@ -723,6 +736,7 @@ def _method_result(spec, scenario, panda, log, ctrl, episodes, gps, seconds) -> 
         "safety_rate_given_gp_bound_held_ci95": [lo_h, hi_h],
         "infeasible_step_rate": int(infeasible_steps.sum()) / max(total_valid, 1),
         "episodes_with_infeasible_steps": int((infeasible_steps > 0).sum()),
+        **_solver_flag_steps(log, valid),
         "mean_clearance": float((min_dist - r).mean()),
         "min_clearance": float((min_dist - r).min()),
         "mean_tracking_rmse": float(rmse.mean()),

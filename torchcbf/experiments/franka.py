@@ -40,6 +40,18 @@ from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference, SimLog
 _REGION_STRIDE = 5
 
 
+# bits of the per-step "solver_flags" extra: what the filter reported besides
+# feasibility (FilterInfo), counted per method in the JSON
+SOLVER_FLAGS = {"uncertified": 1, "solver_fallback": 2, "rows_repaired": 4}
+
+
+def solver_flags(info) -> torch.Tensor:
+    """`...` float64 bit field of :data:`SOLVER_FLAGS` from a FilterInfo."""
+    bits = (~info.certified).double() * SOLVER_FLAGS["uncertified"]
+    bits = bits + info.fallback.double() * SOLVER_FLAGS["solver_fallback"]
+    return bits + info.rows_repaired.double() * SOLVER_FLAGS["rows_repaired"]
+
+
 def reference(
     config: FrankaScenario, q_target: torch.Tensor | None = None
 ) -> QuinticReference:
@@ -293,6 +305,7 @@ class BatchedMethods:
             "slack": torch.zeros(n, dtype=torch.float64),
             "u_unboxed": u_nom.clone(),
             "u_nom": u_nom.clone(),
+            "solver_flags": torch.zeros(n, dtype=torch.float64),
         }
         for i, filt in enumerate(self.filters):
             if filt is None:
@@ -304,6 +317,7 @@ class BatchedMethods:
             extras["feasible"][i] = float(info.feasible[0])
             extras["slack"][i] = info.slack[0]
             extras["h_star"][i] = info.diag[0]["h_star"][0]
+            extras["solver_flags"][i] = solver_flags(info)[0]
             free = solve_cbf_qp(u_nom[i : i + 1], info.A, info.b, -1e12, 1e12)
             extras["u_unboxed"][i] = free.u[0]
         extras["h"] = h
@@ -379,6 +393,7 @@ def method_metrics(
     ref = reference(config)
     q_d, _, _ = ref(log.t)
     h = log.extras["h"]
+    flags = log.extras["solver_flags"].to(torch.int64)
     out = {}
     for i, spec in enumerate(config.methods):
         feasible = log.extras["feasible"][:, i] > 0.5
@@ -405,6 +420,10 @@ def method_metrics(
             "infeasible_steps": infeasible_steps,
             "first_infeasible_step": first_infeasible,
             "max_slack": float(log.extras["slack"][:, i].max()),
+            **{
+                f"{name}_steps": int(((flags[:, i] & bit) > 0).sum())
+                for name, bit in SOLVER_FLAGS.items()
+            },
             "max_abs_torque": [float(v) for v in u_box.abs().max(dim=0).values],
             "max_torque_ratio": float((u_box.abs() / limits).max()),
             "max_abs_torque_unboxed": [
