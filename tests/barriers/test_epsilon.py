@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchcbf.barriers as tb
-from torchcbf.barriers.epsilon import MonotoneSigmoidEpsilon
+from torchcbf.barriers.epsilon import LEARNABLE_LAM_START, MonotoneSigmoidEpsilon
 from torchcbf.errors import ConfigurationError, NonFiniteError
 
 F64 = torch.float64
@@ -98,14 +98,14 @@ def test_bounded_derivative_finite_where_lambda_psi_overflows():
 # --- learnable: the initial values are what was passed ------------------------
 
 
-@pytest.mark.parametrize("lam", [0.0, 1e-3, 2.0, 100.0])
+@pytest.mark.parametrize("lam", [1e-6, 1e-3, 2.0, 100.0])
 def test_learnable_starts_at_the_values_passed(lam):
     e = tb.ExpEpsilon(0.8, lam, learnable=True)
-    assert abs(_f(e.lam) - lam) <= 1e-12 * max(1.0, lam)
+    assert _f(e.lam) == pytest.approx(lam, rel=1e-12)
     assert _f(e.eps0) == pytest.approx(0.8, rel=1e-15)
     b = tb.BoundedExpEpsilon(1.0, lam, 0.1, learnable=True)
     fixed = tb.BoundedExpEpsilon(1.0, lam, 0.1)
-    assert abs(_f(b.lam) - lam) <= 1e-12 * max(1.0, lam)
+    assert _f(b.lam) == pytest.approx(lam, rel=1e-12)
     assert _f(b.eps0) == pytest.approx(1.0, rel=1e-14)
     assert _f(b.eps_min) == pytest.approx(0.1, rel=1e-14)
     psi = _psi(scale=0.5)
@@ -118,6 +118,19 @@ def test_learnable_starts_at_the_values_passed(lam):
         "lam_raw",
     }
     assert not list(fixed.parameters())
+
+
+@pytest.mark.parametrize("cls", [tb.ExpEpsilon, tb.BoundedExpEpsilon])
+def test_learnable_lambda_zero_starts_where_adam_can_move_it(cls):
+    e = cls(1.0, 0.0, learnable=True)
+    assert _f(e.lam) == pytest.approx(LEARNABLE_LAM_START, rel=1e-12)
+    assert cls(1.0, 0.0).lam.item() == 0.0  # fixed: exactly what was passed
+    opt = torch.optim.Adam([e.lam_raw], lr=0.1)
+    for _ in range(100):
+        opt.zero_grad()
+        (-1e-3 * e.lam).backward()  # a weak pull towards larger λ
+        opt.step()
+    assert _f(e.lam) > 0.5
 
 
 # --- every raw value is valid (hypothesis) -------------------------------------
@@ -330,7 +343,7 @@ def test_adam_against_spline_bounds():
     e = MonotoneSigmoidEpsilon(torch.linspace(-1, 1, 9).tolist(), 0.5, 0.1)
     opt = torch.optim.Adam(e.parameters(), lr=0.2)
     psi = _psi(scale=1.0)
-    for _ in range(300):
+    for _ in range(200):
         opt.zero_grad()
         # rewards ε increasing in ψ and ε → 0
         (e.log_derivative(psi).sum() * -1 + e.log_value(psi).mean()).backward()

@@ -43,9 +43,11 @@ __all__ = [
     "as_epsilon",
 ]
 
-# A learnable λ = 0 would need lam_raw = -inf (softplus reaches 0 only as a
-# limit); it starts at this λ instead, within 1e-12 of the value passed.
-_LAM_FLOOR = 1e-12
+#: Where a learnable λ passed as 0 starts. λ = softplus(lam_raw) reaches 0 only
+#: as a limit, and near it dλ/dlam_raw ≈ λ: a start at λ = 1e-12 would leave a
+#: gradient below Adam's ``eps`` (1e-8) and λ frozen; from 1e-3 Adam (lr 0.1)
+#: lifts λ past 0.5 in about 50 steps.
+LEARNABLE_LAM_START = 1e-3
 
 
 def _store(module: nn.Module, name: str, value, learnable: bool) -> None:
@@ -168,7 +170,8 @@ class _LamMixin:
 
     def _store_lam(self, lam: float, learnable: bool) -> None:
         if learnable:
-            _store(self, "lam_raw", _softplus_inverse(max(lam, _LAM_FLOOR)), True)
+            start = lam if lam > 0.0 else LEARNABLE_LAM_START
+            _store(self, "lam_raw", _softplus_inverse(start), True)
         else:
             _store(self, "lam_fixed", lam, False)
 
@@ -202,12 +205,12 @@ class ExpEpsilon(_LamMixin, Epsilon):
     Learnable, ``log ε_0`` and ``lam_raw`` with ``λ = softplus(lam_raw)`` are the
     ``nn.Parameter``s: every real value gives ``ε_0 > 0`` and ``λ ≥ 0``, so
     ``dε/dψ = -λ ε ≤ 0`` and :meth:`never_increases` is ``True`` whatever an
-    optimiser does. ``softplus'`` is near 1 for λ ≳ 1, so training moves λ about
-    as a raw λ would. ``lam=0`` with ``learnable=True`` starts at λ = 1e-12
-    (λ = 0 is only a limit); from there ``dλ/dlam_raw ≈ 1e-12``, so plain SGD
-    barely moves it while Adam moves ``lam_raw`` by about the learning rate per
-    step: pass a small positive ``lam`` (e.g. 0.1) to start learning from
-    nearly constant ε.
+    optimiser does. ``dλ/dlam_raw = 1 - e^{-λ}`` is near 1 for λ ≳ 3, so there
+    training moves λ about as a raw λ would; near 0 it is about λ. λ = 0 is a
+    limit, not a value: ``lam=0`` with ``learnable=True`` starts at
+    ``λ = LEARNABLE_LAM_START`` (1e-3), where Adam still moves it; any
+    ``lam > 0`` starts where it was passed (to rounding). With plain SGD start
+    from a larger λ (e.g. 0.1): its steps in λ shrink like λ².
 
     Args:
         eps0: ``ε_0``.
@@ -259,8 +262,9 @@ class BoundedExpEpsilon(_LamMixin, Epsilon):
     when learnable): every real value of these gives ``0 < ε_min < ε_0`` and
     ``λ ≥ 0``, so ``dε/dψ = -λ(ε_0 - ε_min)e^{-λψ} ≤ 0`` and
     :meth:`never_increases` is ``True`` whatever an optimiser does (``ε_0`` is
-    ``ε_min + e^{log_eps_gap}``: raising ``ε_min`` raises ``ε_0`` with it). See
-    :class:`ExpEpsilon` for ``lam=0`` with ``learnable=True``.
+    ``ε_min + e^{log_eps_gap}``: raising ``ε_min`` raises ``ε_0`` with it). As
+    for :class:`ExpEpsilon`, a learnable ``lam=0`` starts at
+    ``LEARNABLE_LAM_START`` (1e-3).
 
     Args:
         eps0: ``ε_0``.
