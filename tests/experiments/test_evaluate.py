@@ -20,11 +20,17 @@ from torchcbf.sim import SimLog
 
 EPISODES = 8
 FAULT = 3
-HORIZON = 0.3
+HORIZON = 0.1
 GROUPS = 2
-# Small GP data (one collection round, 2 rollouts, 60 points): seconds, not minutes.
+# Small GP data (one collection round of 2 rollouts over a 0.3 s reference, 60
+# points) and 0.1 s episodes: seconds, not minutes. Round 1 rolls out for the
+# reference's `duration`, so that is what bounds the collection's cost.
 SCENARIO = replace(
-    FrankaScenario(), collection_rounds=1, collection_envs=2, gp_points=60
+    FrankaScenario(),
+    collection_rounds=1,
+    collection_envs=2,
+    gp_points=60,
+    duration=0.3,
 )
 
 
@@ -91,18 +97,47 @@ def test_json_structure(run):
         ):
             assert key in m, key
         assert m["episodes"] == EPISODES
-        for values in m["per_episode"].values():
+        per = m["per_episode"]
+        for values in per.values():
             assert len(values) == EPISODES
-        assert 0.0 <= m["infeasible_step_rate"] <= 1.0
-        assert (
-            m["unsafe_with_gp_bound_held"] + m["unsafe_with_gp_bound_violated"]
-            == m["unsafe_episodes"]
+        # The summary recomputed from the per-episode arrays (an aggregation
+        # that dropped, double-counted or mixed up episodes would differ).
+        r = SCENARIO.obstacle_radius
+        assert per["min_h"] == pytest.approx(
+            [d * d - r * r for d in per["min_distance"]]
         )
-        lo, hi = m["safety_rate_ci95"]
-        assert (lo, hi) == pytest.approx(
-            ev.wilson_interval(m["safe_episodes"], EPISODES)
+        safe = [
+            h >= 0 and not dv
+            for h, dv in zip(per["min_h"], per["diverged"], strict=True)
+        ]
+        assert m["safe_episodes"] == sum(safe)
+        assert m["safety_rate"] == pytest.approx(sum(safe) / EPISODES)
+        assert m["safety_rate_ci95"] == pytest.approx(
+            ev.wilson_interval(sum(safe), EPISODES)
         )
-        assert lo <= m["safety_rate"] <= hi
+        assert m["worst_min_h"] == pytest.approx(min(per["min_h"]))
+        assert m["mean_clearance"] == pytest.approx(
+            sum(d - r for d in per["min_distance"]) / EPISODES
+        )
+        held = [n == 0 for n in per["gp_error_above_eta_bar_states"]]
+        unsafe = [h < 0 for h in per["min_h"]]
+        assert m["unsafe_with_gp_bound_held"] == sum(
+            u and k for u, k in zip(unsafe, held, strict=True)
+        )
+        assert m["gp_bound_held_episodes"] == sum(held)
+        infeasible = per["infeasible_steps"]
+        assert m["episodes_with_infeasible_steps"] == sum(n > 0 for n in infeasible)
+        # every episode runs HORIZON / dt steps, the faulty one until its fault
+        steps = (EPISODES - 1) * round(HORIZON / 1e-3) + round(HORIZON / 2 / 1e-3)
+        assert m["infeasible_step_rate"] == pytest.approx(sum(infeasible) / steps)
+        checked = sum(per["gp_states_checked"])
+        assert checked == m["gp_states_checked"] > 0
+        assert m["gp_bound_violation_fraction"] == pytest.approx(
+            sum(per["gp_bound_violated_states"]) / checked
+        )
+        assert m["max_gp_error_over_eta_bar"] == pytest.approx(
+            max(per["max_gp_error_over_eta_bar"])
+        )
 
 
 def test_wilson_interval_by_hand():
@@ -213,6 +248,7 @@ def test_gp_bound_counting_by_hand():
         extras={
             "feasible": torch.ones(T, 2, dtype=f64),
             "h_star": torch.zeros(T, 2, dtype=f64),
+            "solver_flags": torch.zeros(T, 2, dtype=f64),
         },
     )
 
@@ -366,6 +402,8 @@ def test_rollout_stepper_gives_the_same_evaluation(run):
         assert b["per_episode"][key] == pytest.approx(a["per_episode"][key], abs=1e-10)
 
 
+# Two runs that each spawn two processes importing torch (most of its cost).
+@pytest.mark.slow
 def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
     """Methods run in two spawned worker processes: every per-episode number
     equals the in-process run's exactly, in the methods' order; a Ctrl-C in
