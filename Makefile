@@ -1,13 +1,15 @@
-# Two entry points a newcomer needs (see README):
+# Entry points (see README):
 #   make reproduce   set up .venv and run the paper's Franka experiment -> results/
 #   make test        set up .venv and run lint + the test suite (what CI runs)
+#   make test-slow   the slow studies: the Panda compile/export tests, the quick
+#                    reproduction's claims, the spawned-worker evaluation, ...
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= results
 REPRODUCE_ARGS ?=
 
-.PHONY: setup reproduce test lint benchmark
+.PHONY: setup reproduce test test-slow lint benchmark
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -27,6 +29,10 @@ reproduce: setup
 lint: setup
 	$(BIN)/ruff check torchcbf tests scripts
 
+# --durations: the slowest tests are listed, so a CI run that grows shows where.
 test: setup lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 	TORCHCBF_SMOKE_TEST=1 $(BIN)/python -m pytest -q --nbmake notebooks -p no:cacheprovider -o addopts=""
+
+test-slow: setup
+	$(BIN)/python -m pytest -q -m slow --durations=15
