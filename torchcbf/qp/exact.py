@@ -108,21 +108,23 @@ def solve_plain(z_nom, A, b, lb, ub, tol):
     return z, good
 
 
-def solve_exact(u_nom, A, b, lb, ub, *, rho: float) -> C.FlatResult:
+def solve_exact(u_nom, A, b, lb, ub, *, rho: float, fallback=None) -> C.FlatResult:
     """Exact backend on a flat batch of active problems (any ``r ≥ 1``).
 
     Feasibility: one row in closed form (``max_box aᵀu ≥ b``); several rows
     from the hard solve's certificate, else a Farkas certificate read off the
     relaxed solution. Infeasible elements get the relaxed solution. Elements
     the dual method cannot certify, and infeasible ones with several rows, go
-    to qpth (checked there) and are marked in ``fallback``.
+    to ``fallback(u_nom, A, b, lb, ub, rho=rho) -> FlatResult`` (checked qpth,
+    passed in by :mod:`torchcbf.qp.solve`, which holds the policy) and are
+    marked in the result's ``fallback``; without one they stay uncertified.
     """
     N, r, s = A.shape
     tol = C.KKT_TOL * C.problem_scale(u_nom, A, b, lb, ub)
     u = u_nom.new_zeros(N, s)
     feasible = torch.ones(N, dtype=torch.bool, device=A.device)
     reliable = torch.ones(N, dtype=torch.bool, device=A.device)
-    fallback = torch.zeros(N, dtype=torch.bool, device=A.device)
+    handed = torch.zeros(N, dtype=torch.bool, device=A.device)
     stats = {"n": N, "n_infeasible": 0, "n_uncertified": 0, "n_to_qpth": 0}
     with torch.no_grad():
         feas_tol = (C.FEAS_TOL / C.KKT_TOL) * tol
@@ -157,19 +159,17 @@ def solve_exact(u_nom, A, b, lb, ub, *, rho: float) -> C.FlatResult:
             rest[hard[~good]] = True
             stats["n_uncertified"] = int((~good).sum())
         idx = torch.nonzero(rest).squeeze(-1)
-        if idx.numel():
-            from torchcbf.qp.qpth_backend import solve_qpth
-
+        if idx.numel() and fallback is None:
+            reliable[idx] = False
+        elif idx.numel():
             i = (idx,)
-            sub = solve_qpth(
-                u_nom[i], A[i], b[i], lb[i], ub[i], rho=rho, fallback_exact=False
-            )
+            sub = fallback(u_nom[i], A[i], b[i], lb[i], ub[i], rho=rho)
             u = u.index_put(i, sub.u)
             feasible[idx] = sub.feasible
             reliable[idx] = sub.reliable
-            fallback[idx] = True
+            handed[idx] = True
             stats["n_to_qpth"] = int(idx.numel())
             stats["qpth"] = sub.stats
         stats["n_infeasible"] = int((~feasible).sum())
     stats["n_unreliable"] = int((~reliable).sum())
-    return C.FlatResult(u, feasible, reliable, stats, fallback)
+    return C.FlatResult(u, feasible, reliable, stats, handed)

@@ -1,11 +1,12 @@
 """General differentiable backend: qpth's batched interior point, checked.
 
 qpth solves ``min ½zᵀQz + pᵀz  s.t.  Gz ≤ h`` for the whole batch at once and
-reports no status (see ``facts/qp.md``), so this module: solves in float64 with
+reports no status, so this module: solves in float64 with
 every tensor expanded to the batch; decides feasibility first and solves
 feasible and infeasible (relaxed) members in separate calls; then certifies
 each answer (active set read off ``z``, closed form, KKT test, agreement with
-``z``) and re-solves the elements that fail, alone, then with the exact solver.
+``z``) and re-solves the elements that fail, alone, then with ``polish`` (the
+exact solver, passed in by :mod:`torchcbf.qp.solve`, which holds the policy).
 """
 
 from __future__ import annotations
@@ -50,9 +51,9 @@ def _check(z, z_nom, A, b, lb, ub, scale, weight, agree=AGREE_TOL):
     return good & (((z - zp).abs() * weight).amax(-1) <= agree * scale)
 
 
-def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
+def _solve_checked(z_nom, A, b, lb, ub, stats, polish, rho=None):
     """qpth on a batch, then the check; returns ``(z, reliable, by_exact)``
-    (``by_exact`` `N` bool: answered by the exact solver after qpth failed).
+    (``by_exact`` `N` bool: answered by ``polish`` after qpth failed).
 
     With ``rho`` the problem is an augmented (relaxed) one, ``z = (u, t)``.
     """
@@ -76,11 +77,9 @@ def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
         zj = _qpth(z_nom[i], A[i], b[i], lb[i], ub[i])
         if bool(_check(zj.detach(), *(x[i] for x in args), scale[i], weight, agree)):
             stats["n_fixed_by_retry"] += 1
-        elif fallback_exact:
-            from torchcbf.qp.exact import solve_plain
-
+        elif polish is not None:
             tol = C.KKT_TOL * scale[i]
-            zj, ok = solve_plain(z_nom[i], A[i], b[i], lb[i], ub[i], tol)
+            zj, ok = polish(z_nom[i], A[i], b[i], lb[i], ub[i], tol)
             if not bool(ok):
                 continue
             stats["n_fixed_by_exact"] += 1
@@ -92,8 +91,13 @@ def _solve_checked(z_nom, A, b, lb, ub, stats, fallback_exact: bool, rho=None):
     return z, reliable, by_exact
 
 
-def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
+def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, polish=None):
     """qpth backend on a flat batch of active problems.
+
+    ``polish(z_nom, A, b, lb, ub, tol) -> (z, certified)``, when given, answers
+    the elements whose qpth answer fails its check even after a re-solve
+    (:func:`~torchcbf.qp.solve.solve_cbf_qp` passes the exact solver); they are
+    marked in the result's ``fallback``.
 
     Feasibility: one row in closed form; several rows by a Farkas certificate
     read off a first, relaxed qpth solve (always feasible, so it cannot spoil
@@ -112,7 +116,7 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
     relaxed = None
     if r > 1:
         aug = C.augment(u_nom, A, b, lb, ub, rho)
-        z, rel_ok, rel_exact = _solve_checked(*aug, stats, fallback_exact, rho)
+        z, rel_ok, rel_exact = _solve_checked(*aug, stats, polish, rho)
         with torch.no_grad():
             sigma = z.detach()[:, s:] * rho**-0.5
             infeasible |= C.farkas_margin(sigma, A, b, lb, ub) > feas_tol
@@ -121,7 +125,7 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
     if hard.numel():
         i = (hard,)
         z, ok, by_exact = _solve_checked(
-            u_nom[i], A[i], b[i], lb[i], ub[i], stats, fallback_exact
+            u_nom[i], A[i], b[i], lb[i], ub[i], stats, polish
         )
         u = u.index_put(i, z)
         reliable[hard] = ok
@@ -135,7 +139,7 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, fallback_exact: bool = True):
             fallback[soft] = relaxed[2][i]
         else:
             aug = C.augment(u_nom[i], A[i], b[i], lb[i], ub[i], rho)
-            z, ok, by_exact = _solve_checked(*aug, stats, fallback_exact, rho)
+            z, ok, by_exact = _solve_checked(*aug, stats, polish, rho)
             u = u.index_put(i, z[:, :s])
             reliable[soft] = ok
             fallback[soft] = by_exact

@@ -14,6 +14,7 @@ the inactive elements, backend on the rest).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -23,7 +24,7 @@ import torch
 from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.qp import _common as C
-from torchcbf.qp.exact import solve_exact
+from torchcbf.qp.exact import solve_exact, solve_plain
 from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.qpth_backend import solve_qpth
 
@@ -262,6 +263,23 @@ def solve_in_box(
     return (sol, active, rep) if report else (sol, active)
 
 
+def _qpth_polished(u_nom, A, b, lb, ub, *, rho):
+    """qpth, checked; answers that fail the check twice go to the exact solver."""
+    return solve_qpth(u_nom, A, b, lb, ub, rho=rho, polish=solve_plain)
+
+
+def _exact_with_qpth(u_nom, A, b, lb, ub, *, rho):
+    """The exact solver; what it cannot certify (or decide, with several
+    infeasible rows) goes to checked qpth, without a second hand-back."""
+    fallback = functools.partial(solve_qpth, polish=None)
+    return solve_exact(u_nom, A, b, lb, ub, rho=rho, fallback=fallback)
+
+
+# The fallback policy between the backends, in one place: each backend hands
+# what it cannot certify to the other once (and the result says so).
+_BACKEND_SOLVERS = {"exact": _exact_with_qpth, "qpth": _qpth_polished}
+
+
 def _one_row_case(u_nom, A, b, backend) -> bool:
     """Whether the call is one row with the exact backend (shapes, types only)."""
     return (
@@ -371,8 +389,9 @@ def _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty):
             act = torch.nonzero((C.matvec(An, u) < bn).any(-1)).squeeze(-1)
         if act.numel():
             i = (act,)
-            solver = solve_exact if used == "exact" else solve_qpth
-            res = solver(un[i], An[i], bn[i], lbn[i], ubn[i], rho=float(slack_penalty))
+            res = _BACKEND_SOLVERS[used](
+                un[i], An[i], bn[i], lbn[i], ubn[i], rho=float(slack_penalty)
+            )
             u = u.index_put(i, res.u)
             feasible[act] = res.feasible
             reliable[act] = res.reliable
