@@ -76,15 +76,17 @@ def test_increasing_epsilon_raises():
 
 def test_never_increasing_epsilon_skips_only_a_needless_check():
     """ExpEpsilon / BoundedExpEpsilon with λ ≥ 0 cannot fail the ∂γ/∂ψ < 1 check;
-    a learnable λ driven negative is checked again and raises."""
+    a fixed λ edited negative in place (a learnable one cannot go below 0) is
+    checked again and raises."""
     assert tb.ExpEpsilon(1.0, 3.0).never_increases()
     assert tb.BoundedExpEpsilon(1.0, 3.0, 0.1).never_increases()
-    eps = tb.ExpEpsilon(1.0, 3.0, learnable=True)
+    assert tb.ExpEpsilon(1.0, 3.0, learnable=True).never_increases()
+    eps = tb.ExpEpsilon(1.0, 3.0)
     m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps)
     x = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
     m.constraints(x)
     with torch.no_grad():
-        eps.lam.fill_(-30.0)
+        eps.lam_fixed.fill_(-30.0)
     assert not eps.never_increases()
     with pytest.raises(ConfigurationError, match="epsilon"):
         m.constraints(x)
@@ -198,7 +200,7 @@ def test_gradcheck_learnable_epsilon_and_gain(s):
         _h, Integrator1D(2), StubGP(), (2.0, Linear(3.0, learnable=True)), ETA, eps, s
     )
     x = _x(3).requires_grad_(True)
-    names = ["epsilon.lam", "epsilon.log_eps0", "alphas.1.log_k"]
+    names = ["epsilon.lam_raw", "epsilon.log_eps0", "alphas.1.log_k"]
     params = tuple(dict(m.named_parameters())[n].detach().clone() for n in names)
     params = tuple(p.requires_grad_(True) for p in params)
 
