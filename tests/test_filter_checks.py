@@ -306,3 +306,25 @@ def test_exported_filter_raises_on_a_non_finite_state():
         bad_u[1, 1] = float("nan")
         with pytest.raises(NonFiniteError, match="`u_nom`"):
             step(x, bad_u)
+
+
+def test_panda_gp_p_hocbf_needs_no_graph_in_grad_mode():
+    """The audit's case: the scenario's GP-P-HOCBF filter on the Panda, called
+    in grad mode as the README calls it, keeps no graph (so a compiled filter
+    takes its compiled step) and returns a command without a grad_fn."""
+    from torchcbf.experiments.config import FrankaScenario, MethodSpec
+    from torchcbf.experiments.franka import build_filter
+
+    panda = tc.robots.Panda()
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(30, 14, generator=g, dtype=f64)
+    gp = tc.DisturbanceGP(X, 0.1 * X[:, :7], noise_bound=0.02, rkhs_bound=2.0)
+    spec = MethodSpec("gp-p-hocbf", "gp-p-hocbf", lam=0.0, shrink_order=1)
+    filt = build_filter(spec, FrankaScenario(), panda, gp, 3.0)
+    cbf = filt.constraint_modules[0]
+    q0 = torch.tensor(FrankaScenario().q0, dtype=f64)
+    x = torch.cat([q0, torch.zeros(7, dtype=f64)]).expand(4, 14).clone()
+    filt(x, torch.zeros(4, 7, dtype=f64))  # validated
+    assert torch.is_grad_enabled() and not cbf.needs_graph(x)
+    u, info = filt(x, torch.zeros(4, 7, dtype=f64))
+    assert u.grad_fn is None and info.path == "eager"

@@ -13,6 +13,7 @@ from torchcbf.barriers.epsilon import (
     ConstantEpsilon,
     Epsilon,
     ExpEpsilon,
+    MonotoneSigmoidEpsilon,
     as_epsilon,
 )
 from torchcbf.barriers.methods import (
@@ -47,6 +48,7 @@ __all__ = [
     "ConstantEpsilon",
     "ExpEpsilon",
     "BoundedExpEpsilon",
+    "MonotoneSigmoidEpsilon",
     "as_epsilon",
     "ConstraintMethod",
     "HOCBF",
