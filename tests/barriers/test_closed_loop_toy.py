@@ -2,7 +2,7 @@
 
 ``x = [p (2), v (2)]``, ``p'' = u + δ(x)`` with ``δ_i(x) = Σ_j c_ij k(x, z_j)`` (SE
 kernel, ``l = 1``), so ``‖δ_i‖_H = sqrt(c_iᵀ K_zz c_i)`` is known exactly. A plain
-Cholesky GP gives ``μ`` and the deterministic bound of SPEC §4; ``η̄`` is the max of
+Cholesky GP gives ``μ`` and the deterministic bound (docs/method.md); ``η̄`` is the max of
 ``η`` over a grid of a box that holds the visited states. The nominal PD drives the
 point through a disc; the QP with one row is solved in closed form.
 """

@@ -1,6 +1,6 @@
 <!--
-  Franka Emika Panda, written for torchcbf from the published numbers in
-  facts/panda.md (modified-DH kinematics, franka_description / Gaz et al. 2019
+  Franka Emika Panda, written for torchcbf from published numbers (sources in
+  docs/panda_model.md: modified-DH kinematics, franka_description / Gaz et al. 2019
   inertials, Franka's joint and torque limits). No meshes; the small capsules
   are visual only (contype = conaffinity = 0, contacts disabled).
 

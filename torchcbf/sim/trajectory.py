@@ -20,7 +20,7 @@ __all__ = ["PANDA_Q0", "PANDA_Q_MID", "QuinticReference"]
 #: The paper's initial configuration ``[0, -π/4, 0, -3π/4, 0, 3π/4, π/4]``.
 PANDA_Q0 = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, 3 * math.pi / 4, math.pi / 4)
 #: Position-only IK from ``PANDA_Q0`` for the TCP at the paper's obstacle centre
-#: ``(0.295, 0.038, 0.458)`` (facts/panda.md).
+#: ``(0.295, 0.038, 0.458)`` (docs/panda_model.md).
 PANDA_Q_MID = (0.0658, -1.1579, 0.0648, -2.7427, 0.0222, 2.0191, 0.7854)
 
 
@@ -39,7 +39,7 @@ def _as_config(value, name: str) -> torch.Tensor:
 class QuinticReference:
     """Quintic point-to-point joint reference with overshoot.
 
-    The defaults are the Panda scenario's trajectory (facts/panda.md): from the
+    The defaults are the Panda scenario's trajectory (docs/panda_model.md): from the
     paper's ``q(0)`` towards ``PANDA_Q_MID`` with overshoot 1.5 over 4 s, so the
     reference passes ``PANDA_Q_MID`` (TCP at the obstacle centre) at
     ``s = 2/3``, ``t ≈ 2.364 s``.
