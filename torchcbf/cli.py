@@ -1,7 +1,7 @@
 """Command line: ``torchcbf reproduce | evaluate | benchmark``.
 
-Printing help, the version or an argument error imports no torch (about a
-second by itself): the commands import what they run inside their functions.
+Printing help, the version or an argument error imports no torch (seconds
+by itself): the commands import what they run inside their functions.
 """
 
 from __future__ import annotations
