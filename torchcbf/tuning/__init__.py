@@ -1,0 +1,35 @@
+"""Learning the trade-off: ε(ψ) and the class-K gains of GP-P-HOCBF tuned by
+gradient through the differentiable filter (``torchcbf tune``)."""
+
+from torchcbf.tuning.objective import LossWeights, gain_penalty
+from torchcbf.tuning.params import (
+    METHOD,
+    TunedParameters,
+    gp_fingerprint,
+    load_parameters,
+    save_parameters,
+)
+from torchcbf.tuning.rollout import (
+    DISTURBANCE_MODES,
+    PandaScenarios,
+    PandaTuningModel,
+    RolloutResult,
+    draw_scenarios,
+    simulate,
+)
+
+__all__ = [
+    "DISTURBANCE_MODES",
+    "METHOD",
+    "LossWeights",
+    "PandaScenarios",
+    "PandaTuningModel",
+    "RolloutResult",
+    "TunedParameters",
+    "draw_scenarios",
+    "gain_penalty",
+    "gp_fingerprint",
+    "load_parameters",
+    "save_parameters",
+    "simulate",
+]

@@ -1,0 +1,364 @@
+"""``torchcbf tune``: Adam on ε(ψ) and the gains through the differentiable filter.
+
+One run: per GP group its own MuJoCo data collection and GP, as ``torchcbf
+evaluate`` builds them (:func:`~torchcbf.experiments.evaluate._fit_gps`, on
+seeds ``seed + g`` that the evaluation's default seeds do not use) → a fixed
+batch of randomised scenarios (obstacle, ``q(0)``, scale, disturbance mode) →
+``iterations`` Adam steps, each on the gradient of one rollout of the whole
+batch (:func:`~torchcbf.tuning.rollout.simulate`, truncated back-propagation)
+→ ``tuned.pt`` (the parameters with the lowest rollout loss), ``tune.json``
+and two figures.
+
+The rollout steps at ``dt`` (default 20 ms, 150 steps for 3 s): a 1 ms
+rollout of 3 s costs 3000 filter calls with a graph per iteration (≈ 3 min on
+one loaded core, measured ≈ 60 ms per step forward and backward), which leaves
+no iterations inside the 10-minute budget; at 20 ms the PD (ω ≈ 5.5 rad/s) is
+well resolved and the sampled-time safety term of the objective catches gains
+the coarse step cannot follow. The tuned filter is then judged in MuJoCo at
+1 ms. The truncation window (10 steps = 0.2 s) is the PD's and the barrier's
+time constant.
+
+After every iteration ``checkpoint.pt`` (parameters, optimiser state, loss log)
+is rewritten atomically; an interrupted run keeps it, and ``resume=True``
+continues from it (refused if it was made on other GP data).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+
+from torchcbf._validation import ensure_writable_dir
+from torchcbf.errors import ConfigurationError
+from torchcbf.tuning.objective import LossWeights
+from torchcbf.tuning.params import (
+    TunedParameters,
+    gp_fingerprint,
+    load_parameters,
+    save_parameters,
+)
+from torchcbf.tuning.rollout import PandaTuningModel, draw_scenarios, simulate
+
+__all__ = ["TuneSettings", "QUICK", "run_tuning"]
+
+
+@dataclass(frozen=True)
+class TuneSettings:
+    """Everything a tuning run depends on.
+
+    Attributes:
+        iterations: Adam steps.
+        lr: Adam learning rate (on ``log ε_min``, ``log a_j``, ``log k_i``).
+        scenarios: rollout batch size (split over the GP groups).
+        gp_seeds: GP groups (scales spread over the randomisation's range).
+        dt: rollout step = control period of the torch model [s].
+        horizon: rollout length [s] (the obstacle is passed at ≈ 2.4 s).
+        tbptt: truncated back-propagation window [steps].
+        epsilon_kind: ``"sigmoid"`` or ``"bounded-exp"``.
+        torque_scale: scales the Panda's torque limits.
+        gp_points, collection_rounds, collection_envs, collection_variations:
+            the GP data collection (see ``FrankaScenario`` and
+            ``torchcbf evaluate``). One round (the nominal's rollouts) by
+            default: an exploration round with the filters costs minutes on
+            2 cores, beyond the 10-minute budget; its GPs have a smaller η̄
+            than the evaluation's (which explore), and a larger η̄ only
+            enlarges the shrink, the guarantee holding for every parameter.
+        mode_fractions: disturbance modes (true, random, worst).
+        weights: the :class:`LossWeights`.
+    """
+
+    iterations: int = 24
+    lr: float = 0.15
+    scenarios: int = 16
+    gp_seeds: int = 2
+    dt: float = 0.02
+    horizon: float = 3.0
+    tbptt: int = 10
+    epsilon_kind: str = "sigmoid"
+    torque_scale: float = 1.0
+    gp_points: int = 400
+    collection_rounds: int = 1
+    collection_envs: int = 12
+    collection_variations: int = 4
+    mode_fractions: tuple = (0.5, 0.25, 0.25)
+    weights: LossWeights = LossWeights()
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "scenarios", "gp_seeds", "tbptt", "gp_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigurationError(f"expected `{name}` an int >= 1, got {v!r}")
+        for name in ("lr", "dt", "horizon", "torque_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigurationError(f"expected `{name}` > 0, got {v!r}")
+        if self.gp_seeds > self.scenarios:
+            raise ConfigurationError(
+                f"expected `gp_seeds` <= `scenarios`, got {self.gp_seeds} > "
+                f"{self.scenarios}"
+            )
+
+
+#: ``--quick``: one small GP (one collection round), 6 scenarios, 3 Adam steps at 30 ms.
+QUICK = TuneSettings(
+    iterations=3,
+    scenarios=6,
+    gp_seeds=1,
+    dt=0.03,
+    horizon=3.0,
+    gp_points=100,
+    collection_rounds=1,
+    collection_envs=4,
+    collection_variations=1,
+)
+
+
+def _gps(settings: TuneSettings, seed: int, panda, out: Path, progress: bool):
+    from torchcbf.experiments.config import FrankaScenario
+    from torchcbf.experiments.evaluate import Randomisation, _fit_gps, gp_scales
+
+    scenario = FrankaScenario(
+        torque_scale=settings.torque_scale,
+        gp_points=settings.gp_points,
+        collection_rounds=settings.collection_rounds,
+        collection_envs=settings.collection_envs,
+    )
+    randomisation = Randomisation()
+    scales = gp_scales(settings.gp_seeds, randomisation)
+    models = _fit_gps(
+        scenario,
+        panda,
+        scales,
+        seed,
+        randomisation,
+        horizon=settings.horizon,
+        variations=settings.collection_variations,
+        stepper="auto",
+        progress=progress,
+        cache_dir=out,
+    )
+    return scenario, randomisation, models
+
+
+def _figures(params: TunedParameters, log: list, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from torchcbf.barriers import BoundedExpEpsilon, ExpEpsilon
+
+    psi = torch.linspace(-0.05, 0.4, 400, dtype=torch.float64)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    family = [
+        (ExpEpsilon(1.0, 0.0), "exp λ=0"),
+        (ExpEpsilon(1.0, 10.0), "exp λ=10"),
+        (ExpEpsilon(1.0, 100.0), "exp λ=100 (as printed)"),
+        (BoundedExpEpsilon(1.0, 100.0, 0.1), "bounded λ=100, ε_min=0.1 (start)"),
+    ]
+    with torch.no_grad():
+        for eps, label in family:
+            ax.plot(psi, eps.value(psi), lw=1, ls="--", label=label)
+        ax.plot(psi, params.epsilon.value(psi), lw=2.2, color="k", label="tuned")
+    ax.set_yscale("log")
+    ax.set_xlabel(r"$\psi_1$")
+    ax.set_ylabel(r"$\varepsilon(\psi_1)$")
+    k = params.gains
+    ax.set_title(f"learned ε(ψ) (k = {k[0]:.2f}, {k[1]:.2f}) vs the exponential family")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "epsilon.png", dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    it = [r["iteration"] for r in log]
+    ax.plot(it, [r["loss"] for r in log], "o-", label="loss")
+    ax.plot(it, [r["tracking"] for r in log], ".--", label="tracking part")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("rollout loss")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=120)
+    plt.close(fig)
+
+
+def _write_json(path: Path, result: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, path)
+
+
+def _start(settings, out, fingerprint, resume):
+    """Parameters, Adam and the loss log: fresh, or from ``checkpoint.pt``."""
+    params = TunedParameters(settings.epsilon_kind)
+    opt = torch.optim.Adam(params.parameters(), lr=settings.lr)
+    log: list = []
+    ckpt = out / "checkpoint.pt"
+    if resume and ckpt.exists():
+        params, blob = load_parameters(ckpt, fingerprint=fingerprint)
+        opt = torch.optim.Adam(params.parameters(), lr=settings.lr)
+        if blob.get("optimizer"):
+            opt.load_state_dict(blob["optimizer"])
+        log = list(blob["meta"].get("log", []))
+    return params, opt, log
+
+
+def run_tuning(
+    out_dir,
+    settings: TuneSettings | None = None,
+    *,
+    seed: int = 1000,
+    progress: bool = True,
+    resume: bool = False,
+    on_iteration=None,
+) -> dict:
+    """Tune, and write ``tuned.pt``, ``checkpoint.pt``, ``tune.json``,
+    ``epsilon.png`` and ``loss.png`` to ``out_dir``.
+
+    Args:
+        out_dir: output directory (created); the GP data collections are
+            cached there (``gp_transitions_<hash>.pt``).
+        settings: :class:`TuneSettings` (default the full run).
+        seed: GP ``g`` uses ``seed + g``; the scenarios are drawn with
+            ``seed``. The default 1000 keeps clear of ``torchcbf evaluate``'s
+            default seeds (0: GPs 0..3, episodes seed 0).
+        progress: tqdm progress bars.
+        resume: continue from ``out_dir/checkpoint.pt``.
+        on_iteration: called as ``on_iteration(i, record)`` after each
+            iteration's checkpoint (tests use it to interrupt a run).
+
+    Returns:
+        The ``tune.json`` dict.
+
+    Raises:
+        ConfigurationError: bad settings, unwritable ``out_dir``, a checkpoint
+            from other GP data.
+    """
+    from tqdm.auto import tqdm
+
+    from torchcbf.experiments.reproduce import machine_info
+    from torchcbf.robots import Panda
+
+    settings = TuneSettings() if settings is None else settings
+    out = ensure_writable_dir(out_dir, "out_dir")
+    start = time.perf_counter()
+    result = {
+        "status": "running",
+        "method": "gp-p-hocbf-tuned",
+        "seed": seed,
+        "settings": dataclasses.asdict(settings),
+        "log": [],
+        "timings": {},
+        "versions_and_machine": machine_info(),
+    }
+    json_path = out / "tune.json"
+    torch.manual_seed(seed)
+    try:
+        panda = Panda(validate_inputs=False)
+        scenario, randomisation, models = _gps(settings, seed, panda, out, progress)
+        gps = [(m.gp, m.eta_bar) for m in models]
+        fingerprint = gp_fingerprint(gps)
+        result["gp_fingerprint"] = fingerprint
+        result["gps"] = [
+            {"seed": m.seed, "disturbance_scale": m.scale, "eta_bar": m.eta_bar}
+            for m in models
+        ]
+        result["timings"]["gp_seconds"] = time.perf_counter() - start
+        sc = draw_scenarios(
+            settings.scenarios,
+            scenario,
+            randomisation,
+            gps,
+            seed=seed,
+            mode_fractions=settings.mode_fractions,
+        )
+        params, opt, log = _start(settings, out, fingerprint, resume)
+        model = PandaTuningModel(panda, scenario, sc, gps)
+        limits = panda.torque_limits * settings.torque_scale
+        filt = params.safety_filter(
+            panda, sc.center, scenario.obstacle_radius, model.gp, sc.eta_bar, limits
+        )
+        steps = round(settings.horizon / settings.dt)
+        # (loss, state, iteration) of the best iteration of this session (the
+        # states of iterations before a resume are not kept)
+        best = None
+        t_tune = time.perf_counter()
+        first = len(log)
+        bar = tqdm(range(first, settings.iterations), disable=not progress, desc="tune")
+        for i in bar:
+            opt.zero_grad()
+            before = {k: v.detach().clone() for k, v in params.state_dict().items()}
+            res = simulate(
+                model,
+                filt,
+                model.x0(),
+                dt=settings.dt,
+                steps=steps,
+                alphas=params.alphas,
+                weights=settings.weights,
+                tbptt=settings.tbptt,
+                backward=True,
+            )
+            grads_ok = all(
+                p.grad is None or bool(torch.isfinite(p.grad).all())
+                for p in params.parameters()
+            )
+            record = {
+                "iteration": i,
+                "loss": res.loss,
+                **res.parts,
+                "max_infeasible_steps": int(res.infeasible_steps.max()),
+                "min_h": float(res.min_h.min()),
+                "gains": params.gains,
+                "eps_min": float(params.epsilon.eps_min.detach()),
+                "gradient_finite": grads_ok,
+            }
+            log.append(record)
+            if best is None or res.loss < best[0]:
+                best = (res.loss, before, i)
+            if grads_ok:
+                opt.step()
+            save_parameters(
+                out / "checkpoint.pt",
+                params,
+                fingerprint=fingerprint,
+                meta={"iteration": i, "log": log},
+                optimizer=opt.state_dict(),
+            )
+            bar.set_postfix(loss=f"{res.loss:.4g}")
+            result["log"] = log
+            _write_json(json_path, result)
+            if on_iteration is not None:
+                on_iteration(i, record)
+        result["timings"]["tuning_seconds"] = time.perf_counter() - t_tune
+        final = TunedParameters(**params.config())
+        final.load_state_dict(best[1] if best is not None else params.state_dict())
+        save_parameters(
+            out / "tuned.pt",
+            final,
+            fingerprint=fingerprint,
+            meta={"best_iteration": best[2] if best else None, "seed": seed},
+        )
+        result["best_iteration"] = best[2] if best else None
+        result["tuned"] = final.summary()
+        result["start"] = TunedParameters(settings.epsilon_kind).summary()
+        _figures(final, log, out)
+        result["status"] = "complete"
+    except KeyboardInterrupt:
+        result["status"] = "interrupted"
+        raise
+    finally:
+        result["timings"]["total_seconds"] = time.perf_counter() - start
+        _write_json(json_path, result)
+    return result
+
+
+def quick_settings(settings: TuneSettings = QUICK, **changes) -> TuneSettings:
+    """:data:`QUICK` with ``changes``."""
+    return replace(settings, **changes)
