@@ -34,6 +34,7 @@ _NAMES: dict[str, str] = {
     "BoundedExpEpsilon": "torchcbf.barriers",
     "ConstantEpsilon": "torchcbf.barriers",
     "ExpEpsilon": "torchcbf.barriers",
+    "MonotoneSigmoidEpsilon": "torchcbf.barriers",
     "ISSfHOCBF": "torchcbf.barriers",
     "JointLimitBarrier": "torchcbf.barriers",
     "SphereBarrier": "torchcbf.barriers",

@@ -56,6 +56,7 @@ import torch
 from torchcbf._validation import ensure_writable_dir
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
+from torchcbf.experiments.evaluation_methods import DEFAULT_METHODS, EVALUATION_METHODS
 from torchcbf.experiments.franka import (
     SOLVER_FLAGS,
     _dataset,
@@ -85,25 +86,6 @@ __all__ = [
     "wilson_interval",
 ]
 
-EVALUATION_METHODS: dict[str, MethodSpec] = {
-    "nominal": MethodSpec("nominal", "nominal"),
-    "hocbf": MethodSpec("hocbf", "hocbf"),
-    "gp-hocbf": MethodSpec("gp-hocbf", "gp-hocbf"),
-    "gp-rhocbf": MethodSpec("gp-rhocbf", "gp-rhocbf"),
-    "issf-hocbf": MethodSpec("issf-hocbf", "issf-hocbf"),
-    "gp-p-hocbf-lam0": MethodSpec(
-        "gp-p-hocbf-lam0", "gp-p-hocbf", lam=0.0, shrink_order=1
-    ),
-    "gp-p-hocbf-bounded": MethodSpec(
-        "gp-p-hocbf-bounded",
-        "gp-p-hocbf",
-        lam=100.0,
-        shrink_order=1,
-        epsilon="bounded-exp",
-        eps_min=0.1,
-    ),
-}
-DEFAULT_METHODS = ("hocbf", "gp-p-hocbf-lam0", "gp-p-hocbf-bounded", "gp-rhocbf")
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 # States between two GP-bound checks along each episode (every 20 ms).
 GP_CHECK_STRIDE = 20

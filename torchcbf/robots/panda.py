@@ -170,8 +170,9 @@ class Panda(ControlAffineSystem):
         self.ee_site = ee_site
         self.validate_inputs = validate_inputs
         self.rigid_body = RigidBodyDynamics(model)
-        self._chain = _build_kinematic_chain(self.mjcf_path, model)
-        self._ee_index = int(self._chain.frame_to_idx[ee_site])
+        # the pytorch-kinematics reference chain, built on first use: it takes
+        # seconds (importing pytorch-kinematics) and only the reference needs it
+        self._pk_chain = None
         self._ee = SitePosition(model, ee_site)
         self._terms_cache: tuple | None = None
         self._compiled_terms = None
@@ -409,12 +410,15 @@ class Panda(ControlAffineSystem):
 
     def _ee_position_pk(self, q: torch.Tensor) -> torch.Tensor:
         """``ee_position`` by the pytorch-kinematics chain (the reference)."""
-        chain = self._chain
+        if self._pk_chain is None:
+            self._pk_chain = _build_kinematic_chain(self.mjcf_path, self.model)
+        chain = self._pk_chain
         if chain.device != q.device:
-            self._chain = chain = chain.to(device=q.device)
+            self._pk_chain = chain = chain.to(device=q.device)
         th = q.reshape(-1, 7).to(chain.dtype)
         T = chain.forward_kinematics_tensor(th, analytical_grad=False)
-        return T[self._ee_index, :, :3, 3].to(q.dtype).reshape(*q.shape[:-1], 3)
+        index = int(chain.frame_to_idx[self.ee_site])
+        return T[index, :, :3, 3].to(q.dtype).reshape(*q.shape[:-1], 3)
 
 
 def _torque_limits(model: mujoco.MjModel) -> np.ndarray:
