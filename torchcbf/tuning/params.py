@@ -224,9 +224,11 @@ def load_parameters(
         NonFiniteError: a parameter holds NaN or inf.
     """
     path = Path(path)
+    import pickle
+
     try:
         blob = torch.load(path, weights_only=True)
-    except (OSError, RuntimeError, ValueError, EOFError) as e:
+    except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as e:
         raise ConfigurationError(f"cannot read `params` file {str(path)!r}: {e}") from e
     if not isinstance(blob, dict) or blob.get("method") != METHOD:
         got = blob.get("method") if isinstance(blob, dict) else type(blob).__name__
