@@ -878,7 +878,7 @@ def _methods_in_workers(specs, workers, shared, progress):
         pool.join()
 
 
-def _method_specs(methods) -> list[MethodSpec]:
+def _method_specs(methods, params=None) -> list[MethodSpec]:
     if methods is None:
         methods = DEFAULT_METHODS
     if isinstance(methods, str):
@@ -887,6 +887,15 @@ def _method_specs(methods) -> list[MethodSpec]:
     for m in methods:
         if isinstance(m, MethodSpec):
             specs.append(m)
+        elif m == "gp-p-hocbf-tuned":  # its parameters come from a file
+            if params is None:
+                raise ConfigurationError(
+                    "method 'gp-p-hocbf-tuned' needs `params`, the tuned.pt "
+                    "written by `torchcbf tune` (--params DIR/tuned.pt)"
+                )
+            from torchcbf.tuning.params import tuned_spec
+
+            specs.append(tuned_spec(params))
         elif m in EVALUATION_METHODS:
             specs.append(EVALUATION_METHODS[m])
         else:
@@ -923,6 +932,7 @@ def run_evaluation(
     collection_variations: int = COLLECTION_VARIATIONS,
     stepper: str = "auto",
     workers: int = 1,
+    params: str | Path | None = None,
 ) -> dict:
     """Monte-Carlo evaluation; writes ``evaluation.json`` and ``min_h.png``.
 
@@ -969,6 +979,8 @@ def run_evaluation(
             one process, one torch thread each, the MuJoCo threads split
             between them); ``1`` runs them here one after another. The numbers
             are the same either way.
+        params: the ``tuned.pt`` of ``torchcbf tune``, for the method
+            ``gp-p-hocbf-tuned``.
 
     Returns:
         The result dict that was written.
@@ -997,7 +1009,7 @@ def run_evaluation(
         raise ConfigurationError(
             f"expected `stepper` one of {STEPPERS}, got {stepper!r}"
         )
-    specs = _method_specs(methods)
+    specs = _method_specs(methods, params)
     workers = min(_positive_int(workers, "workers"), len(specs))
     scenario = FrankaScenario() if scenario is None else scenario
     randomisation = Randomisation() if randomisation is None else randomisation

@@ -27,5 +27,7 @@ EVALUATION_METHODS: dict[str, MethodSpec] = {
         epsilon="bounded-exp",
         eps_min=0.1,
     ),
+    # ε(ψ) and gains learned by `torchcbf tune`; needs --params DIR/tuned.pt
+    "gp-p-hocbf-tuned": MethodSpec("gp-p-hocbf-tuned", "gp-p-hocbf", shrink_order=1),
 }
 DEFAULT_METHODS = ("hocbf", "gp-p-hocbf-lam0", "gp-p-hocbf-bounded", "gp-rhocbf")

@@ -23,6 +23,7 @@ when asked, a file from another GP, each with a message naming what is wrong.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -33,12 +34,16 @@ from torchcbf.barriers.epsilon import BoundedExpEpsilon, MonotoneSigmoidEpsilon
 from torchcbf.barriers.methods import GPPHOCBF
 from torchcbf.classk import Linear
 from torchcbf.errors import ConfigurationError, NonFiniteError
+from torchcbf.experiments.config import MethodSpec
 from torchcbf.filter import SafetyFilter
 
 __all__ = [
     "METHOD",
     "EPSILON_KINDS",
+    "TunedMethodSpec",
     "TunedParameters",
+    "tuned_filter",
+    "tuned_spec",
     "gp_fingerprint",
     "load_parameters",
     "save_parameters",
@@ -277,3 +282,41 @@ def load_parameters(
             f"--out) or use the same GP data"
         )
     return params, blob
+
+
+@dataclass(frozen=True)
+class TunedMethodSpec(MethodSpec):
+    """The ``gp-p-hocbf-tuned`` method of ``torchcbf evaluate`` /
+    ``reproduce``: GP-P-HOCBF (``s = 1``) with the parameters of ``params``
+    (a ``tuned.pt``); :func:`~torchcbf.experiments.franka.build_filter` builds
+    it with :func:`tuned_filter`."""
+
+    params: str = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.params:
+            raise ConfigurationError(
+                f"method {self.label!r} needs `params`, the tuned.pt of `torchcbf "
+                f"tune` (--params DIR/tuned.pt)"
+            )
+
+
+def tuned_spec(params_path, label: str = METHOD) -> TunedMethodSpec:
+    """A :class:`TunedMethodSpec` for ``params_path``, checked now (so that a bad
+    file fails before any simulation)."""
+    load_parameters(params_path)
+    return TunedMethodSpec(label, "gp-p-hocbf", shrink_order=1, params=str(params_path))
+
+
+def tuned_filter(spec, config, panda, gp, eta_bar, *, center=None) -> SafetyFilter:
+    """The safety filter of a :class:`TunedMethodSpec` in the Franka scenario
+    (obstacle, radius, torque limits times ``config.torque_scale``); its
+    parameters do not require grad (evaluation)."""
+    params, _ = load_parameters(spec.params)
+    params.requires_grad_(False)
+    center = config.obstacle_center if center is None else center
+    limits = panda.torque_limits * config.torque_scale
+    return params.safety_filter(
+        panda, center, config.obstacle_radius, gp, eta_bar, limits
+    )
