@@ -1,4 +1,4 @@
-"""Command line: ``torchcbf reproduce | evaluate | benchmark``.
+"""Command line: ``torchcbf reproduce | evaluate | tune | benchmark``.
 
 Printing help, the version or an argument error imports no torch (seconds
 by itself): the commands import what they run inside their functions.
@@ -124,6 +124,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="simulated seconds per method (default 4, or 3 with --quick)",
     )
+    rep.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        help="a tuned.pt of `torchcbf tune`: adds the method gp-p-hocbf-tuned to "
+        "the table and figures",
+    )
     rep.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     ev = sub.add_parser(
@@ -200,8 +207,57 @@ def build_parser() -> argparse.ArgumentParser:
         "core, at most one per method; 1 runs them one after another). The "
         "numbers do not depend on it.",
     )
+    ev.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        help="the tuned.pt of `torchcbf tune`, needed by the method gp-p-hocbf-tuned",
+    )
     ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
     ev.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+    tune = sub.add_parser(
+        "tune",
+        formatter_class=_HelpFormatter,
+        help="learn eps(psi) and the class-K gains of GP-P-HOCBF through the filter",
+        description="Collect GP data in MuJoCo (one GP per group, as evaluate does, "
+        "on seeds seed+g), draw randomised scenarios (obstacle, q(0), disturbance "
+        "scale; true, random and worst-case disturbances in the eta_bar ball) and "
+        "run Adam on a monotone eps(psi) and log k_1, log k_2 through a "
+        "differentiable torch rollout with the filter in the loop. Writes "
+        "tuned.pt, checkpoint.pt (after every iteration; an interrupted run keeps "
+        "it), tune.json, epsilon.png and loss.png to --out. Evaluate the result "
+        "with `torchcbf evaluate --methods ...,gp-p-hocbf-tuned --params "
+        "DIR/tuned.pt`.",
+    )
+    tune.add_argument(
+        "--out",
+        type=_writable_dir,
+        required=True,
+        help="output directory (created if missing)",
+    )
+    tune.add_argument(
+        "--torque-scale",
+        type=_positive_float,
+        default=1.0,
+        help="scale the Panda's torque limits (e.g. 0.3, where the box bites)",
+    )
+    tune.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small run (one GP of 100 points, 6 scenarios, 3 steps): about a minute",
+    )
+    tune.add_argument(
+        "--seed",
+        type=int,
+        default=1000,
+        help="seed of the GP data (GP g: seed+g) and the scenarios; default 1000, "
+        "clear of evaluate's defaults",
+    )
+    tune.add_argument(
+        "--resume", action="store_true", help="continue from --out/checkpoint.pt"
+    )
+    tune.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     bench = sub.add_parser(
         "benchmark",
@@ -236,6 +292,11 @@ def _reproduce(args) -> int:
         config = config.quick()
     if args.horizon is not None:
         config = dataclasses.replace(config, horizon=args.horizon)
+    if args.params is not None:
+        from torchcbf.tuning.params import tuned_spec
+
+        methods = (*config.methods, tuned_spec(args.params))
+        config = dataclasses.replace(config, methods=methods)
     result = run_reproduction(config, args.out, progress=not args.no_progress)
     print(f"eta_bar^2 = {result['eta_bar_sq']:.4g}")
     for name, claim in result["claims"].items():
@@ -267,11 +328,36 @@ def _evaluate(args) -> int:
             collection_variations=args.collection_variations,
             stepper=args.stepper,
             workers=args.workers or (os.cpu_count() or 1),
+            params=args.params,
         )
     if result["settings"]["scale_mode"] == "independent":
         print("STRESS TEST: episode scales independent of the GPs' training scales")
     print(summary_table(result))
     print(f"wrote {args.out / 'evaluation.json'} and {args.out / 'min_h.png'}")
+    return 0
+
+
+def _tune(args) -> int:
+    from torchcbf.experiments.reproduce import torch_threads
+    from torchcbf.tuning.tune import QUICK, TuneSettings, run_tuning
+
+    settings = QUICK if args.quick else TuneSettings()
+    settings = dataclasses.replace(settings, torque_scale=args.torque_scale)
+    with torch_threads(1):
+        result = run_tuning(
+            args.out,
+            settings,
+            seed=args.seed,
+            progress=not args.no_progress,
+            resume=args.resume,
+        )
+    t = result["tuned"]
+    print(
+        f"tuned: k = {t['gains'][0]:.3f}, {t['gains'][1]:.3f}; eps_min = "
+        f"{t['eps_min']:.4g}; best iteration {result['best_iteration']}; "
+        f"{result['timings']['total_seconds']:.0f} s"
+    )
+    print(f"wrote {args.out / 'tuned.pt'}, tune.json, epsilon.png and loss.png")
     return 0
 
 
@@ -296,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reproduce(args)
         if args.command == "evaluate":
             return _evaluate(args)
+        if args.command == "tune":
+            return _tune(args)
         if args.command == "benchmark":
             return _benchmark(args)
     except TorchCBFError as e:
