@@ -127,7 +127,7 @@ def test_compiled_filter_equals_eager(panda):
     for key in i0.diag[0]:
         assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
     comp.warn_infeasible = True
-    with torch.no_grad(), pytest.warns(InfeasibleQPWarning, match="2 of 4"):
+    with torch.no_grad(), pytest.warns(InfeasibleQPWarning, match="info.infeasible_fraction"):
         comp(x.clone(), u_nom)
     comp.warn_infeasible = False
 

@@ -66,6 +66,9 @@ def _assert_same_step(out, ref, msg=""):
     assert_close(i1.b, i0.b, "tight", rel=True, msg=msg)
     for key in i0.diag[0]:
         assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
+    for field in ("certified", "fallback", "rows_repaired"):
+        assert torch.equal(getattr(i1, field), getattr(i0, field)), field
+    assert i0.path == "eager" and i1.path in ("compiled", "exported")
 
 
 @pytest.fixture(scope="module")
@@ -89,9 +92,10 @@ def test_exported_step_equals_filter(arm):
             warnings.simplefilter("ignore", InfeasibleQPWarning)
             _assert_same_step(exported(x[idx], u[idx]), expected, f"shift {shift}")
     # feasible and infeasible elements, the warning as the filter's
-    with pytest.warns(InfeasibleQPWarning, match="3 of 6"):
+    with pytest.warns(InfeasibleQPWarning, match="info.infeasible_fraction"):
         u1, i1 = exported(x[pick], u[pick])
     assert i1.feasible.tolist() == [True] * 3 + [False] * 3
+    assert i1.infeasible_fraction == 0.5 and bool(i1.certified.all())
     assert bool((i1.slack[3:] > 0).all())
     # a non-contiguous input gives the same step
     xt = x[pick].t().contiguous().t()
@@ -118,14 +122,12 @@ def test_command_only_export_equals_filter(arm, tmp_path):
             out = command(x[idx], u[idx])
         assert isinstance(out, torch.Tensor)
         assert_close(out, expected, "tight", rel=True)
-    with pytest.warns(InfeasibleQPWarning, match="3 of 6.*max slack"):
+    with pytest.warns(InfeasibleQPWarning, match="info.slack"):
         command(x[pick], u[pick])
     bad_x = x[pick].clone()
     bad_x[1, 2] = float("nan")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InfeasibleQPWarning)
-        u_bad = command(bad_x, u[pick])
-    assert isinstance(u_bad, torch.Tensor) and bool(torch.isfinite(u_bad).all())
+    with pytest.raises(NonFiniteError, match=r"`x` .*index \(1, 2\)"):
+        command(bad_x, u[pick])
     bad_u = u[pick].clone()
     bad_u[0, 0] = float("nan")
     with pytest.raises(NonFiniteError, match="`u_nom`"):
@@ -140,20 +142,15 @@ def test_command_only_export_equals_filter(arm, tmp_path):
 def test_exported_step_rejects_and_hands_back(arm):
     filt, exported, x, u, pick = arm
     x6, u6 = x[pick], u[pick]
-    # a NaN state of a system that does not validate its inputs: the filter
-    # makes that element infeasible (finite command), and so does the export
+    # a NaN state of a user system (which checks nothing itself): the filter
+    # raises on every call, and so does the export, naming the first element
     bad_x = x6.clone()
     bad_x[2, 4] = float("nan")
     ref = _arm_filter(0.5, warn_infeasible=False)
     ref(x6, u6)  # validated
-    with torch.no_grad():
-        expected = ref(bad_x, u6)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InfeasibleQPWarning)
-        u_bad, i_bad = exported(bad_x, u6)
-    assert not bool(i_bad.feasible[2]) and bool(torch.isfinite(u_bad).all())
-    assert_close(u_bad, expected[0], "exact")
-    assert torch.equal(i_bad.feasible, expected[1].feasible)
+    for call in (ref, exported, ref, exported):
+        with pytest.raises(NonFiniteError, match=r"`x` holds 1 .*index \(2, 4\)"):
+            call(bad_x, u6)
     bad_u = u6.clone()
     bad_u[0, 1] = float("inf")
     with pytest.raises(NonFiniteError, match="`u_nom`"):
