@@ -424,12 +424,12 @@ class SafetyFilter(nn.Module):
                 different dtypes or devices.
             NonFiniteError: NaN or inf in ``x`` or ``u_nom`` (every call).
         """
+        check_inputs(x, u_nom)
         if torch.is_inference_mode_enabled() or x.is_inference():
             # the barrier chain runs autograd, which inference tensors refuse:
             # normal copies, no graph kept
             with torch.inference_mode(False), torch.no_grad():
                 return self.forward(x.clone(), u_nom.clone())
-        check_inputs(x, u_nom)
         if self._compiled_step is not None:
             out = self._try_compiled_step(x, u_nom)
             if out is not None:

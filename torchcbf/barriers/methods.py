@@ -286,6 +286,7 @@ class ConstraintMethod(nn.Module):
             RelativeDegreeError: control or disturbance enters below order ``m``.
             ConfigurationError: (GP-P-HOCBF) ``∂γ/∂ψ ≥ 1`` at some state.
         """
+        check_tensor(x, "x")
         if torch.is_inference_mode_enabled() or x.is_inference():
             # the chain runs autograd, which inference tensors refuse: a
             # normal copy, no graph kept
