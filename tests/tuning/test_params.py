@@ -132,3 +132,18 @@ def test_bad_settings_are_refused():
         TunedParameters("spline")
     with pytest.raises(ConfigurationError, match="gains"):
         TunedParameters(gains=(1.0, 2.0, 3.0))
+
+
+def test_evaluate_method_needs_a_good_params_file(tmp_path):
+    from torchcbf.experiments.evaluate import _method_specs
+    from torchcbf.tuning.params import TunedMethodSpec
+
+    with pytest.raises(ConfigurationError, match=r"needs `params`.*--params"):
+        _method_specs("gp-rhocbf,gp-p-hocbf-tuned")
+    bad = tmp_path / "bad.pt"
+    torch.save({"method": "gp-rhocbf"}, bad)
+    with pytest.raises(ConfigurationError, match="holds method 'gp-rhocbf'"):
+        _method_specs("gp-p-hocbf-tuned", bad)
+    good = save_parameters(tmp_path / "tuned.pt", TunedParameters(), fingerprint=None)
+    (spec,) = _method_specs("gp-p-hocbf-tuned", good)
+    assert isinstance(spec, TunedMethodSpec) and spec.params == str(good)
