@@ -43,8 +43,14 @@ def test_infeasible_members_do_not_spoil_feasible(r):
     assert bool((sol.u.abs() <= U_MAX).all())
 
 
-@pytest.mark.parametrize("r", [1, 3])
-def test_gradcheck_qpth_and_agreement(r):
+# Full mode: one qpth solve per perturbed input entry (164 solves at r = 3,
+# about a minute); the default run checks a random projection of the Jacobian
+# (fast mode: a wrong gradient still fails it), the full Jacobian is slow.
+@pytest.mark.parametrize(
+    ("r", "fast"),
+    [(1, True), (3, True), (1, False), pytest.param(3, False, marks=pytest.mark.slow)],
+)
+def test_gradcheck_qpth_and_agreement(r, fast):
     # qpth's backward clamps multipliers and slacks at 1e-8: tolerance 1e-4
     u_nom, A, b, _ = random_problems(4, r, seed=14)
     u_nom.requires_grad_()
@@ -53,7 +59,9 @@ def test_gradcheck_qpth_and_agreement(r):
     def f(backend):
         return lambda u, bb: solve_cbf_qp(u, A, bb, -U_MAX, U_MAX, backend=backend).u
 
-    assert torch.autograd.gradcheck(f("qpth"), (u_nom, b), eps=1e-6, atol=1e-4)
+    assert torch.autograd.gradcheck(
+        f("qpth"), (u_nom, b), eps=1e-6, atol=1e-4, fast_mode=fast
+    )
     w = torch.randn(4, 7, dtype=f64)
     g_q = torch.autograd.grad((f("qpth")(u_nom, b) * w).sum(), (u_nom, b))
     g_e = torch.autograd.grad((f("exact")(u_nom, b) * w).sum(), (u_nom, b))
