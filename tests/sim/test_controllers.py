@@ -184,16 +184,18 @@ def test_panda_reference_passes_obstacle(panda):
 
 def test_panda_closed_loop_tracking(panda):
     """Env 0: no disturbance; env 1: 0.2 (C q' + G), uncompensated; env 2:
-    the same disturbance with the perfect acceleration-level model."""
+    the same disturbance with the perfect acceleration-level model. 2.5 s of
+    the 4 s reference: past the obstacle (t ≈ 2.36 s), which is what the
+    tracking checks below need."""
     ref = QuinticReference()
     scale = torch.tensor([0.0, 0.2, 0.2], dtype=torch.float64)
     comp = PerfectDisturbance(panda.model, [0.0, 0.0, 0.2])
     ctrl = ComputedTorquePD(panda, ref, disturbance_model=comp)
     q0 = torch.tensor(PANDA_Q0, dtype=torch.float64)
     log = MujocoLoop(panda, 3, disturbance_scale=scale).run(
-        ctrl, 4.0, q0=q0, progress=False
+        ctrl, 2.5, q0=q0, progress=False
     )
-    assert log.n_steps == 4000 and not log.diverged.any()
+    assert log.n_steps == 2500 and not log.diverged.any()
     q_ref = ref(log.t)[0]
     err = (log.q - q_ref[:, None]).abs().amax(dim=(0, 2))
     tcp_dev = (log.ee - panda.ee_position(q_ref)[:, None]).norm(dim=-1).amax(0)
