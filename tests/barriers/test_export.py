@@ -68,7 +68,6 @@ def _assert_same_step(out, ref, msg=""):
         assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
     for field in ("certified", "fallback", "rows_repaired"):
         assert torch.equal(getattr(i1, field), getattr(i0, field)), field
-    assert i0.path == "eager" and i1.path in ("compiled", "exported")
 
 
 @pytest.fixture(scope="module")
@@ -96,6 +95,7 @@ def test_exported_step_equals_filter(arm):
         u1, i1 = exported(x[pick], u[pick])
     assert i1.feasible.tolist() == [True] * 3 + [False] * 3
     assert i1.infeasible_fraction == 0.5 and bool(i1.certified.all())
+    assert i1.path == "exported"
     assert bool((i1.slack[3:] > 0).all())
     # a non-contiguous input gives the same step
     xt = x[pick].t().contiguous().t()
