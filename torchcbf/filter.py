@@ -16,7 +16,6 @@ from torch import nn
 
 from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_positive, check_tensor
-from torchcbf.barriers.chain import shared_terms
 from torchcbf.errors import (
     ConfigurationError,
     FallbackWarning,
@@ -27,6 +26,7 @@ from torchcbf.errors import (
 )
 from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
+from torchcbf.systems.protocols import shared_terms
 
 ACTIVE_TOL = 1e-7  # a row counts as active when A u − b ≤ ACTIVE_TOL (1 + |b|)
 

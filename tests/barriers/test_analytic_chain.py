@@ -78,20 +78,16 @@ def test_site_terms_match_mujoco(panda, states):
         assert_close(jdot_qd, jdot @ data.qvel, 1e-12)
 
 
+CHAIN_KEYS = ("generic", "second-order", "analytic")
+
+
 def _compare_paths(m, x):
     """Rows of the analytic, the autograd fast and the generic path agree."""
     m.constraints(x[:1])  # validated first call
-    out = {}
-    for key, fast, analytic in (
-        ("generic", False, False),
-        ("autograd", True, False),
-        ("analytic", True, True),
-    ):
-        m.fast, m.analytic = fast, analytic
-        out[key] = m.constraints(x)
-    m.fast, m.analytic = True, True
+    assert m.chain_path == "analytic"
+    out = {key: m.with_chain(key).constraints(x) for key in CHAIN_KEYS}
     A0, b0, d0 = out["generic"]
-    for key in ("autograd", "analytic"):
+    for key in ("second-order", "analytic"):
         A, b, d = out[key]
         assert_close(A, A0, "tight", msg=key)
         assert_close(b, b0, "tight", rel=True, msg=key)
@@ -116,7 +112,7 @@ def test_analytic_gradients_equal_autograd(panda, states, s):
     h = _barriers(panda)["sphere"]
     m = tb.GPPHOCBF(h, panda, PandaGP(), (5.0, 10.0), ETA, eps, s)
     m.constraints(states[:1])
-    analytic, autograd = row_gradients(m, states[:8], "analytic", (True, False))
+    analytic, autograd = row_gradients(m, states[:8], ("analytic", "second-order"))
     assert_close(analytic, autograd, "tight", rel=True)
 
 

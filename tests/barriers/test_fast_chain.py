@@ -81,9 +81,8 @@ def _barriers(panda):
 
 def _compare(m, x):
     m.constraints(x[:1])  # the validated first call (generic path)
-    m.fast = False
-    A0, b0, d0 = m.constraints(x)
-    m.fast = True
+    assert m.chain_path != "generic"
+    A0, b0, d0 = m.with_chain("generic").constraints(x)
     A1, b1, d1 = m.constraints(x)
     assert_close(A1, A0, "tight")
     assert_close(b1, b0, "tight", rel=True)
@@ -112,7 +111,7 @@ def test_chain_result_fast_equals_generic(panda, panda_states):
         0, lambda p: 0.3 * torch.tanh(p), lambda p: 0.3 / p.cosh() ** 2
     )
     for sh in (None, shrink):
-        ref = tb.hocbf_chain(h, panda, alphas, panda_states, shrink=sh, fast=False)
+        ref = tb.hocbf_chain(h, panda, alphas, panda_states, shrink=sh, path="generic")
         got = tb.hocbf_chain(h, panda, alphas, panda_states, shrink=sh)
         for a, b in zip(got, ref, strict=True):
             assert_close(a, b, "tight", rel=True)
@@ -177,20 +176,17 @@ def test_fast_gradcheck(panda, panda_states, s):
 
     assert torch.autograd.gradcheck(rows, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
     # and the fast gradients equal the generic ones
-    fast, generic = row_gradients(m, panda_states[:8], "fast", (True, False))
+    fast, generic = row_gradients(m, panda_states[:8], ("analytic", "generic"))
     assert_close(fast, generic, "tight", rel=True)
 
 
-def row_gradients(m, x, flag: str, values) -> list[torch.Tensor]:
-    """``∂(Σ A + b)/∂x`` of ``m``'s rows with ``m.<flag>`` set to each value
-    (restored to ``True`` afterwards)."""
+def row_gradients(m, x, paths) -> list[torch.Tensor]:
+    """``∂(Σ A + b)/∂x`` of ``m``'s rows with its chain on each of ``paths``."""
     grads = []
-    for value in values:
-        setattr(m, flag, value)
+    for path in paths:
         xs = x.clone().requires_grad_(True)
-        A, b, _ = m.constraints(xs)
+        A, b, _ = m.with_chain(path).constraints(xs)
         grads.append(torch.autograd.grad((A.sum(-1) + b).sum(), xs)[0])
-    setattr(m, flag, True)
     return grads
 
 
@@ -200,9 +196,8 @@ def test_learnable_gain_keeps_graph(panda, panda_states):
     m = tb.HOCBF(_barriers(panda)["sphere"], panda, (k1, 10.0))
     m.constraints(panda_states[:1])
     grads = []
-    for fast in (True, False):
-        m.fast = fast
-        _, b, _ = m.constraints(panda_states[:4])
+    for path in ("analytic", "generic"):
+        _, b, _ = m.with_chain(path).constraints(panda_states[:4])
         grads.append(torch.autograd.grad(b.sum(), k1.log_k)[0])
     assert_close(grads[0], grads[1], "tight", rel=True)
 

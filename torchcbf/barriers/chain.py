@@ -29,15 +29,19 @@ from typing import NamedTuple
 
 import torch
 
+from torchcbf.barriers.protocols import AnalyticBarrier
 from torchcbf.errors import ConfigurationError, RelativeDegreeError
+from torchcbf.systems.protocols import SecondOrderSystem
 
 __all__ = [
+    "CHAIN_PATHS",
     "ChainResult",
     "ChainShrink",
     "analytic_chain_applies",
     "check_fast_structure",
     "fast_chain_applies",
     "hocbf_chain",
+    "resolve_chain_path",
 ]
 
 
@@ -127,15 +131,56 @@ def fast_chain_applies(h, system, m: int, shrink: ChainShrink | None = None) -> 
 def analytic_chain_applies(
     h, system, m: int, shrink: ChainShrink | None = None
 ) -> bool:
-    """Whether :func:`hocbf_chain` can take the analytic path: the fast path applies,
-    ``system`` has ``second_order_terms`` and ``h.analytic_applies(system)``."""
-    applies = getattr(h, "analytic_applies", None)
+    """Whether :func:`hocbf_chain` can take the analytic path: the fast path
+    applies, ``system`` is a :class:`~torchcbf.systems.SecondOrderSystem` and
+    ``h`` an :class:`~torchcbf.barriers.protocols.AnalyticBarrier` that
+    applies to it."""
     return (
         fast_chain_applies(h, system, m, shrink)
-        and callable(getattr(system, "second_order_terms", None))
-        and callable(applies)
-        and bool(applies(system))
+        and isinstance(system, SecondOrderSystem)
+        and isinstance(h, AnalyticBarrier)
+        and bool(h.analytic_applies(system))
     )
+
+
+CHAIN_PATHS = ("auto", "generic", "second-order", "analytic")
+
+
+def resolve_chain_path(h, system, m: int, path: str = "auto") -> str:
+    """The chain's path for ``h`` on ``system`` at relative degree ``m``, decided
+    once (a constraint method does it at construction):
+
+    - ``"analytic"``: closed-form derivatives, no autograd over the robot;
+    - ``"second-order"``: autograd over the kinematics only;
+    - ``"generic"``: autograd over ``h``, ``f``, ``g``, ``D`` (the reference).
+
+    ``"auto"`` takes the first that the declarations allow; a named path that
+    they do not allow raises. The declarations themselves are tested on the
+    first validated call (:func:`check_fast_structure`).
+
+    Raises:
+        ConfigurationError: unknown ``path``, or one the declarations rule out.
+    """
+    if path not in CHAIN_PATHS:
+        raise ConfigurationError(
+            f"unknown chain path `chain`={path!r}; choose one of {CHAIN_PATHS}"
+        )
+    allowed = ["generic"]
+    if fast_chain_applies(h, system, m):
+        allowed.append("second-order")
+        if analytic_chain_applies(h, system, m):
+            allowed.append("analytic")
+    if path == "auto":
+        return allowed[-1]
+    if path not in allowed:
+        raise ConfigurationError(
+            f"chain path {path!r} does not apply to barrier `{getattr(h, 'name', h)}` "
+            f"on {type(system).__name__} at m = {m} (allowed: {allowed}): "
+            f"'second-order' needs m = 2, h.position_only and system.second_order "
+            f"with nq; 'analytic' also needs the barrier's analytic_terms for "
+            f"this system"
+        )
+    return path
 
 
 def _derivative(fn, s: torch.Tensor, create_graph: bool) -> torch.Tensor:
@@ -301,14 +346,6 @@ def _second_order_chain(h, system, alphas, x, shrink, disturbance, create_graph)
     return out
 
 
-def shared_terms(system, x: torch.Tensor):
-    """The kinematics pass ``system`` already made at this very ``x``
-    (``system.cached_terms(x)``, e.g. the Panda's), to reuse instead of
-    recomputing it; ``None`` when the system keeps none or has none for ``x``."""
-    cached = getattr(system, "cached_terms", None)
-    return cached(x) if callable(cached) else None
-
-
 def hocbf_chain(
     h: Callable[[torch.Tensor], torch.Tensor],
     system,
@@ -320,8 +357,7 @@ def hocbf_chain(
     create_graph: bool = False,
     check: bool = False,
     name: str = "h",
-    fast: bool = True,
-    analytic: bool = True,
+    path: str = "auto",
     terms=None,
 ) -> ChainResult:
     """Build ``ψ_0..ψ_{m-1}`` and the top-order row quantities by autograd.
@@ -337,12 +373,10 @@ def hocbf_chain(
             parameters; otherwise every output is detached.
         check: test that ``L_g ψ_i`` (and ``∂ψ_i/∂x D``) vanish for ``i < m-1``.
         name: barrier name for messages.
-        fast: take the second-order, position-only path when
-            :func:`fast_chain_applies` and ``check`` is off; ``False`` forces the
-            generic path (the reference).
-        analytic: within the fast path, use the analytic derivatives when
-            :func:`analytic_chain_applies` (no autograd over the robot);
-            ``False`` keeps autograd over the kinematics.
+        path: ``"auto"``, ``"generic"``, ``"second-order"`` or ``"analytic"``
+            (:func:`resolve_chain_path`; a constraint method passes the path it
+            resolved at construction). A call with ``check`` runs the generic
+            path whatever ``path`` says: it is the reference the checks need.
         terms: ``system.second_order_terms(x)`` already computed (no grad), for
             the analytic path without ``create_graph``; ignored otherwise.
 
@@ -354,8 +388,12 @@ def hocbf_chain(
     """
     m = len(alphas)
     s = None if shrink is None else shrink.order
-    if fast and not check and fast_chain_applies(h, system, m, shrink):
-        if analytic and analytic_chain_applies(h, system, m, shrink):
+    if path == "auto":
+        path = resolve_chain_path(h, system, m)
+    if shrink is not None and shrink.order != 0:
+        path = "generic"  # the cheaper paths shrink at order 0 only
+    if path != "generic" and not check:
+        if path == "analytic":
             out = _analytic_chain(
                 h, system, alphas, x, shrink, disturbance, create_graph, terms
             )

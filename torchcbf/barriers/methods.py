@@ -18,6 +18,7 @@ Every row is scaled to unit ``‖A‖`` (when ``‖A‖ > 0``).
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import ClassVar
 
@@ -30,13 +31,13 @@ from torchcbf.barriers.barrier import as_barrier
 from torchcbf.barriers.chain import (
     ChainShrink,
     check_fast_structure,
-    fast_chain_applies,
     hocbf_chain,
-    shared_terms,
+    resolve_chain_path,
 )
 from torchcbf.barriers.epsilon import Epsilon, ExpEpsilon, as_epsilon
 from torchcbf.classk import ClassK, Linear, as_class_k
 from torchcbf.errors import ConfigurationError, ShapeError
+from torchcbf.systems.protocols import shared_terms
 
 __all__ = [
     "ConstraintMethod",
@@ -117,16 +118,17 @@ class ConstraintMethod(nn.Module):
             ``m = len(alphas)`` is the relative degree.
         validate: check the relative degree on the first call (and ``∂γ/∂ψ < 1``
             on every call for GP-P-HOCBF); ``False`` for hot loops.
+        chain: the chain's path, ``"auto"`` (the cheapest the declarations
+            allow), ``"generic"`` (autograd over everything, the reference),
+            ``"second-order"`` (``m = 2``, ``h.position_only``,
+            ``system.second_order``: autograd over the kinematics only) or
+            ``"analytic"`` (also the barrier's closed-form terms on a
+            :class:`~torchcbf.systems.SecondOrderSystem`); resolved once here
+            (:func:`~torchcbf.barriers.chain.resolve_chain_path`), the
+            declarations tested on the first validated call.
 
     Attributes:
-        fast: use the chain's second-order, position-only path where it applies
-            (``m = 2``, ``h.position_only``, ``system.second_order``; checked on
-            the first validated call, which runs the generic path); set ``False``
-            to force the generic autograd chain.
-        analytic: within the fast path, use the analytic derivatives where the
-            barrier and the system provide them (``analytic_terms``,
-            ``second_order_terms``); set ``False`` to keep autograd over the
-            kinematics.
+        chain_path: the resolved path.
 
     Raises:
         ConfigurationError: bad ``alphas`` or a length that contradicts
@@ -136,7 +138,9 @@ class ConstraintMethod(nn.Module):
     name: ClassVar[str] = ""
     uses_gp: ClassVar[bool] = True
 
-    def __init__(self, h, system, alphas, *, validate: bool = True) -> None:
+    def __init__(
+        self, h, system, alphas, *, validate: bool = True, chain: str = "auto"
+    ) -> None:
         super().__init__()
         self.h = as_barrier(h)
         self.system = system
@@ -157,10 +161,25 @@ class ConstraintMethod(nn.Module):
                 f"{len(self.alphas)} were given in `alphas` (one per order, α_1..α_m)"
             )
         self.validate = bool(validate)
-        self.fast = True
-        self.analytic = True
+        self.chain_path = resolve_chain_path(
+            self.h, system, self.relative_degree, chain
+        )
         self._checked = False
         self._compiled = None
+
+    def with_chain(self, chain: str) -> ConstraintMethod:
+        """This method with its chain on another path (``"generic"``,
+        ``"second-order"``, ``"analytic"``), sharing every parameter, buffer,
+        barrier and GP: the way to compare a path with the reference.
+
+        Raises:
+            ConfigurationError: ``chain`` does not apply (see ``chain`` above).
+        """
+        other = copy.copy(self)  # a new attribute dict; modules and tensors shared
+        other.chain_path = resolve_chain_path(
+            self.h, self.system, self.relative_degree, chain
+        )
+        return other
 
     @property
     def relative_degree(self) -> int:
@@ -212,8 +231,7 @@ class ConstraintMethod(nn.Module):
             create_graph=graph,
             check=check,
             name=self.h.name,
-            fast=self.fast,
-            analytic=self.analytic,
+            path=self.chain_path,
             terms=terms,
         )
 
@@ -304,9 +322,7 @@ class ConstraintMethod(nn.Module):
             check = self._validation_due(validate)
             if check:
                 self.system.ensure_validated(x)
-                if self.fast and fast_chain_applies(
-                    self.h, self.system, self.relative_degree
-                ):
+                if self.chain_path != "generic":
                     check_fast_structure(self.h, self.system, x, self.h.name)
             graph = self.needs_graph(x)
             A, b, psi, psi_star, h_star = self._rows(x, graph, bool(check))
@@ -369,8 +385,10 @@ class HOCBF(ConstraintMethod):
     name = "hocbf"
     uses_gp = False
 
-    def __init__(self, h, system, alphas, *, validate: bool = True) -> None:
-        super().__init__(h, system, alphas, validate=validate)
+    def __init__(
+        self, h, system, alphas, *, validate: bool = True, chain: str = "auto"
+    ) -> None:
+        super().__init__(h, system, alphas, validate=validate, chain=chain)
 
     def _rows(self, x, graph, check, sink=None, terms=None):
         c = self._chain(x, graph, check, terms=terms)
@@ -387,8 +405,10 @@ class GPHOCBF(ConstraintMethod):
 
     name = "gp-hocbf"
 
-    def __init__(self, h, system, gp, alphas, *, validate: bool = True) -> None:
-        super().__init__(h, system, alphas, validate=validate)
+    def __init__(
+        self, h, system, gp, alphas, *, validate: bool = True, chain: str = "auto"
+    ) -> None:
+        super().__init__(h, system, alphas, validate=validate, chain=chain)
         self.gp = gp
 
     def _rows(self, x, graph, check, sink=None, terms=None):
@@ -408,8 +428,10 @@ class GPRHOCBF(ConstraintMethod):
 
     name = "gp-rhocbf"
 
-    def __init__(self, h, system, gp, alphas, eta_bar, *, validate: bool = True):
-        super().__init__(h, system, alphas, validate=validate)
+    def __init__(
+        self, h, system, gp, alphas, eta_bar, *, validate: bool = True, chain="auto"
+    ):
+        super().__init__(h, system, alphas, validate=validate, chain=chain)
         self.gp = gp
         self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
 
@@ -435,9 +457,18 @@ class ISSfHOCBF(ConstraintMethod):
     name = "issf-hocbf"
 
     def __init__(
-        self, h, system, gp, alphas, eta_bar=None, epsilon=1.0, *, validate=True
+        self,
+        h,
+        system,
+        gp,
+        alphas,
+        eta_bar=None,
+        epsilon=1.0,
+        *,
+        validate=True,
+        chain="auto",
     ) -> None:
-        super().__init__(h, system, alphas, validate=validate)
+        super().__init__(h, system, alphas, validate=validate, chain=chain)
         self.gp = gp
         if eta_bar is not None:
             self.register_buffer("eta_bar", _check_eta_bar(eta_bar))
@@ -490,8 +521,9 @@ class GPPHOCBF(ConstraintMethod):
         shrink_order: int | None = None,
         *,
         validate: bool = True,
+        chain: str = "auto",
     ) -> None:
-        super().__init__(h, system, alphas, validate=validate)
+        super().__init__(h, system, alphas, validate=validate, chain=chain)
         for i, a in enumerate(self.alphas):
             if not isinstance(a, Linear):
                 raise ConfigurationError(
@@ -601,6 +633,7 @@ def method_from_name(
     epsilon=None,
     shrink_order: int | None = None,
     validate: bool = True,
+    chain: str = "auto",
 ) -> ConstraintMethod:
     """Build a constraint method from its name (one of :data:`METHOD_NAMES`).
 
@@ -616,19 +649,20 @@ def method_from_name(
             f"unknown constraint method `name`={name!r}; expected one of "
             f"{', '.join(METHOD_NAMES)}"
         )
+    common = {"validate": validate, "chain": chain}
     if key == "hocbf":
-        return HOCBF(h, system, alphas, validate=validate)
+        return HOCBF(h, system, alphas, **common)
     if gp is None:
         raise ConfigurationError(f"method {key!r} needs `gp` (an object with mean(x))")
     if key == "gp-hocbf":
-        return GPHOCBF(h, system, gp, alphas, validate=validate)
+        return GPHOCBF(h, system, gp, alphas, **common)
     if key == "issf-hocbf":
         eps = 1.0 if epsilon is None else epsilon
-        return ISSfHOCBF(h, system, gp, alphas, eta_bar, eps, validate=validate)
+        return ISSfHOCBF(h, system, gp, alphas, eta_bar, eps, **common)
     if eta_bar is None:
         raise ConfigurationError(f"method {key!r} needs `eta_bar` (η̄ > 0)")
     if key == "gp-rhocbf":
-        return GPRHOCBF(h, system, gp, alphas, eta_bar, validate=validate)
+        return GPRHOCBF(h, system, gp, alphas, eta_bar, **common)
     return GPPHOCBF(
-        h, system, gp, alphas, eta_bar, epsilon, shrink_order, validate=validate
+        h, system, gp, alphas, eta_bar, epsilon, shrink_order, **common
     )

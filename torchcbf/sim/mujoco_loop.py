@@ -49,7 +49,6 @@ from mujoco import rollout as mj_rollout
 from tqdm.auto import tqdm
 
 from torchcbf._validation import check_positive
-from torchcbf.barriers.chain import shared_terms
 from torchcbf.errors import (
     ConfigurationError,
     ModelError,
@@ -57,6 +56,7 @@ from torchcbf.errors import (
     NumericalWarning,
     ShapeError,
 )
+from torchcbf.systems.protocols import shared_terms
 
 __all__ = [
     "ROLLOUT_MIN_ENVS",

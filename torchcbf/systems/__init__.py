@@ -1,5 +1,6 @@
-"""Dynamical systems."""
+"""Dynamical systems and the capabilities they may declare."""
 
 from torchcbf.systems.control_affine import ControlAffineSystem
+from torchcbf.systems.protocols import SecondOrderSystem, SharedPassSystem, shared_terms
 
-__all__ = ["ControlAffineSystem"]
+__all__ = ["ControlAffineSystem", "SecondOrderSystem", "SharedPassSystem", "shared_terms"]

@@ -1,0 +1,31 @@
+"""What a barrier may offer beyond ``h(x)``, declared as a Protocol."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+
+__all__ = ["AnalyticBarrier"]
+
+
+@runtime_checkable
+class AnalyticBarrier(Protocol):
+    """A barrier of ``q`` alone with closed-form chain derivatives on some
+    :class:`~torchcbf.systems.protocols.SecondOrderSystem` (no autograd over
+    the robot: the chain's ``"analytic"`` path).
+
+    Attributes:
+        position_only: ``True``: ``h`` depends on ``q = x[..., :nq]`` only.
+    """
+
+    position_only: bool
+
+    def analytic_applies(self, system: Any) -> bool:
+        """Whether :meth:`analytic_terms` holds for ``system``'s pass."""
+        ...
+
+    def analytic_terms(self, terms: Any, q: torch.Tensor, qd: torch.Tensor):
+        """``(h, ∇_q h, ∂ḣ/∂q)`` `(...,)`, `(..., nq)`, `(..., nq)` from
+        ``system.second_order_terms(x)``, with ``ḣ = ∇_q h·q'``."""
+        ...
