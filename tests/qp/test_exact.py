@@ -24,14 +24,18 @@ def test_one_row_matches_bisection():
     assert bool(rep.reliable.all())
 
 
-def test_three_rows_match_dual_reference():
-    u_nom, A, b, _ = random_problems(1000, 3, seed=2)
+# The reference is one scipy dual solve per problem (about 20 ms each): 250
+# problems in the default run, the full 1000 (with the 4000 one-row problems,
+# the README's 5,000) under -m slow.
+@pytest.mark.parametrize("n", [250, pytest.param(1000, marks=pytest.mark.slow)])
+def test_three_rows_match_dual_reference(n):
+    u_nom, A, b, _ = random_problems(n, 3, seed=2)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
     ref, ok = ref_rows(u_nom, A, b)
     assert bool(ok.all()) and bool(sol.feasible.all())
     assert_close(sol.u, ref, 1e-9)
     n_act = ((A @ sol.u[..., None]).squeeze(-1) - b < 1e-9).sum(-1)
-    assert int((n_act >= 2).sum()) > 200  # many problems with several active rows
+    assert int((n_act >= 2).sum()) > n // 5  # many problems with several active rows
 
 
 @pytest.mark.parametrize("r", [1, 3])
@@ -127,8 +131,13 @@ def _grad_problem(r, seed):
     return u_nom, A, b
 
 
-@pytest.mark.parametrize("r", [1, 3])
-def test_gradcheck_exact(r):
+# Full mode at r = 3 perturbs each of 200 input entries (400 solves); the
+# default run checks a random projection of the Jacobian (fast mode) there.
+@pytest.mark.parametrize(
+    ("r", "fast"),
+    [(1, False), (3, True), pytest.param(3, False, marks=pytest.mark.slow)],
+)
+def test_gradcheck_exact(r, fast):
     u_nom, A, b = _grad_problem(r, 5)
     lo = torch.full((7,), -U_MAX, dtype=f64, requires_grad=True)
     hi = torch.full((7,), U_MAX, dtype=f64, requires_grad=True)
@@ -137,7 +146,7 @@ def test_gradcheck_exact(r):
     def f(u_nom, A, b, lo, hi):
         return solve_cbf_qp(u_nom, A, b, lo, hi, backend="exact").u
 
-    assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-7, fast_mode=fast)
 
 
 def test_gradcheck_exact_infeasible_relaxed():
