@@ -34,6 +34,10 @@ ROOT = Path(__file__).resolve().parent.parent
 METRICS = Path("results/metrics.json")
 EVALUATION = Path("results/evaluation/evaluation.json")
 BENCHMARK = Path("benchmarks/latest.json")
+TUNING = Path("results/tuning/tune.json")
+TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
+# every committed JSON a README table is rendered from
+SOURCES = (METRICS, EVALUATION, BENCHMARK, TUNING, TUNING_EVALUATION)
 
 _BLOCK = re.compile(
     r"(<!-- begin: (?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)",
@@ -144,6 +148,8 @@ def render_reproduction(path: Path) -> str:
 
 
 def _eval_label(spec: dict) -> str:
+    if spec.get("params"):
+        return "**gp-p-hocbf tuned** (ε(ψ) and gains learned)"
     if spec["kind"] != "gp-p-hocbf":
         return spec["kind"]
     lam = f"λ = {spec['lam']:g}"
@@ -159,9 +165,10 @@ def render_evaluation(path: Path) -> str:
     r = json.loads(path.read_text())
     lines = [
         "| method | episodes | safety rate | 95 % Wilson CI | worst min h (m²) "
-        "| infeasible-step rate | mean clearance (m) | ‖μ−δ‖ > η(x) (states) "
+        "| infeasible-step rate | mean clearance (m) | mean tracking RMSE (rad) "
+        "| ‖μ−δ‖ > η(x) (states) "
         "| ‖μ−δ‖ > η̄ (states) | outside region (states) | unsafe episodes |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in r["methods"].values():
         lo, hi = m["safety_rate_ci95"]
@@ -169,6 +176,7 @@ def render_evaluation(path: Path) -> str:
             f"| {_eval_label(m['spec'])} | {m['episodes']} | {m['safety_rate']:.3f} "
             f"| [{lo:.3f}, {hi:.3f}] | {_sci(m['worst_min_h'])} "
             f"| {_frac(m['infeasible_step_rate'])} | {m['mean_clearance']:.3f} "
+            f"| {m['mean_tracking_rmse']:.3f} "
             f"| {_frac(m['gp_bound_violation_fraction'])} "
             f"| {_frac(m['gp_error_above_eta_bar_fraction'])} "
             f"| {_frac(m['outside_gp_region_fraction'])} | {m['unsafe_episodes']} |"
@@ -183,6 +191,41 @@ def render_evaluation(path: Path) -> str:
         f"η̄ per GP group (scale {scales}): {etas}. "
         f"{', '.join(f'{c:,}' for c in sorted(checked))} states checked per method "
         f"(every {stride:g} ms of every episode).",
+    ]
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------- tuning
+
+
+def render_tuning(path: Path) -> str:
+    """What `torchcbf tune` learned and what it cost (results/tuning/tune.json)."""
+    r = json.loads(path.read_text())
+    start, tuned, st = r["start"], r["tuned"], r["settings"]
+    log = r["log"]
+    best = log[r["best_iteration"]]
+    k0 = ", ".join(f"{k:.3g}" for k in start["gains"])
+    k1 = ", ".join(f"{k:.3g}" for k in tuned["gains"])
+    machine = r["versions_and_machine"]
+    etas = " / ".join(f"{g['eta_bar']:.2f}" for g in r["gps"])
+    lines = [
+        "| | start (hand-set bounded ε, λ = 100) | tuned |",
+        "|---|---|---|",
+        f"| gains k_1, k_2 | {k0} | {k1} |",
+        f"| ε_min | {start['eps_min']:.3g} | {tuned['eps_min']:.3g} |",
+        f"| rollout loss (torch model) | {log[0]['loss']:.3g} "
+        f"| {best['loss']:.3g} (iteration {r['best_iteration']} of {len(log) - 1}) |",
+        f"| min h over the rollouts (m²) | {log[0]['min_h']:.2e} | {best['min_h']:.2e} |",
+        f"| infeasible steps in the rollouts | {log[0]['max_infeasible_steps']} "
+        f"| {best['max_infeasible_steps']} |",
+        "",
+        f"{st['iterations']} Adam iterations (lr {st['lr']:g}) over {st['scenarios']} "
+        f"randomised scenarios per iteration and {st['gp_seeds']} tuning GPs "
+        f"(η̄ = {etas}), {st['horizon']:g} s rollouts at dt = {st['dt'] * 1e3:g} ms, "
+        f"truncated back-propagation every {st['tbptt']} steps; "
+        f"{r['timings']['total_seconds'] / 60:.1f} min in all "
+        f"({r['timings']['gp_seconds']:.0f} s for the GPs) on "
+        f"{machine['cores']} cores of a {machine['cpu']}.",
     ]
     return "\n".join(lines)
 
@@ -429,6 +472,8 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
     return {
         "reproduction": render_reproduction(root / METRICS),
         "evaluation": render_evaluation(root / EVALUATION),
+        "tuning": render_tuning(root / TUNING),
+        "tuning-evaluation": render_evaluation(root / TUNING_EVALUATION),
         "perf-panda": render_perf_panda(bench),
         "perf-qp": render_perf_qp(bench),
         "perf-closed-loop": render_perf_closed_loop(bench),

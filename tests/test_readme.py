@@ -79,12 +79,10 @@ def test_readme_tables_match_committed_json():
 
 def test_check_detects_a_stale_table(tmp_path):
     # --check must fail when a number in a generated table is changed
-    for rel in (
-        "README.md",
-        "results/metrics.json",
-        "results/evaluation/evaluation.json",
-        "benchmarks/latest.json",
-    ):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from readme_tables import SOURCES
+
+    for rel in ("README.md", *SOURCES):
         dst = tmp_path / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         dst.write_bytes((ROOT / rel).read_bytes())
