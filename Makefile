@@ -7,7 +7,8 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= results
-REPRODUCE_ARGS ?=
+# the committed results/ include the tuned method (`torchcbf tune`, results/tuning)
+REPRODUCE_ARGS ?= --params results/tuning/tuned.pt
 
 .PHONY: setup reproduce test test-slow lint benchmark
 

@@ -87,8 +87,14 @@ def test_filter_gradcheck(backend):
     gain = wall.gain
 
     atol = 1e-7 if backend == "exact" else 1e-4
+    # qpth: a random projection of the Jacobian (each column is a qpth solve);
+    # the full Jacobian under -m slow (test_filter_gradcheck_qpth_full)
     assert torch.autograd.gradcheck(
-        lambda x, u: filt(x, u)[0], (x, u_nom), eps=1e-6, atol=atol
+        lambda x, u: filt(x, u)[0],
+        (x, u_nom),
+        eps=1e-6,
+        atol=atol,
+        fast_mode=backend == "qpth",
     )
     # parameter gradient against a finite difference
     u = filt(x, u_nom)[0]
@@ -100,6 +106,18 @@ def test_filter_gradcheck(backend):
         um = filt(x, u_nom)[0].sum()
         gain += 1e-6
     assert_close(g_auto, (up - um) / 2e-6, atol)
+
+
+@pytest.mark.slow
+def test_filter_gradcheck_qpth_full():
+    filt = SafetyFilter([WallCBF(0)], u_min=-5.0, u_max=5.0, backend="qpth")
+    x, u_nom = _states(5, seed=1)
+    assert torch.autograd.gradcheck(
+        lambda x, u: filt(x, u)[0],
+        (x.requires_grad_(), u_nom.requires_grad_()),
+        eps=1e-6,
+        atol=1e-4,
+    )
 
 
 def test_filter_gradients_agree_between_backends():
