@@ -36,8 +36,9 @@ EVALUATION = Path("results/evaluation/evaluation.json")
 BENCHMARK = Path("benchmarks/latest.json")
 TUNING = Path("results/tuning/tune.json")
 TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
+TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 # every committed JSON a README table is rendered from
-SOURCES = (METRICS, EVALUATION, BENCHMARK, TUNING, TUNING_EVALUATION)
+SOURCES = (METRICS, EVALUATION, BENCHMARK, TUNING, TUNING_EVALUATION, TORQUE_STUDY)
 
 _BLOCK = re.compile(
     r"(<!-- begin: (?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)",
@@ -112,6 +113,29 @@ def render_reproduction(path: Path) -> str:
     from torchcbf.experiments.reproduce import evaluate_claims
 
     r = json.loads(path.read_text())
+    lines = _reproduction_table(r)
+    claims = evaluate_claims(r["methods"], r["gp_bound_check"])
+    stored = r.get("claims", {})
+    for name, c in claims.items():
+        if name in stored and bool(stored[name]["holds"]) != bool(c["holds"]):
+            raise SystemExit(
+                f"claim {name}: the committed metrics.json says holds="
+                f"{stored[name]['holds']}, the current evaluate_claims says "
+                f"{c['holds']}; rerun `torchcbf reproduce`"
+            )
+        verdict = "holds" if c["holds"] else "does NOT hold"
+        lines.append(f"- **{name}**: {verdict}. {c['detail']}")
+    return "\n".join(lines)
+
+
+def render_torque_study(path: Path) -> str:
+    """The reproduction at a scaled torque box: η̄ line and per-method table."""
+    r = json.loads(path.read_text())
+    scale = r["config"]["torque_scale"]
+    return "\n".join([f"Torque limits × {scale:g}.", ""] + _reproduction_table(r))
+
+
+def _reproduction_table(r: dict) -> list[str]:
     lines = [
         f"η̄² = {r['eta_bar_sq']:.4g} (η̄ = {r['eta_bar']:.4g}); GP bound violations "
         f"along all runs: {r['bound_violation_fraction']:.3g}",
@@ -130,18 +154,7 @@ def render_reproduction(path: Path) -> str:
             f"| {m['outside_gp_region_fraction']:.2f} | {m['filter_ms_per_step']:.2f} |"
         )
     lines.append("")
-    claims = evaluate_claims(r["methods"], r["gp_bound_check"])
-    stored = r.get("claims", {})
-    for name, c in claims.items():
-        if name in stored and bool(stored[name]["holds"]) != bool(c["holds"]):
-            raise SystemExit(
-                f"claim {name}: the committed metrics.json says holds="
-                f"{stored[name]['holds']}, the current evaluate_claims says "
-                f"{c['holds']}; rerun `torchcbf reproduce`"
-            )
-        verdict = "holds" if c["holds"] else "does NOT hold"
-        lines.append(f"- **{name}**: {verdict}. {c['detail']}")
-    return "\n".join(lines)
+    return lines
 
 
 # ---------------------------------------------------------------- evaluation
@@ -474,6 +487,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "evaluation": render_evaluation(root / EVALUATION),
         "tuning": render_tuning(root / TUNING),
         "tuning-evaluation": render_evaluation(root / TUNING_EVALUATION),
+        "torque-study": render_torque_study(root / TORQUE_STUDY),
         "perf-panda": render_perf_panda(bench),
         "perf-qp": render_perf_qp(bench),
         "perf-closed-loop": render_perf_closed_loop(bench),

@@ -18,6 +18,7 @@ class _Stop(KeyboardInterrupt):
     pass
 
 
+@pytest.mark.slow  # about 1.5 min on 2 cores (GP collection and fit, twice)
 def test_quick_tune_interrupt_resume_and_outputs(tmp_path):
     def stop(i, record):
         if i == 0:
