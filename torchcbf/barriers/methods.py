@@ -166,6 +166,7 @@ class ConstraintMethod(nn.Module):
         )
         self._checked = False
         self._compiled = None
+        self._row_parameters = None
 
     def with_chain(self, chain: str) -> ConstraintMethod:
         """This method with its chain on another path (``"generic"``,
@@ -186,19 +187,38 @@ class ConstraintMethod(nn.Module):
         """``m``."""
         return len(self.alphas)
 
-    def row_parameters(self):
+    def row_parameters(self) -> list:
         """The parameters the rows depend on, named: every parameter of this
         method but those of a GP that declares its mean depends on none
         (:meth:`DisturbanceGP.mean_parameters
         <torchcbf.gp.DisturbanceGP.mean_parameters>`: GPyTorch's
-        ``raw_lengthscale`` is a reference copy the mean never reads)."""
+        ``raw_lengthscale`` is a reference copy the mean never reads).
+
+        Collected once, on the first call (walking the module tree costs tens
+        of µs, more than a compiled step's checks may): optimisers,
+        ``load_state_dict`` and ``.to()`` update parameters in place and keep
+        them; after assigning a new parameter or module, call
+        :meth:`refresh_parameters`."""
+        if self._row_parameters is None:
+            self._row_parameters = self._collect_row_parameters()
+        return self._row_parameters
+
+    def refresh_parameters(self) -> None:
+        """Collect :meth:`row_parameters` again (after a parameter or module
+        of this method was replaced)."""
+        self._row_parameters = None
+
+    def _collect_row_parameters(self) -> list:
         gp = getattr(self, "gp", None)
-        mean_parameters = getattr(gp, "mean_parameters", None)
-        skip = set()
-        if isinstance(gp, nn.Module) and callable(mean_parameters):
-            used = {id(p) for p in mean_parameters()}
-            skip = {id(p) for p in gp.parameters() if id(p) not in used}
-        return [(n, p) for n, p in self.named_parameters() if id(p) not in skip]
+        declared = getattr(gp, "mean_parameters", None)
+        out = [(n, p) for n, p in self._parameters.items() if p is not None]
+        for name, child in self.named_children():
+            if child is gp and callable(declared):
+                # the GP's module tree is not walked (it is large: GPyTorch)
+                out += [(f"{name}.mean_parameter{i}", p) for i, p in enumerate(declared())]
+            else:
+                out += [(f"{name}.{n}", p) for n, p in child.named_parameters()]
+        return out
 
     def needs_graph(self, x: torch.Tensor) -> bool:
         """Whether rows at ``x`` need an autograd graph: grad mode is on and
