@@ -422,7 +422,7 @@ def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
         assert b["safety_rate"] == a["safety_rate"]
 
     writes = {"n": 0}
-    original = ev._write_json
+    original = ev.write_json
 
     def interrupt_after_first_method(path, res):
         original(path, res)
@@ -431,7 +431,7 @@ def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
             if writes["n"] == 1:
                 raise KeyboardInterrupt
 
-    monkeypatch.setattr(ev, "_write_json", interrupt_after_first_method)
+    monkeypatch.setattr(ev, "write_json", interrupt_after_first_method)
     with pytest.raises(KeyboardInterrupt):
         ev.run_evaluation(out, workers=2, **kwargs)
     on_disk = json.loads((out / "evaluation.json").read_text())

@@ -69,6 +69,7 @@ from torchcbf.experiments.franka import (
     solver_flags,
     true_disturbance,
 )
+from torchcbf.experiments.records import recorded_run, write_json
 from torchcbf.filter import SafetyFilter
 from torchcbf.robots import Panda
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
@@ -762,12 +763,6 @@ def _writable(out_dir) -> Path:
     return ensure_writable_dir(out_dir, "out_dir")
 
 
-def _write_json(path: Path, result: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, path)
-
-
 def min_h_figure(methods: dict, path: Path) -> None:
     """Strip plot of each episode's ``min_t h`` per method (symlog scale)."""
     import matplotlib
@@ -1059,7 +1054,7 @@ def run_evaluation(
         "timings": {},
         "versions_and_machine": machine_info(),
     }
-    try:
+    with recorded_run(json_path, result, start):
         torch.manual_seed(seed)
         panda = Panda()
         t0 = time.perf_counter()
@@ -1092,7 +1087,7 @@ def run_evaluation(
                     "episodes": int((eps.group == g).sum()),
                 }
             )
-        _write_json(json_path, result)
+        write_json(json_path, result)
         gps = [(m.gp, m.eta_bar) for m in models]
         shared = (scenario, gps, eps, faults, horizon, stepper)
         if workers > 1:
@@ -1111,15 +1106,8 @@ def run_evaluation(
             # in the methods' order, whichever finished first
             result["methods"] = {specs[j].label: done[j] for j in sorted(done)}
             result["timings"]["total_seconds"] = time.perf_counter() - start
-            _write_json(json_path, result)
+            write_json(json_path, result)
             min_h_figure(result["methods"], out / "min_h.png")
-        result["status"] = "complete"
-    except KeyboardInterrupt:
-        result["status"] = "interrupted"
-        raise
-    finally:
-        result["timings"]["total_seconds"] = time.perf_counter() - start
-        _write_json(json_path, result)
     return result
 
 

@@ -26,9 +26,7 @@ continues from it (refused if it was made on other GP data).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -37,6 +35,7 @@ import torch
 
 from torchcbf._validation import ensure_writable_dir
 from torchcbf.errors import ConfigurationError
+from torchcbf.experiments.records import recorded_run, write_json
 from torchcbf.tuning.objective import LossWeights
 from torchcbf.tuning.params import (
     TunedParameters,
@@ -188,12 +187,6 @@ def _figures(params: TunedParameters, log: list, out: Path) -> None:
     plt.close(fig)
 
 
-def _write_json(path: Path, result: dict) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, path)
-
-
 def _start(settings, out, fingerprint, resume):
     """Parameters, Adam and the loss log: fresh, or from ``checkpoint.pt``."""
     params = TunedParameters(settings.epsilon_kind)
@@ -259,7 +252,7 @@ def run_tuning(
     }
     json_path = out / "tune.json"
     torch.manual_seed(seed)
-    try:
+    with recorded_run(json_path, result, start):
         panda = Panda(validate_inputs=False)
         scenario, randomisation, models = _gps(settings, seed, panda, out, progress)
         gps = [(m.gp, m.eta_bar) for m in models]
@@ -333,7 +326,7 @@ def run_tuning(
             )
             bar.set_postfix(loss=f"{res.loss:.4g}")
             result["log"] = log
-            _write_json(json_path, result)
+            write_json(json_path, result)
             if on_iteration is not None:
                 on_iteration(i, record)
         result["timings"]["tuning_seconds"] = time.perf_counter() - t_tune
@@ -349,13 +342,6 @@ def run_tuning(
         result["tuned"] = final.summary()
         result["start"] = TunedParameters(settings.epsilon_kind).summary()
         _figures(final, log, out)
-        result["status"] = "complete"
-    except KeyboardInterrupt:
-        result["status"] = "interrupted"
-        raise
-    finally:
-        result["timings"]["total_seconds"] = time.perf_counter() - start
-        _write_json(json_path, result)
     return result
 
 
