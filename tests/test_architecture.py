@@ -1,0 +1,160 @@
+"""The package's layering, read from its source (``docs/architecture.md``).
+
+Every ``import`` statement counts, function-level ones included: a cycle
+through a function-level import is still a cycle a reader has to untangle.
+"""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "torchcbf"
+MAX_FUNCTION_LINES = 120
+# the applications: reached by the command line, imported by no core module
+APPLICATIONS = ("torchcbf.apps", "torchcbf.cli")
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for path in PACKAGE.rglob("*.py"):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _imported(name: str, node: ast.AST, is_package: bool) -> list[str]:
+    """The torchcbf modules an import statement of module ``name`` loads.
+
+    ``from pkg import sub`` counts as importing ``pkg.sub`` when ``sub`` is a
+    module, and as ``pkg`` otherwise."""
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    assert isinstance(node, ast.ImportFrom)
+    if node.level:
+        base = name.split(".") if is_package else name.split(".")[:-1]
+        base = base[: len(base) - (node.level - 1)]
+        target = ".".join([*base, *([node.module] if node.module else [])])
+    else:
+        target = node.module or ""
+    out = []
+    for alias in node.names:
+        sub = f"{target}.{alias.name}"
+        out.append(sub if sub in MODULES else target)
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {m: set() for m in MODULES}
+    for name, path in MODULES.items():
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                for target in _imported(name, node, path.name == "__init__.py"):
+                    if target in MODULES and target != name:
+                        graph[name].add(target)
+    return graph
+
+
+GRAPH = _graph()
+
+
+def _reachable(start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        for nxt in GRAPH[todo.pop()]:
+            if nxt not in seen:
+                seen.add(nxt)
+                todo.append(nxt)
+    return seen
+
+
+def _is_within(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def test_no_import_cycle():
+    # A package importing its own submodules (its __init__ re-exporting them)
+    # is not a cycle; a submodule reaching back to itself is.
+    cycles = sorted(m for m in GRAPH if m in _reachable(m))
+    assert cycles == [], f"modules on an import cycle: {cycles}"
+
+
+def test_simulation_imports_no_barrier_or_filter():
+    sim = [m for m in GRAPH if _is_within(m, "torchcbf.sim")]
+    bad = {
+        m: sorted(
+            t for t in GRAPH[m] if t.split(".")[1] in ("barriers", "methods", "filter")
+        )
+        for m in sim
+    }
+    assert all(not v for v in bad.values()), bad
+
+
+def test_filter_imports_nothing_from_the_simulation():
+    reach = _reachable("torchcbf.filter")
+    assert not [m for m in reach if _is_within(m, "torchcbf.sim")]
+
+
+def test_core_imports_no_application():
+    core = [m for m in GRAPH if not any(_is_within(m, a) for a in APPLICATIONS)]
+    bad = {
+        m: sorted(t for t in GRAPH[m] if any(_is_within(t, a) for a in APPLICATIONS))
+        for m in core
+    }
+    assert all(not v for v in bad.values()), {k: v for k, v in bad.items() if v}
+
+
+def _functions():
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                yield name, node
+
+
+def test_no_function_over_the_limit():
+    long = sorted(
+        (node.end_lineno - node.lineno + 1, f"{name}.{node.name}")
+        for name, node in _functions()
+        if node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES
+    )
+    assert long == [], f"functions over {MAX_FUNCTION_LINES} lines: {long}"
+
+
+# Documents that live outside this repository (the project's private notes)
+# and absolute machine paths: neither may be referred to.
+OUTSIDE = re.compile(r"SPEC\s*§|SPEC\.md|facts/|\.\./shared|/work/|/home/|/Users/")
+TEXT_SUFFIXES = {".py", ".md", ".toml", ".json", ".ipynb", ".cfg", ".txt", ".yml"}
+
+
+def _repository_texts():
+    skip = {".git", ".venv", "build", "dist", ".ruff_cache", ".pytest_cache"}
+    for path in ROOT.rglob("*"):
+        rel = path.relative_to(ROOT)
+        if any(part in skip or part.endswith(".egg-info") for part in rel.parts):
+            continue
+        if path.is_file() and path.suffix in TEXT_SUFFIXES and path != Path(__file__):
+            yield rel, path
+
+
+@pytest.mark.parametrize("kind", ["documents", "paths"])
+def test_no_reference_outside_the_repository(kind):
+    bad = []
+    for rel, path in _repository_texts():
+        if path.stat().st_size > 5_000_000:
+            continue
+        text = path.read_text(errors="replace")
+        for match in OUTSIDE.finditer(text):
+            is_path = match.group(0).startswith("/")
+            if is_path == (kind == "paths"):
+                bad.append(f"{rel}: {match.group(0)!r}")
+    assert bad == [], bad[:20]
