@@ -387,6 +387,62 @@ class _RolloutStepper:
             mujoco.mj_forward(m, d)
 
 
+def _check_counts(n_envs, stepper: str, threads: int | None) -> int:
+    """Check ``n_envs`` and ``stepper``; the number of threads (default
+    ``min(2, os.cpu_count())``), checked."""
+    if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)):
+        raise ConfigurationError(
+            f"expected `n_envs` to be a positive int, got {n_envs!r}"
+        )
+    if n_envs <= 0:
+        raise ConfigurationError(f"expected `n_envs` > 0, got {n_envs}")
+    if stepper not in STEPPERS:
+        raise ConfigurationError(
+            f"expected `stepper` one of {STEPPERS}, got {stepper!r}"
+        )
+    if threads is None:
+        threads = min(2, os.cpu_count() or 1)
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)):
+        raise ConfigurationError(f"expected `threads` an int >= 1, got {threads!r}")
+    if threads < 1:
+        raise ConfigurationError(f"expected `threads` >= 1, got {threads}")
+    return threads
+
+
+def _robot_model(robot, dt: float | None) -> mujoco.MjModel:
+    """``robot.model``, checked; a copy with timestep ``dt`` when that differs."""
+    model = getattr(robot, "model", None)
+    if not isinstance(model, mujoco.MjModel):
+        raise ModelError(
+            f"expected `robot.model` to be a mujoco.MjModel, got {type(model).__name__}"
+        )
+    if model.nq != model.nv:
+        raise ModelError(
+            f"MujocoLoop needs nq == nv (hinge/slide joints), got nq={model.nq}, "
+            f"nv={model.nv}"
+        )
+    if model.nu == 0:
+        raise ModelError("the robot model has no actuators (nu == 0)")
+    if dt is not None:
+        dt = check_positive(dt, "dt")
+        if dt != model.opt.timestep:
+            model = copy.deepcopy(model)
+            model.opt.timestep = dt
+    return model
+
+
+def _ctrl_range(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """The ``(lo, hi)`` MuJoCo clamps ``ctrl`` to (``±inf`` where it does not)."""
+    # MuJoCo clamps ctrl to ctrlrange for ctrl-limited actuators (unless the
+    # clampctrl flag is disabled).
+    limited = model.actuator_ctrllimited.astype(bool)
+    if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL):
+        limited[:] = False
+    lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
+    hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
+    return lo, hi
+
+
 class MujocoLoop:
     """Run ``N`` MuJoCo environments of one robot in closed loop with a controller.
 
@@ -438,40 +494,8 @@ class MujocoLoop:
         stepper: str = "auto",
         threads: int | None = None,
     ) -> None:
-        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)):
-            raise ConfigurationError(
-                f"expected `n_envs` to be a positive int, got {n_envs!r}"
-            )
-        if n_envs <= 0:
-            raise ConfigurationError(f"expected `n_envs` > 0, got {n_envs}")
-        if stepper not in STEPPERS:
-            raise ConfigurationError(
-                f"expected `stepper` one of {STEPPERS}, got {stepper!r}"
-            )
-        if threads is None:
-            threads = min(2, os.cpu_count() or 1)
-        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)):
-            raise ConfigurationError(f"expected `threads` an int >= 1, got {threads!r}")
-        if threads < 1:
-            raise ConfigurationError(f"expected `threads` >= 1, got {threads}")
-        model = getattr(robot, "model", None)
-        if not isinstance(model, mujoco.MjModel):
-            raise ModelError(
-                "expected `robot.model` to be a mujoco.MjModel, "
-                f"got {type(model).__name__}"
-            )
-        if model.nq != model.nv:
-            raise ModelError(
-                f"MujocoLoop needs nq == nv (hinge/slide joints), got nq={model.nq}, "
-                f"nv={model.nv}"
-            )
-        if model.nu == 0:
-            raise ModelError("the robot model has no actuators (nu == 0)")
-        if dt is not None:
-            dt = check_positive(dt, "dt")
-            if dt != model.opt.timestep:
-                model = copy.deepcopy(model)
-                model.opt.timestep = dt
+        threads = _check_counts(n_envs, stepper, threads)
+        model = _robot_model(robot, dt)
         self.robot = robot
         self.model = model
         self.n_envs = int(n_envs)
@@ -480,7 +504,14 @@ class MujocoLoop:
         self.nu = int(model.nu)
         self.validate = bool(validate)
         self.threads = int(threads)
+        self._set_disturbance(disturbance_scale, disturbance)
+        self._set_ee_site(getattr(robot, "ee_site", None))
+        self._ctrl_lo, self._ctrl_hi = _ctrl_range(model)
+        self.stepper = self._resolve_stepper(stepper)
+        self.data = [mujoco.MjData(model) for _ in range(self.n_envs)]
 
+    def _set_disturbance(self, disturbance_scale, disturbance: bool) -> None:
+        """Check and set ``disturbance`` and the `(N,)` ``disturbance_scale``."""
         scale = torch.as_tensor(disturbance_scale, dtype=torch.float64)
         if scale.dim() == 0:
             scale = scale.expand(self.n_envs)
@@ -496,35 +527,30 @@ class MujocoLoop:
         self.disturbance = bool(disturbance)
         self.disturbance_scale = scale.clone()
 
-        ee_site = getattr(robot, "ee_site", None)
+    def _set_ee_site(self, ee_site: str | None) -> None:
+        """Set ``ee_site`` and its site id (``-1``: none logged)."""
         self.ee_site = ee_site
         self._site_id = -1
         if ee_site is not None:
-            self._site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, ee_site)
+            self._site_id = mujoco.mj_name2id(
+                self.model, mujoco.mjtObj.mjOBJ_SITE, ee_site
+            )
             if self._site_id < 0:
                 raise ModelError(
                     f"`robot.ee_site` {ee_site!r} is not a site of the robot model"
                 )
 
-        # MuJoCo clamps ctrl to ctrlrange for ctrl-limited actuators (unless the
-        # clampctrl flag is disabled).
-        limited = model.actuator_ctrllimited.astype(bool)
-        if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL):
-            limited[:] = False
-        lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
-        hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
-        self._ctrl_lo, self._ctrl_hi = lo, hi
-
+    def _resolve_stepper(self, stepper: str) -> str:
+        """``"rollout"`` or ``"loop"`` for the asked ``stepper``."""
         missing = self._rollout_unsupported()
         if stepper == "rollout" and missing:
             raise ConfigurationError(f"`stepper`='rollout' is not available: {missing}")
         if stepper == "auto":
-            shared = callable(getattr(robot, "cached_terms", None))
+            shared = callable(getattr(self.robot, "cached_terms", None))
             least = ROLLOUT_MIN_ENVS_SHARED if shared else ROLLOUT_MIN_ENVS
             fast = not missing and self.n_envs >= least
             stepper = "rollout" if fast else "loop"
-        self.stepper = stepper
-        self.data = [mujoco.MjData(model) for _ in range(self.n_envs)]
+        return stepper
 
     def _rollout_unsupported(self) -> str | None:
         """Why the rollout stepper cannot run this robot (``None``: it can)."""
@@ -656,89 +682,96 @@ class MujocoLoop:
         """
         horizon = check_positive(horizon, "horizon")
         n_steps = max(int(round(horizon / self.dt)), 1)
-        N, nq, nu = self.n_envs, self.nq, self.nu
         q_init = self._initial(q0, "q0", self._default_q0())
-        qd_init = self._initial(qd0, "qd0", np.zeros(nq))
-
-        neg_scale = (-self.disturbance_scale).numpy().copy()
-        disturb = bool(np.any(neg_scale != 0.0))
-        lo, hi = self._ctrl_lo, self._ctrl_hi
-
-        X = np.zeros((n_steps + 1, N, 2 * nq))  # row k: x_k; row T: final state
-        EE = np.zeros((n_steps + 1, N, 3))
-        U_cmd = np.zeros((n_steps, N, nu))
-        U_app = np.zeros((n_steps, N, nu))
-        extras_log: dict[str, np.ndarray] | None = None
-        diverged = np.zeros(N, dtype=bool)
-        diverged_step = np.full(N, -1, dtype=np.int64)
-
+        qd_init = self._initial(qd0, "qd0", np.zeros(self.nq))
+        run = _Run(self, n_steps)
         stepper = (_RolloutStepper if self.stepper == "rollout" else _LoopStepper)(self)
-        stepper.start(q_init, qd_init, X[0], EE[0])
-        alive = list(range(N))
-
-        def freeze(envs, k: int) -> None:
-            nonlocal alive
-            diverged[envs] = True
-            diverged_step[envs] = k
-            alive = [i for i in alive if not diverged[i]]
-
+        stepper.start(q_init, qd_init, run.X[0], run.EE[0])
         bar = tqdm(total=n_steps, disable=not progress, desc="sim", leave=False)
         try:
             for k in range(n_steps):
-                x_seen = torch.from_numpy(X[k].copy())
-                out = controller(k * self.dt, x_seen)
-                stepper.seen = x_seen
-                u, extras = self._split_output(out)
-                if k == 0 or self.validate:
-                    self._check_u(u)
-                u_np = U_cmd[k]
-                u_np[:] = u.detach().cpu().numpy()
-                if extras:
-                    if extras_log is None:
-                        extras_log = self._alloc_extras(extras, n_steps)
-                    self._log_extras(extras_log, extras, k)
-                # NaN, inf and |u| > mjMAXVAL (MuJoCo would zero ctrl and warn):
-                # the environment stops here. NaN fails the comparison too.
-                if not np.abs(u_np).max() <= _MAXVAL:
-                    bad = ~(np.abs(u_np) <= _MAXVAL).all(axis=1) & ~diverged
-                    freeze(np.flatnonzero(bad), k)
-                np.minimum(np.maximum(u_np, lo, out=U_app[k]), hi, out=U_app[k])
-
-                X_next, EE_next = X[k + 1], EE[k + 1]
-                if alive:
-                    bad = stepper.step(
-                        alive, u_np, neg_scale, disturb, X[k], X_next, EE_next
-                    )
-                    rows = np.asarray(alive)
-                    bad |= ~np.isfinite(X_next[rows]).all(axis=1)
-                    if bad.any():
-                        freeze(rows[bad], k)
-                else:
-                    stepper.flush()
-                if len(alive) < N:
-                    X_next[diverged] = X[k, diverged]
-                    EE_next[diverged] = EE[k, diverged]
-                    U_app[k, diverged] = 0.0
+                u_np = self._command(run, stepper, controller, k)
+                self._advance(run, stepper, u_np, k)
                 if (k + 1) % _PROGRESS_CHUNK == 0:
                     bar.update(_PROGRESS_CHUNK)
             bar.update(n_steps - bar.n)
         finally:
             bar.close()
             stepper.finish()
+        if run.diverged.any():
+            self._warn_diverged(run, stacklevel=3)  # the caller of run()
+        return self._to_log(run)
 
-        if diverged.any():
-            warnings.warn(
-                f"{int(diverged.sum())} of {N} environments diverged (steps "
-                f"{diverged_step[diverged].tolist()}); they were frozen, see "
-                "SimLog.diverged",
-                NumericalWarning,
-                stacklevel=2,
+    def _command(self, run: _Run, stepper, controller: Controller, k: int):
+        """Stage 1 of step ``k``: ask the controller for ``u_k`` at ``x_k``, log
+        it (and its extras), freeze the environments whose command MuJoCo would
+        refuse, and clip the rest to ``ctrlrange`` into ``U_app[k]``."""
+        x_seen = torch.from_numpy(run.X[k].copy())
+        out = controller(k * self.dt, x_seen)
+        stepper.seen = x_seen
+        u, extras = self._split_output(out)
+        if k == 0 or self.validate:
+            self._check_u(u)
+        u_np = run.U_cmd[k]
+        u_np[:] = u.detach().cpu().numpy()
+        if extras:
+            if run.extras_log is None:
+                run.extras_log = self._alloc_extras(extras, run.n_steps)
+            self._log_extras(run.extras_log, extras, k)
+        # NaN, inf and |u| > mjMAXVAL (MuJoCo would zero ctrl and warn):
+        # the environment stops here. NaN fails the comparison too.
+        if not np.abs(u_np).max() <= _MAXVAL:
+            bad = ~(np.abs(u_np) <= _MAXVAL).all(axis=1) & ~run.diverged
+            run.freeze(np.flatnonzero(bad), k)
+        U_app = run.U_app
+        np.minimum(
+            np.maximum(u_np, self._ctrl_lo, out=U_app[k]), self._ctrl_hi, out=U_app[k]
+        )
+        return u_np
+
+    def _advance(self, run: _Run, stepper, u_np: np.ndarray, k: int) -> None:
+        """Stage 2 of step ``k``: step the live environments to ``x_{k+1}``,
+        freeze those whose step went bad, and hold every frozen one at ``x_k``
+        with nothing applied."""
+        X, EE = run.X, run.EE
+        X_next, EE_next = X[k + 1], EE[k + 1]
+        if run.alive:
+            bad = stepper.step(
+                run.alive, u_np, run.neg_scale, run.disturb, X[k], X_next, EE_next
             )
+            rows = np.asarray(run.alive)
+            bad |= ~np.isfinite(X_next[rows]).all(axis=1)
+            if bad.any():
+                run.freeze(rows[bad], k)
+        else:
+            stepper.flush()
+        if len(run.alive) < self.n_envs:
+            diverged = run.diverged
+            X_next[diverged] = X[k, diverged]
+            EE_next[diverged] = EE[k, diverged]
+            run.U_app[k, diverged] = 0.0
+
+    def _warn_diverged(self, run: _Run, stacklevel: int) -> None:
+        """Warn that (and which) environments diverged."""
+        diverged = run.diverged
+        warnings.warn(
+            f"{int(diverged.sum())} of {self.n_envs} environments diverged (steps "
+            f"{run.diverged_step[diverged].tolist()}); they were frozen, see "
+            "SimLog.diverged",
+            NumericalWarning,
+            stacklevel=stacklevel,
+        )
+
+    def _to_log(self, run: _Run) -> SimLog:
+        """The :class:`SimLog` of a finished run."""
+        nq, n_steps, diverged_step = self.nq, run.n_steps, run.diverged_step
+        U_cmd, U_app = run.U_cmd, run.U_app
         # Frozen rows (k >= diverged_step) applied nothing: not "clipped".
         steps = np.arange(n_steps)[:, None]
         frozen = (diverged_step[None, :] >= 0) & (steps >= diverged_step[None, :])
         clipped = (U_app != U_cmd) & np.isfinite(U_cmd) & ~frozen[:, :, None]
-        X_t = torch.from_numpy(X)
+        X_t = torch.from_numpy(run.X)
+        extras_log = run.extras_log or {}
         return SimLog(
             t=torch.arange(n_steps, dtype=torch.float64) * self.dt,
             q=X_t[:-1, :, :nq],
@@ -746,9 +779,9 @@ class MujocoLoop:
             u_cmd=torch.from_numpy(U_cmd),
             u_applied=torch.from_numpy(U_app),
             clipped=torch.from_numpy(clipped),
-            ee=torch.from_numpy(EE[:-1]),
-            extras={key: torch.from_numpy(v) for key, v in (extras_log or {}).items()},
-            diverged=torch.from_numpy(diverged),
+            ee=torch.from_numpy(run.EE[:-1]),
+            extras={key: torch.from_numpy(v) for key, v in extras_log.items()},
+            diverged=torch.from_numpy(run.diverged),
             diverged_step=torch.from_numpy(diverged_step),
             final_q=X_t[-1, :, :nq].clone(),
             final_qd=X_t[-1, :, nq:].clone(),
@@ -756,3 +789,28 @@ class MujocoLoop:
             disturbance_scale=self.disturbance_scale.clone(),
             stepper=self.stepper,
         )
+
+
+class _Run:
+    """The arrays one :meth:`MujocoLoop.run` of ``T`` steps fills, and which
+    environments are still stepped."""
+
+    def __init__(self, loop: MujocoLoop, n_steps: int) -> None:
+        N, nq, nu = loop.n_envs, loop.nq, loop.nu
+        self.n_steps = n_steps
+        self.neg_scale = (-loop.disturbance_scale).numpy().copy()
+        self.disturb = bool(np.any(self.neg_scale != 0.0))
+        self.X = np.zeros((n_steps + 1, N, 2 * nq))  # row k: x_k; row T: final state
+        self.EE = np.zeros((n_steps + 1, N, 3))
+        self.U_cmd = np.zeros((n_steps, N, nu))
+        self.U_app = np.zeros((n_steps, N, nu))
+        self.extras_log: dict[str, np.ndarray] | None = None
+        self.diverged = np.zeros(N, dtype=bool)
+        self.diverged_step = np.full(N, -1, dtype=np.int64)
+        self.alive = list(range(N))
+
+    def freeze(self, envs, k: int) -> None:
+        """Stop stepping ``envs`` from step ``k`` on."""
+        self.diverged[envs] = True
+        self.diverged_step[envs] = k
+        self.alive = [i for i in self.alive if not self.diverged[i]]
