@@ -81,6 +81,33 @@ class ClassK(nn.Module):
 
     Subclasses implement :meth:`forward` and :meth:`inverse`, elementwise on
     tensors of any shape.
+
+    Example:
+        ``α(s) = sinh(s)``; :meth:`derivative` defaults to autograd:
+
+        >>> import torch
+        >>> from torchcbf.classk import ClassK
+        >>> class Sinh(ClassK):
+        ...     def forward(self, s):
+        ...         return torch.sinh(s)
+        ...     def inverse(self, s):
+        ...         return torch.asinh(s)
+        >>> alpha = Sinh()
+        >>> alpha.check()  # α(0) = 0, increasing, inverse: on a grid on [-5, 5]
+        >>> s = torch.tensor([-1.0, 0.0, 2.0], dtype=torch.float64)
+        >>> alpha(s).round(decimals=4).tolist()
+        [-1.1752, 0.0, 3.6269]
+        >>> alpha.derivative(s).round(decimals=4).tolist()  # cosh(s)
+        [1.5431, 1.0, 3.7622]
+
+        The same from plain functions, checked at once:
+
+        >>> ClassK.from_functions(torch.sinh, torch.asinh)(s).round(decimals=4).tolist()
+        [-1.1752, 0.0, 3.6269]
+        >>> ClassK.from_functions(torch.cosh, torch.acosh)
+        Traceback (most recent call last):
+            ...
+        torchcbf.errors.ConfigurationError: `alpha` is not class-K: expected alpha(0) = 0, got 1.000e+00
     """
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
@@ -210,6 +237,18 @@ class Linear(ClassK):
 
     Raises:
         ConfigurationError: ``k`` is not a finite number > 0.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf import Linear
+        >>> alpha = Linear(2.0)
+        >>> s = torch.tensor([-1.0, 0.5], dtype=torch.float64)
+        >>> alpha(s).tolist(), alpha.inverse(s).tolist()
+        ([-2.0, 1.0], [-0.5, 0.25])
+        >>> alpha.derivative(s).tolist()
+        [2.0, 2.0]
+        >>> [name for name, _ in Linear(2.0, learnable=True).named_parameters()]
+        ['log_k']
     """
 
     _meaning = {"log_k": "k = exp(log_k)"}

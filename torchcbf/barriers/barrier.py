@@ -29,6 +29,29 @@ class Barrier(nn.Module):
 
     Raises:
         ConfigurationError: ``relative_degree`` is not a positive integer.
+
+    Example:
+        Stay inside the unit disk, ``h(x) = 1 - ‖x‖²``, batched over states:
+
+        >>> import torch
+        >>> from torchcbf import Barrier
+        >>> h = Barrier(lambda x: 1.0 - (x**2).sum(-1), name="disk")
+        >>> x = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
+        >>> h(x).tolist()
+        [1.0, 0.0, -1.0]
+
+        A subclass overrides :meth:`barrier` instead of passing ``fn``; a
+        wrong output shape is reported:
+
+        >>> class Wall(Barrier):
+        ...     def barrier(self, x):
+        ...         return 1.0 - x[..., 0]
+        >>> Wall(relative_degree=2)(x).tolist()
+        [1.0, 1.0, 0.0]
+        >>> Barrier(lambda x: x, name="bad")(x)
+        Traceback (most recent call last):
+            ...
+        torchcbf.errors.ShapeError: barrier `bad`: expected h(x) of shape (3,) for x of shape (3, 2), got (3, 2)
     """
 
     def __init__(

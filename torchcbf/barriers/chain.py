@@ -46,7 +46,29 @@ __all__ = [
 
 
 class ChainShrink(NamedTuple):
-    """Shrink ``ψ*_s = ψ_s - γ(ψ_s)`` at ``order`` ``s`` (``γ'`` given analytically)."""
+    """Shrink ``ψ*_s = ψ_s - γ(ψ_s)`` at ``order`` ``s`` (``γ'`` given analytically).
+
+    Example:
+        A constant shrink ``γ = 0.1`` of ``h = 1 - p`` on a double integrator
+        (``x = [p, v]``): ``ψ*_0 = h - 0.1``, and the next order is built on it.
+
+        >>> import torch
+        >>> from torchcbf import ControlAffineSystem, Linear
+        >>> from torchcbf.barriers import ChainShrink, hocbf_chain
+        >>> class DoubleIntegrator(ControlAffineSystem):
+        ...     def f(self, x):
+        ...         return torch.stack([x[..., 1], torch.zeros_like(x[..., 1])], -1)
+        ...     def g(self, x):
+        ...         return torch.tensor([[0.0], [1.0]]).to(x).expand(*x.shape[:-1], 2, 1)
+        >>> shrink = ChainShrink(0, lambda p: torch.full_like(p, 0.1), torch.zeros_like)
+        >>> x = torch.tensor([[0.5, 0.2]], dtype=torch.float64)
+        >>> out = hocbf_chain(
+        ...     lambda x: 1.0 - x[..., 0], DoubleIntegrator(), [Linear(1.0)] * 2, x,
+        ...     shrink=shrink,
+        ... )
+        >>> out.psi.round(decimals=6).tolist(), out.psi_star.round(decimals=6).tolist()
+        ([[0.5, 0.3]], [[0.4, 0.2]])
+    """
 
     order: int
     gamma: Callable[[torch.Tensor], torch.Tensor]
@@ -64,6 +86,29 @@ class ChainResult(NamedTuple):
         lie_f: `(...,)` ``a f(x)``.
         lie_g: `(..., s)` ``a g(x)``.
         grad_D: `(..., p)` ``a D(x)``, or ``None`` when not asked for.
+
+    Example:
+        ``h = 1 - p`` on a double integrator ``x = [p, v]``, ``α_i(s) = s``:
+        ``ψ_1 = -v + 1 - p`` and ``a = ∂ψ_1/∂x = [-1, -1]``.
+
+        >>> import torch
+        >>> from torchcbf import ControlAffineSystem, Linear
+        >>> from torchcbf.barriers import hocbf_chain
+        >>> class DoubleIntegrator(ControlAffineSystem):
+        ...     def f(self, x):
+        ...         return torch.stack([x[..., 1], torch.zeros_like(x[..., 1])], -1)
+        ...     def g(self, x):
+        ...         return torch.tensor([[0.0], [1.0]]).to(x).expand(*x.shape[:-1], 2, 1)
+        >>> x = torch.tensor([[0.5, 0.2]], dtype=torch.float64)
+        >>> out = hocbf_chain(
+        ...     lambda x: 1.0 - x[..., 0], DoubleIntegrator(), [Linear(1.0)] * 2, x
+        ... )
+        >>> out.psi.round(decimals=6).tolist(), out.phi.round(decimals=6).tolist()
+        ([[0.5, 0.3]], [0.3])
+        >>> out.grad.tolist(), out.lie_f.round(decimals=6).tolist(), out.lie_g.tolist()
+        ([[-1.0, -1.0]], [-0.2], [[-1.0]])
+        >>> out.grad_D.tolist()  # D = I by default
+        [[-1.0, -1.0]]
     """
 
     psi: torch.Tensor

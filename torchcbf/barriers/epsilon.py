@@ -77,7 +77,26 @@ def _check_lam(lam) -> float:
 
 
 class Epsilon(nn.Module):
-    """Base class of ``ε(ψ) > 0``; subclasses implement :meth:`log_value`."""
+    """Base class of ``ε(ψ) > 0``; subclasses implement :meth:`log_value`.
+
+    Example:
+        ``ε(ψ) = 1/(1 + e^ψ)``, through ``log ε = -softplus(ψ)``; the
+        derivative defaults to autograd:
+
+        >>> import torch
+        >>> from torchcbf.barriers import Epsilon
+        >>> class Logistic(Epsilon):
+        ...     def log_value(self, psi):
+        ...         return -torch.nn.functional.softplus(psi)
+        >>> eps = Logistic()
+        >>> psi = torch.tensor([0.0, 1.0], dtype=torch.float64)
+        >>> eps(psi).round(decimals=4).tolist()
+        [0.5, 0.2689]
+        >>> eps.log_derivative(psi).round(decimals=4).tolist()  # -σ(ψ)
+        [-0.5, -0.7311]
+        >>> eps.never_increases()  # not known: a subclass may say so
+        False
+    """
 
     def log_value(self, psi: torch.Tensor) -> torch.Tensor:
         """``log ε(ψ)`` elementwise, finite for every finite ``ψ``."""
@@ -138,6 +157,16 @@ class ConstantEpsilon(Epsilon):
     Args:
         eps: ``ε_0 > 0``.
         learnable: make ``log ε_0`` an ``nn.Parameter``.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf import ConstantEpsilon
+        >>> eps = ConstantEpsilon(0.5)
+        >>> psi = torch.tensor([-1.0, 0.0, 2.0], dtype=torch.float64)
+        >>> eps(psi).round(decimals=12).tolist(), eps.derivative(psi).tolist()
+        ([0.5, 0.5, 0.5], [0.0, 0.0, 0.0])
+        >>> eps.never_increases()
+        True
     """
 
     def __init__(self, eps: float = 1.0, *, learnable: bool = False) -> None:
@@ -224,6 +253,21 @@ class ExpEpsilon(_LamMixin, Epsilon):
 
     Raises:
         ConfigurationError: ``eps0 <= 0`` or ``lam < 0``.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf import ExpEpsilon
+        >>> eps = ExpEpsilon(2.0, lam=1.0)
+        >>> psi = torch.tensor([0.0, 1.0], dtype=torch.float64)
+        >>> eps(psi).round(decimals=4).tolist()  # 2 e^{-ψ}
+        [2.0, 0.7358]
+        >>> eps.derivative(psi).round(decimals=4).tolist()  # -λ ε
+        [-2.0, -0.7358]
+        >>> tuned = ExpEpsilon(2.0, lam=1.0, learnable=True)
+        >>> tuned
+        ExpEpsilon(eps0=2, lam=1, learnable=True)
+        >>> [name for name, _ in tuned.named_parameters()], tuned.never_increases()
+        (['log_eps0', 'lam_raw'], True)
     """
 
     _meaning = {"log_eps0": "log ε_0", **_LAM_MEANING}
@@ -279,6 +323,18 @@ class BoundedExpEpsilon(_LamMixin, Epsilon):
 
     Raises:
         ConfigurationError: the parameters are out of range.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf import BoundedExpEpsilon
+        >>> eps = BoundedExpEpsilon(1.0, lam=10.0, eps_min=0.1)
+        >>> psi = torch.tensor([0.0, 0.1, 10.0], dtype=torch.float64)
+        >>> eps(psi).round(decimals=4).tolist()  # 0.1 + 0.9 e^{-10ψ}
+        [1.0, 0.4311, 0.1]
+        >>> BoundedExpEpsilon(1.0, eps_min=2.0)
+        Traceback (most recent call last):
+            ...
+        torchcbf.errors.ConfigurationError: expected 0 < `eps_min` < `eps0`, got eps_min=2.0, eps0=1.0
     """
 
     _meaning = {
@@ -384,6 +440,21 @@ class MonotoneSigmoidEpsilon(Epsilon):
     Raises:
         ConfigurationError: a centre, amplitude, ``eps_min`` or ``width`` out
             of range.
+
+    Example:
+        Three steps of 0.3 at ``ψ = 0, 0.5, 1`` over a floor of 0.1: ε falls
+        from 1.0 to 0.1.
+
+        >>> import torch
+        >>> from torchcbf import MonotoneSigmoidEpsilon
+        >>> eps = MonotoneSigmoidEpsilon([0.0, 0.5, 1.0], 0.3, eps_min=0.1, width=0.1)
+        >>> psi = torch.tensor([-1.0, 0.5, 2.0], dtype=torch.float64)
+        >>> eps(psi).round(decimals=4).tolist()
+        [1.0, 0.55, 0.1]
+        >>> eps.derivative(psi).detach().round(decimals=4).tolist()
+        [-0.0001, -0.7899, -0.0001]
+        >>> [name for name, _ in eps.named_parameters()]
+        ['log_eps_min', 'log_amplitudes']
     """
 
     _meaning = {

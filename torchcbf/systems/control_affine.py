@@ -30,6 +30,28 @@ class ControlAffineSystem(nn.Module):
             chain then takes a cheaper path for barriers of ``q`` alone (checked
             on the first validated call).
         nq: size of ``q`` when ``second_order``.
+
+    Example:
+        A double integrator ``x = [p, v]``, ``p'' = u + δ``:
+
+        >>> import torch
+        >>> from torchcbf import ControlAffineSystem
+        >>> class DoubleIntegrator(ControlAffineSystem):
+        ...     def f(self, x):
+        ...         return torch.stack([x[..., 1], torch.zeros_like(x[..., 1])], -1)
+        ...     def g(self, x):
+        ...         return torch.tensor([[0.0], [1.0]]).to(x).expand(*x.shape[:-1], 2, 1)
+        ...     def D(self, x):
+        ...         return self.g(x)
+        >>> system = DoubleIntegrator()
+        >>> x = torch.tensor([[0.0, 1.0], [1.0, -1.0]], dtype=torch.float64)
+        >>> system.validate(x)  # fills in the dimensions
+        >>> system.state_dim, system.input_dim, system.disturbance_dim
+        (2, 1, 1)
+        >>> u = torch.tensor([[2.0], [0.0]], dtype=torch.float64)
+        >>> system.dynamics(x, u, delta=torch.full((2, 1), 0.5, dtype=torch.float64))
+        tensor([[ 1.0000,  2.5000],
+                [-1.0000,  0.5000]], dtype=torch.float64)
     """
 
     second_order: bool = False

@@ -22,6 +22,22 @@ class SecondOrderSystem(Protocol):
     Attributes:
         second_order: ``True`` (the declaration the chain's cheaper paths need).
         nq: size of ``q``.
+
+    Example:
+        A system declares the capability by having it (``runtime_checkable``):
+
+        >>> from types import SimpleNamespace
+        >>> import torch
+        >>> from torchcbf.systems import SecondOrderSystem
+        >>> class UnitMass:  # q'' = u: a = 0, B = I
+        ...     second_order, nq = True, 1
+        ...     def second_order_terms(self, x):
+        ...         zero = torch.zeros_like(x[..., 1:])
+        ...         return SimpleNamespace(acc=zero, B=torch.ones_like(zero)[..., None])
+        >>> isinstance(UnitMass(), SecondOrderSystem), isinstance(object(), SecondOrderSystem)
+        (True, False)
+        >>> UnitMass().second_order_terms(torch.zeros(4, 2)).B.shape
+        torch.Size([4, 1, 1])
     """
 
     second_order: bool
@@ -37,7 +53,28 @@ class SecondOrderSystem(Protocol):
 @runtime_checkable
 class SharedPassSystem(Protocol):
     """A system that keeps its last kinematics pass for reuse (the nominal,
-    every constraint and the simulation loop share one pass per state)."""
+    every constraint and the simulation loop share one pass per state).
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.systems import SharedPassSystem, shared_terms
+        >>> class Cached:
+        ...     def __init__(self):
+        ...         self.last = None  # (x, its pass)
+        ...     def terms(self, x):
+        ...         self.last = (x, x.sum())
+        ...         return self.last[1]
+        ...     def cached_terms(self, x):
+        ...         return self.last[1] if self.last and self.last[0] is x else None
+        >>> system, x = Cached(), torch.ones(3)
+        >>> isinstance(system, SharedPassSystem)
+        True
+        >>> _ = system.terms(x)
+        >>> shared_terms(system, x), shared_terms(system, x.clone())
+        (tensor(3.), None)
+        >>> shared_terms(object(), x) is None  # keeps no pass
+        True
+    """
 
     def cached_terms(self, x: torch.Tensor) -> Any:
         """The pass made on this very tensor ``x`` (unchanged since), or None."""
