@@ -2,6 +2,16 @@
 
 Every user-facing error derives from :class:`TorchCBFError`; shape and value
 problems also derive from :class:`ValueError` so generic handlers still work.
+
+Example:
+    >>> import torch
+    >>> from torchcbf import Barrier
+    >>> from torchcbf.errors import ShapeError, TorchCBFError
+    >>> try:
+    ...     Barrier(lambda x: x)(torch.zeros(3, 2))  # h must map (..., n) -> (...,)
+    ... except ShapeError as err:
+    ...     print(isinstance(err, TorchCBFError), isinstance(err, ValueError))
+    True True
 """
 
 from __future__ import annotations

@@ -329,6 +329,28 @@ class RigidBodyDynamics(nn.Module):
     Raises:
         ModelError: for other joint types, several joints on one body or a
             branching chain.
+
+    Example:
+        A 2 kg ball on a massless rod of 0.5 m (armature 0.1), against MuJoCo:
+
+        >>> import mujoco, torch
+        >>> from torchcbf.dynamics import RigidBodyDynamics
+        >>> model = mujoco.MjModel.from_xml_string(
+        ...     '<mujoco><worldbody><body><joint axis="0 1 0" armature="0.1"/>'
+        ...     '<geom type="sphere" size="0.01" pos="0.5 0 0" mass="2"/>'
+        ...     '</body></worldbody></mujoco>')
+        >>> dyn = RigidBodyDynamics(model)
+        >>> q = torch.tensor([[0.0], [1.0]], dtype=torch.float64)  # (N, nv)
+        >>> dyn.mass_matrix(q).squeeze().round(decimals=4).tolist()  # m r² + I + armature
+        [0.6001, 0.6001]
+        >>> bias = dyn.bias(q, torch.zeros_like(q))  # gravity: -m g r cos q
+        >>> bias.squeeze(-1).round(decimals=4).tolist()
+        [-9.81, -5.3004]
+        >>> data = mujoco.MjData(model)
+        >>> data.qpos[:] = 1.0
+        >>> mujoco.mj_forward(model, data)
+        >>> abs(float(bias[1, 0]) - data.qfrc_bias[0]) < 1e-12
+        True
     """
 
     def __init__(self, model: mujoco.MjModel) -> None:

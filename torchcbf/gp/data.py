@@ -41,6 +41,21 @@ class DisturbanceDataset:
         y: `M x p` targets ``δ(x) + v``.
         noise_bound: ``σ_v >= 0`` with ``‖v‖_∞ ≤ σ_v`` (as assumed, or as added).
         metadata: JSON-serialisable information (how the data were made).
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.gp import DisturbanceDataset
+        >>> x = torch.linspace(-1, 1, 20, dtype=torch.float64).unsqueeze(-1)  # (M, d)
+        >>> data = DisturbanceDataset(x, 0.5 * torch.sin(3 * x), 0.01, {"source": "toy"})
+        >>> small = data.subsample(3)  # farthest-point: spread over the states
+        >>> len(data), len(small), small.x.squeeze(-1).round(decimals=3).tolist()
+        (20, 3, [-0.579, 1.0, 0.158])
+        >>> small.metadata["subsample"]
+        {'M': 3, 'method': 'farthest', 'seed': 0}
+        >>> DisturbanceDataset(x, x[:5], 0.01)
+        Traceback (most recent call last):
+            ...
+        torchcbf.errors.ShapeError: expected `x` and `y` with the same number of rows, got 20 and 5
     """
 
     x: torch.Tensor

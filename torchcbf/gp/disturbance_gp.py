@@ -239,6 +239,22 @@ class DisturbanceGP(nn.Module):
         ConfigurationError: non-positive ``lengthscale``, ``noise_bound`` or
             ``rkhs_bound``, or some ``β_i <= 0`` (``B_i`` inconsistent with the
             data).
+
+    Example:
+        ``δ(x) = 0.5 sin 3x`` from 20 exact samples on ``[-1, 1]``: the mean
+        is close inside the data and the bound ``η`` small there, large outside.
+
+        >>> import torch
+        >>> from torchcbf.gp import DisturbanceGP, estimate_rkhs_bound
+        >>> x = torch.linspace(-1, 1, 20, dtype=torch.float64).unsqueeze(-1)  # (M, d)
+        >>> y = 0.5 * torch.sin(3 * x)  # (M, p)
+        >>> B = estimate_rkhs_bound(x, y, lengthscale=0.5, noise_bound=0.01)
+        >>> gp = DisturbanceGP(x, y, lengthscale=0.5, noise_bound=0.01, rkhs_bound=B)
+        >>> x_test = torch.tensor([[0.25], [2.0]], dtype=torch.float64)
+        >>> gp.mean(x_test).squeeze(-1).round(decimals=3).tolist()  # δ: 0.341, -0.140
+        [0.341, -0.198]
+        >>> gp.error_bound(x_test).round(decimals=3).tolist()  # ‖μ - δ‖ ≤ η
+        [0.028, 4.402]
     """
 
     def __init__(

@@ -40,6 +40,21 @@ class QPSolution(NamedTuple):
         u: `... x s` minimiser (of the relaxed problem where infeasible).
         feasible: `...` bool, whether the hard problem has a feasible point.
         slack: `...` largest row slack ``maxᵢ σᵢ`` (0 where feasible).
+
+    Example:
+        Three 2-input problems in ``|u_i| ≤ 2``: ``u_0 ≤ 0.5`` (active, then
+        inactive), and ``u_0 ≥ 3`` (infeasible: relaxed by a slack of 1):
+
+        >>> import torch
+        >>> from torchcbf.qp import solve_cbf_qp
+        >>> u_nom = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> A = torch.tensor([[[-1.0, 0.0]], [[-1.0, 0.0]], [[1.0, 0.0]]], dtype=torch.float64)
+        >>> b = torch.tensor([[-0.5], [-0.5], [3.0]], dtype=torch.float64)
+        >>> sol = solve_cbf_qp(u_nom, A, b, -2.0, 2.0)  # A u >= b
+        >>> sol.u.round(decimals=6).tolist()
+        [[0.5, 0.0], [-1.0, 0.0], [2.0, 0.0]]
+        >>> sol.feasible.tolist(), sol.slack.round(decimals=3).tolist()
+        ([True, True, False], [0.0, 0.0, 1.0])
     """
 
     u: torch.Tensor

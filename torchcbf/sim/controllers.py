@@ -50,6 +50,25 @@ class ComputedTorquePD:
 
     Raises:
         ConfigurationError: non-positive or non-finite gains.
+
+    Example:
+        A unit pendulum ``q'' + 9.81 sin q = u`` held at ``q_d = 0``:
+        ``u = M (-k_p q - k_d q') + 9.81 sin q``.
+
+        >>> import torch
+        >>> from torchcbf.sim import ComputedTorquePD
+        >>> class Pendulum:
+        ...     nq = 1
+        ...     def mass_matrix(self, q):
+        ...         return torch.ones(*q.shape, 1, dtype=q.dtype)
+        ...     def bias(self, q, qd):
+        ...         return 9.81 * torch.sin(q)
+        >>> def hold(t):  # (q_d, q'_d, q''_d)
+        ...     return torch.zeros(1), torch.zeros(1), torch.zeros(1)
+        >>> ctrl = ComputedTorquePD(Pendulum(), hold, kp=4.0, kd=2.0)
+        >>> x = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.0, 1.0]], dtype=torch.float64)
+        >>> ctrl(0.0, x).round(decimals=4).tolist()  # (N, nq) torques
+        [[0.0], [2.7032], [-2.0]]
     """
 
     def __init__(

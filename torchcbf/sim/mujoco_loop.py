@@ -129,6 +129,36 @@ class SimLog:
         disturbance_scale: `(N,)` scale of ``τ_d`` per environment (0 when off).
         extras: dict of `(T, N, ...)` tensors returned by the controller.
         stepper: ``"loop"`` or ``"rollout"``, the stepper that ran.
+
+    Example:
+        A one-joint arm in 5 steps; environment 1's controller fails at step 2:
+
+        >>> import warnings
+        >>> from types import SimpleNamespace
+        >>> import mujoco, torch
+        >>> from torchcbf.sim import MujocoLoop
+        >>> arm = SimpleNamespace(ee_site=None, model=mujoco.MjModel.from_xml_string(
+        ...     '<mujoco><worldbody><body><joint name="j" axis="0 1 0"/>'
+        ...     '<geom size="0.05" pos="0.3 0 0"/></body></worldbody>'
+        ...     '<actuator><motor joint="j"/></actuator></mujoco>'))
+        >>> def ctrl(t, x):
+        ...     u = torch.zeros(2, 1, dtype=x.dtype)
+        ...     u[1] = float("nan") if t >= 2 * 0.002 else 0.0
+        ...     return u, {"q": x[:, 0]}  # extras are logged per step
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     log = MujocoLoop(arm, 2).run(ctrl, 5 * 0.002, progress=False)
+        >>> str(caught[0].message)
+        '1 of 2 environments diverged (steps [2]); they were frozen, see SimLog.diverged'
+        >>> log.n_steps, log.n_envs, log.states().shape, log.extras["q"].shape
+        (5, 2, torch.Size([5, 2, 2]), torch.Size([5, 2]))
+        >>> log.diverged.tolist(), log.diverged_step.tolist()
+        ([False, True], [-1, 2])
+        >>> log.valid().sum(0).tolist()  # physical transitions per environment
+        [5, 2]
+        >>> x, u, x_next = log.transitions()  # GP data: 5 + 2 rows
+        >>> x.shape, u.shape, x_next.shape
+        (torch.Size([7, 2]), torch.Size([7, 1]), torch.Size([7, 2]))
     """
 
     t: torch.Tensor
@@ -480,6 +510,42 @@ class MujocoLoop:
             does not support, or ``threads < 1``.
         ShapeError: ``disturbance_scale`` of the wrong shape.
         ModelError: the model has ``nq != nv``, no actuators, or lacks ``ee_site``.
+
+    Example:
+        Three pendulums (a torque-limited motor, ``|u| ≤ 2``) under PD control,
+        the disturbance ``τ_d = 0.2 (C q' + G)`` on:
+
+        >>> from types import SimpleNamespace
+        >>> import mujoco, torch
+        >>> from torchcbf.sim import MujocoLoop
+        >>> model = mujoco.MjModel.from_xml_string('''
+        ... <mujoco>
+        ...   <option timestep="0.01"/>
+        ...   <worldbody>
+        ...     <body>
+        ...       <joint name="hinge" axis="0 1 0"/>
+        ...       <geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02" mass="1"/>
+        ...       <site name="tip" pos="0 0 -0.5"/>
+        ...     </body>
+        ...   </worldbody>
+        ...   <actuator><motor joint="hinge" ctrlrange="-2 2"/></actuator>
+        ... </mujoco>''')
+        >>> pendulum = SimpleNamespace(model=model, ee_site="tip")
+        >>> loop = MujocoLoop(pendulum, n_envs=3, disturbance_scale=0.2)
+        >>> loop.stepper, loop.dt
+        ('loop', 0.01)
+        >>> def pd(t, x):  # x: (N, 2 nq) = [q, q'] -> u: (N, nu)
+        ...     return -5.0 * x[:, :1] - 1.0 * x[:, 1:]
+        >>> q0 = torch.tensor([[0.5], [0.0], [-0.5]], dtype=torch.float64)
+        >>> log = loop.run(pd, 2.0, q0=q0, progress=False)
+        >>> log.q.shape, log.u_applied.shape, log.ee.shape
+        (torch.Size([200, 3, 1]), torch.Size([200, 3, 1]), torch.Size([200, 3, 3]))
+        >>> log.clipped[0, :, 0].tolist()  # |u| = 2.5 > 2 at q = ±0.5
+        [True, False, True]
+        >>> bool(log.final_q.abs().max() < 0.05), bool(log.diverged.any())
+        (True, False)
+        >>> log.ee[0, 0].round(decimals=3).tolist()  # the tip at q = 0.5
+        [-0.24, 0.0, -0.439]
     """
 
     def __init__(

@@ -55,6 +55,26 @@ class QuinticReference:
     Raises:
         ShapeError: ``q0`` and ``q_target`` do not broadcast or are scalars.
         ConfigurationError: ``duration`` or ``overshoot`` not > 0.
+
+    Example:
+        One joint from 0 to 1 in 2 s: half way at ``t = 1`` at the peak speed
+        ``15/8 · 1/T``:
+
+        >>> import torch
+        >>> from torchcbf.sim import QuinticReference
+        >>> ref = QuinticReference(q0=[0.0], q_target=[1.0], duration=2.0, overshoot=1.0)
+        >>> q_d, qd_d, qdd_d = ref(1.0)
+        >>> q_d.tolist(), qd_d.tolist(), qdd_d.tolist()
+        ([0.5], [0.9375], [0.0])
+        >>> ref(torch.tensor([0.0, 1.0, 5.0]))[0].squeeze(-1).tolist()  # held after T
+        [0.0, 0.5, 1.0]
+
+        The default is the Panda scenario's reference:
+
+        >>> panda_ref = QuinticReference()
+        >>> q_d, _, _ = panda_ref(torch.tensor([0.0, 4.0]))
+        >>> q_d.shape, torch.equal(q_d[1], panda_ref.q_final)
+        (torch.Size([2, 7]), True)
     """
 
     def __init__(
