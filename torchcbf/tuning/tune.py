@@ -25,6 +25,7 @@ continues from it (refused if it was made on other GP data).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -188,8 +189,14 @@ def _figures(params: TunedParameters, log: list, out: Path) -> None:
 
 
 def _start(settings, out, fingerprint, resume):
-    """Parameters, Adam and the loss log: fresh, or from ``checkpoint.pt``."""
+    """Parameters, Adam, the loss log and the starting point's summary: fresh,
+    or from ``checkpoint.pt``."""
     params = TunedParameters(settings.epsilon_kind)
+    # the start's summary now, and copies of this one fit later: fitting the
+    # sigmoid ε to the bounded exponential (L-BFGS) costs about 2 s per fit,
+    # and it is deterministic, so a copy is the same parameters
+    start = params.summary()
+    template = copy.deepcopy(params)
     opt = torch.optim.Adam(params.parameters(), lr=settings.lr)
     log: list = []
     ckpt = out / "checkpoint.pt"
@@ -199,7 +206,107 @@ def _start(settings, out, fingerprint, resume):
         if blob.get("optimizer"):
             opt.load_state_dict(blob["optimizer"])
         log = list(blob["meta"].get("log", []))
-    return params, opt, log
+    return params, opt, log, start, template
+
+
+@dataclass
+class _Problem:
+    """What the iterations need: the GPs' fingerprint, the rollout model, its
+    filter and the number of steps."""
+
+    fingerprint: str
+    model: PandaTuningModel
+    filt: object
+    steps: int
+
+
+def _problem(settings, seed, panda, out, progress, result) -> _Problem:
+    """GP data and fit, the scenarios and the rollout model (the filter is
+    built once the parameters exist, :func:`_start`)."""
+    scenario, randomisation, models = _gps(settings, seed, panda, out, progress)
+    gps = [(m.gp, m.eta_bar) for m in models]
+    fingerprint = gp_fingerprint(gps)
+    result["gp_fingerprint"] = fingerprint
+    result["gps"] = [
+        {"seed": m.seed, "disturbance_scale": m.scale, "eta_bar": m.eta_bar}
+        for m in models
+    ]
+    sc = draw_scenarios(
+        settings.scenarios,
+        scenario,
+        randomisation,
+        gps,
+        seed=seed,
+        mode_fractions=settings.mode_fractions,
+    )
+    model = PandaTuningModel(panda, scenario, sc, gps)
+    steps = round(settings.horizon / settings.dt)
+    return _Problem(fingerprint, model, None, steps)
+
+
+def _iteration(i, settings, params, opt, problem, out, log) -> tuple[dict, dict]:
+    """One Adam step on one rollout's gradient; the checkpoint is rewritten.
+    Returns the log record and the parameters it was taken at."""
+    model = problem.model
+    opt.zero_grad()
+    before = {k: v.detach().clone() for k, v in params.state_dict().items()}
+    res = simulate(
+        model,
+        problem.filt,
+        model.x0(),
+        dt=settings.dt,
+        steps=problem.steps,
+        alphas=params.alphas,
+        weights=settings.weights,
+        tbptt=settings.tbptt,
+        backward=True,
+    )
+    grads_ok = all(
+        p.grad is None or bool(torch.isfinite(p.grad).all())
+        for p in params.parameters()
+    )
+    record = {
+        "iteration": i,
+        "loss": res.loss,
+        **res.parts,
+        "max_infeasible_steps": int(res.infeasible_steps.max()),
+        "min_h": float(res.min_h.min()),
+        "gains": params.gains,
+        "eps_min": float(params.epsilon.eps_min.detach()),
+        "gradient_finite": grads_ok,
+    }
+    log.append(record)
+    if grads_ok:
+        opt.step()
+    save_parameters(
+        out / "checkpoint.pt",
+        params,
+        fingerprint=problem.fingerprint,
+        meta={"iteration": i, "log": log},
+        optimizer=opt.state_dict(),
+    )
+    return record, before
+
+
+def _iterations(settings, params, opt, log, problem, out, result, progress, hook):
+    """The Adam iterations after those already in ``log``; returns ``(loss,
+    state, iteration)`` of this session's best (the states of iterations before
+    a resume are not kept), or ``None``."""
+    from tqdm.auto import tqdm
+
+    best = None
+    first = len(log)
+    bar = tqdm(range(first, settings.iterations), disable=not progress, desc="tune")
+    for i in bar:
+        record, before = _iteration(i, settings, params, opt, problem, out, log)
+        if best is None or record["loss"] < best[0]:
+            best = (record["loss"], before, i)
+        bar.set_postfix(loss=f"{record['loss']:.4g}")
+        result["log"] = log
+        write_json(out / "tune.json", result)
+        if hook is not None:
+            hook(i, record)
+    return best
 
 
 def run_tuning(
@@ -233,8 +340,6 @@ def run_tuning(
         ConfigurationError: bad settings, unwritable ``out_dir``, a checkpoint
             from other GP data.
     """
-    from tqdm.auto import tqdm
-
     from torchcbf.experiments.reproduce import machine_info
     from torchcbf.robots import Panda
 
@@ -250,99 +355,49 @@ def run_tuning(
         "timings": {},
         "versions_and_machine": machine_info(),
     }
-    json_path = out / "tune.json"
     torch.manual_seed(seed)
-    with recorded_run(json_path, result, start):
+    with recorded_run(out / "tune.json", result, start):
         panda = Panda(validate_inputs=False)
-        scenario, randomisation, models = _gps(settings, seed, panda, out, progress)
-        gps = [(m.gp, m.eta_bar) for m in models]
-        fingerprint = gp_fingerprint(gps)
-        result["gp_fingerprint"] = fingerprint
-        result["gps"] = [
-            {"seed": m.seed, "disturbance_scale": m.scale, "eta_bar": m.eta_bar}
-            for m in models
-        ]
+        problem = _problem(settings, seed, panda, out, progress, result)
         result["timings"]["gp_seconds"] = time.perf_counter() - start
-        sc = draw_scenarios(
-            settings.scenarios,
-            scenario,
-            randomisation,
-            gps,
-            seed=seed,
-            mode_fractions=settings.mode_fractions,
+        params, opt, log, start_summary, template = _start(
+            settings, out, problem.fingerprint, resume
         )
-        params, opt, log = _start(settings, out, fingerprint, resume)
-        model = PandaTuningModel(panda, scenario, sc, gps)
+        model = problem.model
         limits = panda.torque_limits * settings.torque_scale
-        filt = params.safety_filter(
-            panda, sc.center, scenario.obstacle_radius, model.gp, sc.eta_bar, limits
+        problem.filt = params.safety_filter(
+            panda,
+            model.sc.center,
+            model.config.obstacle_radius,
+            model.gp,
+            model.sc.eta_bar,
+            limits,
         )
-        steps = round(settings.horizon / settings.dt)
-        # (loss, state, iteration) of the best iteration of this session (the
-        # states of iterations before a resume are not kept)
-        best = None
         t_tune = time.perf_counter()
-        first = len(log)
-        bar = tqdm(range(first, settings.iterations), disable=not progress, desc="tune")
-        for i in bar:
-            opt.zero_grad()
-            before = {k: v.detach().clone() for k, v in params.state_dict().items()}
-            res = simulate(
-                model,
-                filt,
-                model.x0(),
-                dt=settings.dt,
-                steps=steps,
-                alphas=params.alphas,
-                weights=settings.weights,
-                tbptt=settings.tbptt,
-                backward=True,
-            )
-            grads_ok = all(
-                p.grad is None or bool(torch.isfinite(p.grad).all())
-                for p in params.parameters()
-            )
-            record = {
-                "iteration": i,
-                "loss": res.loss,
-                **res.parts,
-                "max_infeasible_steps": int(res.infeasible_steps.max()),
-                "min_h": float(res.min_h.min()),
-                "gains": params.gains,
-                "eps_min": float(params.epsilon.eps_min.detach()),
-                "gradient_finite": grads_ok,
-            }
-            log.append(record)
-            if best is None or res.loss < best[0]:
-                best = (res.loss, before, i)
-            if grads_ok:
-                opt.step()
-            save_parameters(
-                out / "checkpoint.pt",
-                params,
-                fingerprint=fingerprint,
-                meta={"iteration": i, "log": log},
-                optimizer=opt.state_dict(),
-            )
-            bar.set_postfix(loss=f"{res.loss:.4g}")
-            result["log"] = log
-            write_json(json_path, result)
-            if on_iteration is not None:
-                on_iteration(i, record)
-        result["timings"]["tuning_seconds"] = time.perf_counter() - t_tune
-        final = TunedParameters(**params.config())
-        final.load_state_dict(best[1] if best is not None else params.state_dict())
-        save_parameters(
-            out / "tuned.pt",
-            final,
-            fingerprint=fingerprint,
-            meta={"best_iteration": best[2] if best else None, "seed": seed},
+        best = _iterations(
+            settings, params, opt, log, problem, out, result, progress, on_iteration
         )
-        result["best_iteration"] = best[2] if best else None
-        result["tuned"] = final.summary()
-        result["start"] = TunedParameters(settings.epsilon_kind).summary()
-        _figures(final, log, out)
+        result["timings"]["tuning_seconds"] = time.perf_counter() - t_tune
+        _finish(params, template, best, problem.fingerprint, seed, log, out, result)
+        result["start"] = start_summary
     return result
+
+
+def _finish(params, template, best, fingerprint, seed, log, out, result) -> None:
+    """``tuned.pt`` (the best iteration's parameters), the summary, figures."""
+    # a resumed checkpoint of another ε configuration keeps its own
+    same = template.config() == params.config()
+    final = copy.deepcopy(template) if same else TunedParameters(**params.config())
+    final.load_state_dict(best[1] if best is not None else params.state_dict())
+    save_parameters(
+        out / "tuned.pt",
+        final,
+        fingerprint=fingerprint,
+        meta={"best_iteration": best[2] if best else None, "seed": seed},
+    )
+    result["best_iteration"] = best[2] if best else None
+    result["tuned"] = final.summary()
+    _figures(final, log, out)
 
 
 def quick_settings(settings: TuneSettings = QUICK, **changes) -> TuneSettings:
