@@ -132,6 +132,26 @@ class Panda(ControlAffineSystem):
     Raises:
         ModelError: the file is missing or does not compile, the model is not
             a 7-joint hinge chain, or ``ee_site`` is not one of its sites.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.sim import PANDA_Q0
+        >>> panda = Panda()
+        >>> q = torch.tensor(PANDA_Q0, dtype=torch.float64)
+        >>> x = panda.state(q, torch.zeros(7, dtype=torch.float64))  # [q, q']
+        >>> panda.f(x).shape, panda.g(x).shape, panda.D(x).shape
+        (torch.Size([14]), torch.Size([14, 7]), torch.Size([14, 7]))
+        >>> panda.ee_position(q).round(decimals=3).tolist()  # the TCP, metres
+        [0.43, 0.0, 0.611]
+        >>> panda.torque_limits.tolist()
+        [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
+
+        Gravity compensation ``u = C q' + G`` holds the arm still:
+
+        >>> u = panda.bias(q, torch.zeros(7, dtype=torch.float64))
+        >>> float(panda.forward_dynamics(x, u).abs().max())
+        0.0
     """
 
     nq = 7
