@@ -23,6 +23,7 @@ import io
 import os
 import pkgutil
 import re
+import types
 
 import pytest
 import torch
@@ -82,17 +83,28 @@ def restore_torch_state():
     torch.set_rng_state(rng)
 
 
-@pytest.mark.parametrize("name", MODULES)
-def test_module_doctests(name, restore_torch_state):
-    module = _import(name)
+def _run_doctests(module, name: str) -> tuple[doctest.TestResults, str]:
+    """Run every doctest of ``module``: the counts and the failure report."""
     finder = doctest.DocTestFinder(exclude_empty=True)
     runner = doctest.DocTestRunner(optionflags=OPTIONFLAGS)
     report = io.StringIO()
     for test in finder.find(module, name):
         if test.examples:
             runner.run(test, out=report.write)
-    result = runner.summarize(verbose=False)
-    assert result.failed == 0, f"{name}: doctests failed\n{report.getvalue()}"
+    return runner.summarize(verbose=False), report.getvalue()
+
+
+def test_runner_reports_a_wrong_example():
+    fake = types.ModuleType("fake", "Doc.\n\n>>> 1 + 1\n3\n>>> [1,  2]\n[1, 2]\n")
+    result, report = _run_doctests(fake, "fake")
+    assert (result.attempted, result.failed) == (2, 1)  # whitespace normalised
+    assert "Expected:\n    3\nGot:\n    2" in report
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_module_doctests(name, restore_torch_state):
+    result, report = _run_doctests(_import(name), name)
+    assert result.failed == 0, f"{name}: doctests failed\n{report}"
 
 
 def _public_classes() -> dict[str, type]:
