@@ -70,7 +70,7 @@ def test_filter_solution_and_info(backend):
             u[:, k], torch.minimum(u_nom[:, k], -info.b[:, j]).clamp(-5, 5), 1e-6
         )
         assert torch.equal(info.active[:, j], u_nom[:, k] > -info.b[:, j])
-    assert len(info.diag) == 2 and "psi" in info.diag[0]
+    assert len(info.diag) == 2 and "psi" in info.diag[0]  # a user module's dict
     assert {n for n, _ in filt.named_parameters()} == {
         "constraint_modules.0.gain",
         "constraint_modules.1.gain",

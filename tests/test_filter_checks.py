@@ -238,7 +238,7 @@ def test_unformable_rows_are_flagged():
     huge = torch.full((1,), 1e308, dtype=f64)
     A = torch.tensor([[[float("inf"), 0.0, 0.0]]], dtype=f64)
     filt = tc.SafetyFilter([FixedRows(A, huge)], u_min=-1.0, u_max=1.0)
-    from torchcbf.barriers.methods import normalise_rows_flagged
+    from torchcbf.rows import normalise_rows_flagged
 
     An, bn, repaired = normalise_rows_flagged(A[:, 0], huge)
     assert bool(repaired.all()) and float(bn) == 1.0

@@ -9,12 +9,10 @@ and the constraints' parameters. Infeasible elements get the relaxed solution,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import (
     ConfigurationError,
@@ -24,9 +22,13 @@ from torchcbf.errors import (
     ShapeError,
     warn_caller,
 )
+from torchcbf.fastpath.compiled import CompiledStep
+from torchcbf.info import FilterInfo, FilterStep
 from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
-from torchcbf.systems.protocols import shared_terms
+from torchcbf.rows import ConstraintRows, RowChecks, as_constraint_rows
+
+__all__ = ["ACTIVE_TOL", "FilterInfo", "SafetyFilter", "check_inputs"]
 
 ACTIVE_TOL = 1e-7  # a row counts as active when A u − b ≤ ACTIVE_TOL (1 + |b|)
 
@@ -50,78 +52,17 @@ REPAIRED_MESSAGE = (
     "replaced by the infeasible row 0·u ≥ 1) or had |b| capped; "
     "info.rows_repaired is True there"
 )
-GRAPH_MESSAGE = (
-    "the compiled step was not taken because a gradient is needed (x, u_nom or a "
-    "parameter the rows use requires grad); the eager step ran (info.path). Call "
-    "under torch.no_grad() for the compiled step"
-)
-
-
-@dataclass(frozen=True)
-class FilterInfo:
-    """What the filter did, per batch element.
-
-    Attributes:
-        feasible: `...` bool, whether the hard QP had a feasible point.
-        slack: `...` largest row slack of the relaxed problem (0 if feasible);
-            differentiable, a training loss can penalise it.
-        active: `... x rows` bool, rows met with equality (within tolerance).
-        A: `... x rows x s` the stacked rows (a single constraint's own
-            tensor when it needs no broadcasting).
-        b: `... x rows` the stacked right-hand sides (likewise).
-        diag: one diagnostics dict per constraint (e.g. ``psi``, ``h_star``).
-        certified: `...` bool, the answer met the QP's KKT conditions within
-            tolerance (a :class:`~torchcbf.errors.NumericalWarning` where not).
-        fallback: `...` bool, another solver than the backend's answered
-            (a :class:`~torchcbf.errors.FallbackWarning` where so).
-        rows_repaired: `...` bool, some row of the element was not formable
-            in floating point (replaced by ``0·u ≥ 1``) or had ``|b|`` capped.
-        path: which step ran: ``"eager"``, ``"compiled"`` or ``"exported"``.
-    """
-
-    feasible: torch.Tensor
-    slack: torch.Tensor
-    active: torch.Tensor
-    A: torch.Tensor
-    b: torch.Tensor
-    diag: list
-    certified: torch.Tensor | None = None
-    fallback: torch.Tensor | None = None
-    rows_repaired: torch.Tensor | None = None
-    path: str = "eager"
-
-    @property
-    def infeasible_fraction(self) -> float:
-        """The fraction of batch elements whose hard QP was infeasible."""
-        n = self.feasible.numel()
-        return float((~self.feasible).sum()) / n if n else 0.0
-
-
-def step_info(
-    feasible, slack, active, certified, A, b, psi, psi_star, h_star, repaired, path
-) -> FilterInfo:
-    """The :class:`FilterInfo` of a one-constraint step from its outputs (the
-    compiled and the exported step), in the order ``SafetyFilter._hot_step``
-    returns them."""
-    diag = {
-        "psi": psi,
-        "psi_star": psi_star,
-        "h": psi[..., 0],
-        "h_star": h_star,
-        "rows_repaired": repaired,
-    }
-    no_fallback = torch.zeros_like(feasible)
-    return FilterInfo(
-        feasible, slack, active, A, b, [diag], certified, no_fallback, repaired, path
-    )
 
 
 class SafetyFilter(nn.Module):
     """Minimally modify a nominal input so that every constraint holds.
 
     Args:
-        constraints: modules with ``constraints(x) -> (A `... x r_i x s`,
-            b `... x r_i`, diag dict)``, rows meaning ``A u ≥ b``.
+        constraints: modules with ``constraints(x)`` returning
+            :class:`~torchcbf.rows.ConstraintRows` (``A`` `... x r_i x s`,
+            ``b`` `... x r_i`, diagnostics, checks), rows meaning ``A u ≥ b``
+            (the methods of :mod:`torchcbf.methods`); a module of your own may
+            return ``(A, b, diag)``.
         u_min, u_max: input bounds, floats or `s` tensors (kept hard).
         backend: ``"auto"``, ``"exact"`` or ``"qpth"`` (see
             :func:`~torchcbf.qp.solve_cbf_qp`).
@@ -182,7 +123,7 @@ class SafetyFilter(nn.Module):
         self._box_cache = None
         self._compiled_step = None
 
-    def _bounds(self, dtype: torch.dtype, s: int):
+    def bounds(self, dtype: torch.dtype, s: int):
         """``(u_min, u_max, box)`` in ``dtype``, rebuilt when a buffer changes.
 
         The buffers are rounded to ``dtype`` first, as the nominal input; the
@@ -215,7 +156,8 @@ class SafetyFilter(nn.Module):
 
         Args:
             options: ``torch.compile`` options (e.g. ``dynamic=True``), on top
-                of torchcbf's defaults (:func:`torchcbf._compile.compile_fn`).
+                of torchcbf's defaults
+                (:func:`torchcbf.fastpath.compiled.compile_fn`).
 
         Returns:
             ``self``.
@@ -224,8 +166,8 @@ class SafetyFilter(nn.Module):
             if callable(getattr(c, "compile", None)):
                 c.compile(**options)
         self._compiled_step = None
-        if self._step_compilable():
-            self._compiled_step = compile_fn(self._hot_step, options)
+        if self.step_compilable():
+            self._compiled_step = CompiledStep(self, options)
         return self
 
     def export(
@@ -241,7 +183,7 @@ class SafetyFilter(nn.Module):
         """Compile the no-grad step ahead of time (``torch.export`` and
         AOTInductor) for the shapes of ``x`` and ``u_nom``.
 
-        The returned :class:`~torchcbf.export.ExportedFilter` is called like the
+        The returned :class:`~torchcbf.fastpath.ExportedFilter` is called like the
         filter, ``exported(x, u_nom) -> (u, FilterInfo)``, and equals its
         no-grad step (tested to 1e-10), without dynamo's guards or Python
         dispatch: the fastest step at batch 1. It takes float64 CPU inputs of
@@ -267,18 +209,18 @@ class SafetyFilter(nn.Module):
                 fallback and the infeasibility warning are the same.
             package_path: where to keep the ``.pt2`` package (default: none
                 kept); :meth:`ExportedFilter.load
-                <torchcbf.export.ExportedFilter.load>` reloads it without
+                <torchcbf.fastpath.ExportedFilter.load>` reloads it without
                 compiling, for this filter or an identical one.
             inductor_configs: AOTInductor options.
 
         Returns:
-            :class:`~torchcbf.export.ExportedFilter`.
+            :class:`~torchcbf.fastpath.ExportedFilter`.
 
         Raises:
             ConfigurationError: not one constraint method with rows, or a
                 backend other than ``"exact"`` / ``"auto"``.
         """
-        from torchcbf.export import export_filter
+        from torchcbf.fastpath.exported import export_filter
 
         return export_filter(
             self,
@@ -290,69 +232,41 @@ class SafetyFilter(nn.Module):
             inductor_configs=inductor_configs,
         )
 
-    def _step_compilable(self) -> bool:
-        """One constraint method with rows, the exact/auto backend and a
-        finite slack penalty: the step that compiles (and exports) whole."""
+    def step_compilable(self) -> bool:
+        """Whether the whole step compiles and exports (:meth:`step`): one
+        constraint method with rows (``fast_rows``), the exact/auto backend
+        and a finite slack penalty."""
         return (
             len(self.constraint_modules) == 1
-            and callable(getattr(self.constraint_modules[0], "_hot_rows", None))
+            and callable(getattr(self.constraint_modules[0], "fast_rows", None))
             and self.backend in ("auto", "exact")
             and math.isfinite(self.slack_penalty)
         )
 
-    def _hot_step(self, x, u_nom, box, sink: list, terms=None):
-        """Rows and the one-row QP without graph or Python checks: ``(u,
-        check, fields)`` with ``check`` finite exactly when every input is and
-        ``fields`` the arguments of :func:`step_info` but the path."""
-        c = self.constraint_modules[0]
-        A, b, psi, psi_star, h_star, repaired = c._hot_rows(x, sink, terms)
-        A, b = A.unsqueeze(-2), b.unsqueeze(-1)
-        res = solve_one_row(u_nom, A, b, box, self.slack_penalty)
-        certified = certify_one_row(res, u_nom, A, b, box)
-        gap = res.value[..., :1] - b
-        active = torch.add(gap, b.abs(), alpha=-ACTIVE_TOL) <= ACTIVE_TOL
+    def step(self, x, u_nom, box, terms=None) -> FilterStep:
+        """The filter's pure no-grad step for one constraint method: its rows
+        (``fast_rows``) and the one-row QP, without graph or Python checks;
+        what :class:`~torchcbf.fastpath.CompiledStep` and
+        :class:`~torchcbf.fastpath.ExportedFilter` compile. Call
+        :meth:`forward` instead unless you compile it yourself.
+
+        Args:
+            x: `... x n` float64 states, finite.
+            u_nom: `... x s` nominal inputs.
+            box: :meth:`bounds` ``(dtype, s)[2]``.
+            terms: the system's shared kinematics pass at ``x``, when made.
+
+        Returns:
+            :class:`~torchcbf.info.FilterStep`; ``check`` is finite exactly
+            when every input of the QP is.
+        """
+        rows = self.constraint_modules[0].fast_rows(x, terms)
+        res = solve_one_row(u_nom, rows.A, rows.b, box, self.slack_penalty)
+        certified = certify_one_row(res, u_nom, rows.A, rows.b, box)
+        gap = res.value[..., :1] - rows.b
+        active = torch.add(gap, rows.b.abs(), alpha=-ACTIVE_TOL) <= ACTIVE_TOL
         feasible, slack = res.feasible.squeeze(-1), res.slack.squeeze(-1)
-        fields = (feasible, slack, active, certified, A, b, psi, psi_star, h_star)
-        return res.u, res.check, (*fields, repaired)
-
-    def _compiled_step_applies(self, x: torch.Tensor, u_nom: torch.Tensor) -> bool:
-        c = self.constraint_modules[0]
-        return (
-            x.dtype == torch.float64
-            and u_nom.dtype == torch.float64
-            and x.dim() >= 1
-            and u_nom.shape[:-1] == x.shape[:-1]
-            and u_nom.shape[-1] == getattr(c.system, "input_dim", None)
-            and c.hot_path_applies(x)
-            and not (torch.is_grad_enabled() and u_nom.requires_grad)
-        )
-
-    def _try_compiled_step(self, x: torch.Tensor, u_nom: torch.Tensor):
-        """``(u, FilterInfo)`` from the compiled step, or ``None`` where it does
-        not apply (the eager step then runs; a :class:`FallbackWarning` says so
-        when the reason is a gradient)."""
-        if not self._compiled_step_applies(x, u_nom):
-            if torch.is_grad_enabled() and (
-                u_nom.requires_grad or self.constraint_modules[0].needs_graph(x)
-            ):
-                warn_caller(GRAPH_MESSAGE, FallbackWarning)
-            return None
-        lo, hi, box = self._bounds(u_nom.dtype, u_nom.shape[-1])
-        if box is None:
-            return None
-        c = self.constraint_modules[0]
-        sink: list = []
-        # the system's pass already made at this x (e.g. by the nominal) is
-        # an input of the graph instead of being recomputed in it
-        terms = shared_terms(c.system, x)
-        u, check, fields = self._compiled_step(x, u_nom, box, sink, terms)
-        for bad, value in sink:
-            c._raise_gamma(bad, value)
-        if not math.isfinite(check.sum()):
-            return None  # the eager step validates and raises the precise error
-        info = step_info(*fields, "compiled")
-        self.report(info)
-        return u, info
+        return FilterStep(res.u, res.check, feasible, slack, active, certified, rows)
 
     def report(self, info: FilterInfo) -> None:
         """Warn about what ``info`` records (see :meth:`warn_about`); one
@@ -384,28 +298,19 @@ class SafetyFilter(nn.Module):
         if repaired:
             warn_caller(REPAIRED_MESSAGE, NumericalWarning)
 
-    def rows(self, x: torch.Tensor):
-        """Stacked rows ``(A `... x rows x s`, b `... x rows`, diags)`` at ``x``."""
-        As, bs, diags = [], [], []
-        for c in self.constraint_modules:
-            A, b, diag = c.constraints(x)
-            As.append(A)
-            bs.append(b)
-            diags.append(diag)
+    def rows(self, x: torch.Tensor) -> ConstraintRows:
+        """Every constraint's rows at ``x``, stacked: ``A`` `... x rows x s`,
+        ``b`` `... x rows`, ``diagnostics`` a list of one diagnostics object
+        per constraint, ``checks.rows_repaired`` `...` (some row of the
+        element was repaired)."""
+        parts = [as_constraint_rows(c.constraints(x)) for c in self.constraint_modules]
+        diags = [p.diagnostics for p in parts]
         batch = x.shape[:-1]
-        if len(As) == 1 and A.shape[:-2] == batch and b.shape[:-1] == batch:
-            return A, b, diags  # nothing to stack or expand: no copy
-        batch = torch.broadcast_shapes(*(A.shape[:-2] for A in As), x.shape[:-1])
-        s = As[0].shape[-1]
-        for k, A in enumerate(As):
-            if A.shape[-1] != s:
-                raise ShapeError(
-                    f"constraint {k} returned `A` of shape {tuple(A.shape)}; "
-                    f"expected (..., r, {s}) like constraint 0"
-                )
-        A = torch.cat([A.expand(*batch, *A.shape[-2:]) for A in As], -2)
-        b = torch.cat([b.expand(*batch, b.shape[-1]) for b in bs], -1)
-        return A, b, diags
+        A, b = parts[0].A, parts[0].b
+        if len(parts) > 1 or A.shape[:-2] != batch or b.shape[:-1] != batch:
+            A, b = _stack(parts, batch)
+        repaired = _rows_repaired(parts, A.shape[:-2])
+        return ConstraintRows(A, b, diags, RowChecks(repaired))
 
     def forward(self, x: torch.Tensor, u_nom: torch.Tensor):
         """Filter ``u_nom`` at states ``x``.
@@ -431,21 +336,23 @@ class SafetyFilter(nn.Module):
             with torch.inference_mode(False), torch.no_grad():
                 return self.forward(x.clone(), u_nom.clone())
         if self._compiled_step is not None:
-            out = self._try_compiled_step(x, u_nom)
+            out = self._compiled_step(x, u_nom)
             if out is not None:
                 return out
-        return self._eager_forward(x, u_nom)
+        return self.eager_forward(x, u_nom)
 
-    def _eager_forward(self, x: torch.Tensor, u_nom: torch.Tensor, path="eager"):
+    def eager_forward(self, x: torch.Tensor, u_nom: torch.Tensor, path="eager"):
+        """:meth:`forward` without the compiled step (the exported step hands
+        it the calls it flags)."""
         check_inputs(x, u_nom)
-        A, b, diags = self.rows(x)
+        A, b, diags, checks = self.rows(x)
         s = A.shape[-1]
         if u_nom.shape != (*x.shape[:-1], s):
             raise ShapeError(
                 f"expected `u_nom` of shape {(*x.shape[:-1], s)}, "
                 f"got {tuple(u_nom.shape)}"
             )
-        lo, hi, box = self._bounds(u_nom.dtype, s)
+        lo, hi, box = self.bounds(u_nom.dtype, s)
         sol, active, rep = solve_in_box(
             u_nom,
             A,
@@ -467,7 +374,7 @@ class SafetyFilter(nn.Module):
             diags,
             rep.reliable,
             rep.fallback,
-            _rows_repaired(diags, sol.feasible),
+            checks.rows_repaired,
             path,
         )
         self.report(info)
@@ -489,11 +396,26 @@ def check_inputs(x: torch.Tensor, u_nom: torch.Tensor) -> None:
     check_finite(u_nom, "u_nom")
 
 
-def _rows_repaired(diags, like: torch.Tensor) -> torch.Tensor:
+def _stack(parts: list[ConstraintRows], batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The constraints' rows broadcast to one batch and concatenated."""
+    batch = torch.broadcast_shapes(*(p.A.shape[:-2] for p in parts), batch)
+    s = parts[0].A.shape[-1]
+    for k, p in enumerate(parts):
+        if p.A.shape[-1] != s:
+            raise ShapeError(
+                f"constraint {k} returned `A` of shape {tuple(p.A.shape)}; "
+                f"expected (..., r, {s}) like constraint 0"
+            )
+    A = torch.cat([p.A.expand(*batch, *p.A.shape[-2:]) for p in parts], -2)
+    b = torch.cat([p.b.expand(*batch, p.b.shape[-1]) for p in parts], -1)
+    return A, b
+
+
+def _rows_repaired(parts: list[ConstraintRows], batch) -> torch.Tensor:
     """`...` bool: some constraint reported a repaired row for the element."""
-    out = torch.zeros_like(like, dtype=torch.bool)
-    for d in diags:
-        flag = d.get("rows_repaired") if isinstance(d, dict) else None
+    out = torch.zeros(batch, dtype=torch.bool, device=parts[0].A.device)
+    for p in parts:
+        flag = p.checks.rows_repaired
         if flag is not None:
             out = out | flag
     return out

@@ -19,6 +19,7 @@ from test_fast_chain import (
 )
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 from torchcbf import robots
 from torchcbf.barriers.chain import analytic_chain_applies
 
@@ -86,13 +87,14 @@ def _compare_paths(m, x):
     m.constraints(x[:1])  # validated first call
     assert m.chain_path == "analytic"
     out = {key: m.with_chain(key).constraints(x) for key in CHAIN_KEYS}
-    A0, b0, d0 = out["generic"]
+    A0, b0, d0, _ = out["generic"]
     for key in ("second-order", "analytic"):
-        A, b, d = out[key]
+        A, b, d, _ = out[key]
         assert_close(A, A0, "tight", msg=key)
         assert_close(b, b0, "tight", rel=True, msg=key)
-        for name in d0:
-            assert_close(d[name], d0[name], "tight", rel=True, msg=f"{key} {name}")
+        for name in d0._fields:
+            a, a0 = getattr(d, name), getattr(d0, name)
+            assert_close(a, a0, "tight", rel=True, msg=f"{key} {name}")
 
 
 @pytest.mark.parametrize("barrier", ["sphere", "joint"])
@@ -110,7 +112,7 @@ def test_analytic_gradients_equal_autograd(panda, states, s):
     test_fast_chain.py::test_fast_gradcheck)."""
     eps = tb.ExpEpsilon(1.0, 1.0)
     h = _barriers(panda)["sphere"]
-    m = tb.GPPHOCBF(h, panda, PandaGP(), (5.0, 10.0), ETA, eps, s)
+    m = tm.GPPHOCBF(h, panda, PandaGP(), (5.0, 10.0), ETA, eps, s)
     m.constraints(states[:1])
     analytic, autograd = row_gradients(m, states[:8], ("analytic", "second-order"))
     assert_close(analytic, autograd, "tight", rel=True)
@@ -122,10 +124,10 @@ def test_other_robot_falls_back(panda, states):
     h = tb.SphereBarrier(other, CENTER, RADIUS)
     assert not analytic_chain_applies(h, panda, 2)
     assert analytic_chain_applies(h, other, 2)
-    m = tb.HOCBF(h, panda, (5.0, 10.0))
-    ref = tb.HOCBF(tb.SphereBarrier(panda, CENTER, RADIUS), panda, (5.0, 10.0))
-    A, b, _ = m.constraints(states)
-    A0, b0, _ = ref.constraints(states)
+    m = tm.HOCBF(h, panda, (5.0, 10.0))
+    ref = tm.HOCBF(tb.SphereBarrier(panda, CENTER, RADIUS), panda, (5.0, 10.0))
+    A, b, _, _ = m.constraints(states)
+    A0, b0, _, _ = ref.constraints(states)
     assert_close(A, A0, "tight")
     assert_close(b, b0, "tight", rel=True)
 
@@ -158,8 +160,8 @@ def test_one_kinematics_pass_per_control_step(panda, states, monkeypatch):
     lim = panda.torque_limits
     filt = SafetyFilter(
         [
-            tb.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA),
-            tb.HOCBF(_barriers(panda)["joint"], panda, (5.0, 10.0)),
+            tm.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA),
+            tm.HOCBF(_barriers(panda)["joint"], panda, (5.0, 10.0)),
         ],
         u_min=-lim,
         u_max=lim,

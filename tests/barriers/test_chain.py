@@ -10,6 +10,7 @@ from barrier_toys import Integrator1D, StubGP
 from helpers import assert_close
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 from torchcbf.classk import ClassK, Linear
 from torchcbf.errors import ConfigurationError, RelativeDegreeError, ShapeError
 from torchcbf.systems import ControlAffineSystem
@@ -35,13 +36,13 @@ ALL = ["hocbf", "gp-hocbf", "gp-rhocbf", "issf-hocbf", "gp-p-hocbf"]
 
 def _make(name, **kw):
     kw.setdefault("epsilon", tb.ExpEpsilon(0.8, 0.5) if name == "gp-p-hocbf" else None)
-    return tb.method_from_name(
+    return tm.method_from_name(
         name, _h, Integrator1D(2), StubGP(), alphas=(2.0, 3.0), eta_bar=ETA, **kw
     )
 
 
 def test_control_enters_early_raises():
-    m = tb.HOCBF(lambda x: x[..., 1], Integrator1D(2), (1.0, 1.0))
+    m = tm.HOCBF(lambda x: x[..., 1], Integrator1D(2), (1.0, 1.0))
     with pytest.raises(RelativeDegreeError, match="control input enters at order 1"):
         m.constraints(_x(5))
 
@@ -52,14 +53,14 @@ def test_disturbance_enters_early_raises_for_gp_methods_only():
             return torch.ones(*x.shape[:-1], 2, 1, dtype=x.dtype)
 
     sys = PosDisturbed(2)
-    tb.HOCBF(_h, sys, (1.0, 1.0)).constraints(_x(5))  # HOCBF ignores D
-    m = tb.GPHOCBF(_h, sys, StubGP(), (1.0, 1.0))
+    tm.HOCBF(_h, sys, (1.0, 1.0)).constraints(_x(5))  # HOCBF ignores D
+    m = tm.GPHOCBF(_h, sys, StubGP(), (1.0, 1.0))
     with pytest.raises(RelativeDegreeError, match="disturbance enters at order 1"):
         m.constraints(_x(5))
 
 
 def test_third_order_error_names_order_two():
-    m = tb.HOCBF(_h, Integrator1D(2), (1.0, 1.0, 1.0))
+    m = tm.HOCBF(_h, Integrator1D(2), (1.0, 1.0, 1.0))
     with pytest.raises(RelativeDegreeError, match="order 2"):
         m.constraints(_x(4))
 
@@ -69,7 +70,7 @@ def test_increasing_epsilon_raises():
         def log_value(self, psi):
             return 30.0 * psi  # autograd log_derivative = 30 > 0
 
-    m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, Growing())
+    m = tm.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, Growing())
     with pytest.raises(ConfigurationError, match="epsilon"):
         m.constraints(torch.tensor([[1.0, 1.0]], dtype=torch.float64))
 
@@ -82,7 +83,7 @@ def test_never_increasing_epsilon_skips_only_a_needless_check():
     assert tb.BoundedExpEpsilon(1.0, 3.0, 0.1).never_increases()
     assert tb.ExpEpsilon(1.0, 3.0, learnable=True).never_increases()
     eps = tb.ExpEpsilon(1.0, 3.0)
-    m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps)
+    m = tm.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps)
     x = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
     m.constraints(x)
     with torch.no_grad():
@@ -110,20 +111,20 @@ def test_configuration_errors(kwargs, match):
     h = tb.Barrier(_h, relative_degree=2)
     kw = dict(alphas=(1.0, 2.0), eta_bar=ETA, shrink_order=None) | kwargs
     with pytest.raises(ConfigurationError, match=match):
-        tb.GPPHOCBF(h, Integrator1D(2), StubGP(), **kw)
+        tm.GPPHOCBF(h, Integrator1D(2), StubGP(), **kw)
 
 
 def test_unknown_method_lists_choices():
     with pytest.raises(ConfigurationError, match="gp-p-hocbf"):
-        tb.method_from_name("cbf", _h, Integrator1D(2), alphas=(1.0, 1.0))
+        tm.method_from_name("cbf", _h, Integrator1D(2), alphas=(1.0, 1.0))
 
 
 def test_barrier_shape_error():
-    m = tb.HOCBF(lambda x: x[..., :1], Integrator1D(2), (1.0, 1.0))
+    m = tm.HOCBF(lambda x: x[..., :1], Integrator1D(2), (1.0, 1.0))
     with pytest.raises(ShapeError, match="expected h"):
         m.constraints(_x(3))
     with pytest.raises(ShapeError, match=r"\(\.\.\., 2\)"):
-        tb.HOCBF(_h, Integrator1D(2), (1.0, 1.0)).constraints(_x(3, n=3))
+        tm.HOCBF(_h, Integrator1D(2), (1.0, 1.0)).constraints(_x(3, n=3))
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -131,15 +132,15 @@ def test_barrier_shape_error():
 def test_batched_equals_loop(name, shape):
     m = _make(name)
     x = _x(*shape)
-    A, b, diag = m.constraints(x)
+    A, b, diag, _ = m.constraints(x)
     assert A.shape == (*shape, 1, 1) and b.shape == (*shape, 1)
-    assert diag["psi"].shape == (*shape, 2) and diag["h_star"].shape == shape
+    assert diag.psi.shape == (*shape, 2) and diag.h_star.shape == shape
     xf = x.reshape(-1, 2)
     for i in range(xf.shape[0]):
-        Ai, bi, di = m.constraints(xf[i])
+        Ai, bi, di, _ = m.constraints(xf[i])
         assert_close(Ai, A.reshape(-1, 1, 1)[i], "exact")
         assert_close(bi, b.reshape(-1, 1)[i], "exact")
-        assert_close(di["psi_star"], diag["psi_star"].reshape(-1, 2)[i], "exact")
+        assert_close(di.psi_star, diag.psi_star.reshape(-1, 2)[i], "exact")
 
 
 @pytest.mark.parametrize("s", [0, 1])
@@ -150,12 +151,12 @@ def test_rows_finite_for_huge_lambda_psi(s, eps_cls):
         if eps_cls == "exp"
         else tb.BoundedExpEpsilon(1.0, 100.0, 0.1)
     )
-    m = tb.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps, s)
+    m = tm.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps, s)
     # ψ_s ≈ ±10, so λψ ≈ ±1e3: 1/ε or ε overflows in float64
     p = torch.tensor([7.0, -6.0, 0.5, 0.41])
     v = torch.tensor([0.0, 0.0, 8.0, -8.0])
     x = torch.stack([p, v], -1).double()
-    A, b, _ = m.constraints(x)
+    A, b, _, _ = m.constraints(x)
     assert bool(torch.isfinite(A).all() & torch.isfinite(b).all())
     norms = A.norm(dim=-1)[..., 0]
     assert bool(((norms - 1).abs() < 1e-12).logical_or(norms == 0).all())
@@ -168,12 +169,12 @@ def test_rows_finite_for_huge_lambda_psi(s, eps_cls):
 def test_no_graph_unless_needed():
     m = _make("gp-p-hocbf")
     x = _x(4)
-    A, b, _ = m.constraints(x)
+    A, b, _, _ = m.constraints(x)
     assert not A.requires_grad and not b.requires_grad
     with torch.no_grad():
-        A, b, _ = m.constraints(x.requires_grad_(True))
+        A, b, _, _ = m.constraints(x.requires_grad_(True))
     assert not A.requires_grad
-    A, b, _ = m.constraints(x)
+    A, b, _, _ = m.constraints(x)
     assert A.requires_grad and b.requires_grad
 
 
@@ -187,7 +188,7 @@ def test_gradcheck_state(name, s):
     x = _x(3).requires_grad_(True)
 
     def fn(x):
-        A, b, _ = m.constraints(x)
+        A, b, _, _ = m.constraints(x)
         return A, b
 
     assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-6)
@@ -196,7 +197,7 @@ def test_gradcheck_state(name, s):
 @pytest.mark.parametrize("s", [0, 1])
 def test_gradcheck_learnable_epsilon_and_gain(s):
     eps = tb.ExpEpsilon(0.8, 0.5, learnable=True)
-    m = tb.GPPHOCBF(
+    m = tm.GPPHOCBF(
         _h, Integrator1D(2), StubGP(), (2.0, Linear(3.0, learnable=True)), ETA, eps, s
     )
     x = _x(3).requires_grad_(True)
@@ -205,7 +206,9 @@ def test_gradcheck_learnable_epsilon_and_gain(s):
     params = tuple(p.requires_grad_(True) for p in params)
 
     def fn(x, *ps):
-        A, b, _ = torch.func.functional_call(m, dict(zip(names, ps, strict=True)), (x,))
+        A, b, _, _ = torch.func.functional_call(
+            m, dict(zip(names, ps, strict=True)), (x,)
+        )
         return A, b
 
     assert torch.autograd.gradcheck(fn, (x, *params), eps=1e-6, atol=1e-6)
@@ -238,9 +241,9 @@ def test_epsilon_functions():
 
 def test_float32_system_and_float32_state():
     # g, D come back float32 from the toy; state float64: rows are float64
-    A, b, _ = _make("gp-p-hocbf").constraints(_x(3))
+    A, b, _, _ = _make("gp-p-hocbf").constraints(_x(3))
     assert A.dtype == torch.float64
-    A32, b32, _ = _make("gp-p-hocbf").constraints(_x(3).float())
+    A32, b32, _, _ = _make("gp-p-hocbf").constraints(_x(3).float())
     assert A32.dtype == torch.float32
     assert_close(A32, A, 1e-6)
     assert_close(b32, b, 1e-5)
@@ -262,10 +265,10 @@ class _ZeroGP:
 
 
 def test_relative_degree_one():
-    m = tb.GPPHOCBF(lambda x: x[..., 0], _Plane(), _ZeroGP(), 2.0, ETA)
-    A, b, diag = m.constraints(_x(5))
+    m = tm.GPPHOCBF(lambda x: x[..., 0], _Plane(), _ZeroGP(), 2.0, ETA)
+    A, b, diag, _ = m.constraints(_x(5))
     x = _x(5)
     gam = ETA**2 / (4 * 2.0)
     assert_close(A[..., 0, :], torch.tensor([1.0, 0.0]).double().expand(5, 2), "exact")
     assert_close(b[..., 0], -(-1.0 + 2.0 * (x[..., 0] - gam)), "exact")
-    assert_close(diag["h_star"], x[..., 0] - gam, "exact")
+    assert_close(diag.h_star, x[..., 0] - gam, "exact")

@@ -15,6 +15,7 @@ import torch
 from barrier_toys import DoubleIntegrator2D
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 
 P0, R = torch.tensor([2.0, 0.0], dtype=torch.float64), 0.5
 GOAL = torch.tensor([4.0, 0.0], dtype=torch.float64)
@@ -69,7 +70,7 @@ def _rollout(method, x0):
     x, hs, xs = x0.clone(), [], []
     for _ in range(STEPS):
         with torch.no_grad():
-            A, b, diag = method.constraints(x)
+            A, b, diag, _ = method.constraints(x)
         a, b = A[..., 0, :], b[..., 0]
         u_nom = -1.0 * (x[..., :2] - GOAL) - 2.0 * x[..., 2:]
         viol = (b - (a * u_nom).sum(-1)).clamp_min(0.0)
@@ -83,7 +84,7 @@ def _rollout(method, x0):
         k3 = rhs(x + 0.5 * DT * k2)
         k4 = rhs(x + DT * k3)
         x = x + DT / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        hs.append(diag["h"])
+        hs.append(diag.h)
         xs.append(x)
     return torch.stack(hs), torch.stack(xs)
 
@@ -107,8 +108,8 @@ def test_gpphocbf_safe_and_hocbf_violates():
     sys = DoubleIntegrator2D()
     x0 = torch.zeros(1, 4, dtype=torch.float64)
     alphas = (2.0, 4.0)
-    h_nom, _ = _rollout(tb.HOCBF(_h, sys, alphas), x0)
-    gpp = tb.GPPHOCBF(_h, sys, gp, alphas, eta_bar, tb.ExpEpsilon(1.0, 0.0))
+    h_nom, _ = _rollout(tm.HOCBF(_h, sys, alphas), x0)
+    gpp = tm.GPPHOCBF(_h, sys, gp, alphas, eta_bar, tb.ExpEpsilon(1.0, 0.0))
     h_gpp, xs = _rollout(gpp, x0)
 
     # the bound is valid where we went, and we stayed where η̄ was taken

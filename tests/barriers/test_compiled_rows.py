@@ -13,6 +13,7 @@ from helpers import assert_close, pick_feasible_infeasible
 from test_fast_chain import ETA, PandaGP, _barriers
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 from torchcbf import robots
 from torchcbf.errors import ConfigurationError, NonFiniteError
 
@@ -28,22 +29,22 @@ def test_compiled_rows_equal_eager(panda):
     bars = _barriers(panda)
     eps = tb.BoundedExpEpsilon(1.0, 10.0, 0.1)
     methods = {
-        "gp-p-hocbf s=1": tb.GPPHOCBF(
+        "gp-p-hocbf s=1": tm.GPPHOCBF(
             bars["sphere"], panda, PandaGP(), (5.0, 10.0), ETA
         ),
-        "gp-p-hocbf s=0": tb.GPPHOCBF(
+        "gp-p-hocbf s=0": tm.GPPHOCBF(
             bars["sphere"], panda, PandaGP(), (5.0, 10.0), ETA, eps, 0
         ),
-        "hocbf joint": tb.HOCBF(bars["joint"], panda, (5.0, 10.0)),
+        "hocbf joint": tm.HOCBF(bars["joint"], panda, (5.0, 10.0)),
     }
     for name, m in methods.items():
         m.constraints(x[:1])  # validated, eager
-        A0, b0, d0 = m.constraints(x)
+        A0, b0, d0, _ = m.constraints(x)
         # the plain Python wrapper here (quicker to build); the filter test
         # below takes the default C++ wrapper
         m.compile(dynamic=False, options={"cpp_wrapper": False})
         with torch.no_grad():
-            A1, b1, d1 = m.constraints(x.clone())
+            A1, b1, d1, _ = m.constraints(x.clone())
         assert_close(A1, A0, "tight", msg=name)
         assert_close(b1, b0, "tight", rel=True, msg=name)
         for key in d0:
@@ -62,7 +63,7 @@ def test_compiled_rows_equal_eager(panda):
         def log_derivative(self, psi):
             return torch.full_like(psi, 30.0)
 
-    rising = tb.GPPHOCBF(bars["sphere"], panda, PandaGP(), (5.0, 10.0), 50.0, Growing())
+    rising = tm.GPPHOCBF(bars["sphere"], panda, PandaGP(), (5.0, 10.0), 50.0, Growing())
     rising._checked = True  # skip the eager first call: the compiled graph meets ε
     rising.compile(dynamic=False, options={"cpp_wrapper": False})
     with pytest.raises(ConfigurationError, match="`epsilon`"):
@@ -84,7 +85,7 @@ def test_compiled_filter_equals_eager(panda):
     def make(eps=None, eta=ETA):
         sphere = _barriers(panda)["sphere"]
         args = () if eps is None else (eps,)
-        cbf = tb.GPPHOCBF(sphere, panda, PandaGP(), (5.0, 10.0), eta, *args)
+        cbf = tm.GPPHOCBF(sphere, panda, PandaGP(), (5.0, 10.0), eta, *args)
         return SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
 
     # two feasible and two infeasible states, each nominal cut by its row
@@ -124,10 +125,14 @@ def test_compiled_filter_equals_eager(panda):
     assert_close(i1.slack, i0.slack, "tight", rel=True)
     assert_close(i1.A, i0.A, "tight")
     assert_close(i1.b, i0.b, "tight", rel=True)
-    for key in i0.diag[0]:
-        assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
+    for key in i0.diag[0]._fields:
+        a, b = getattr(i1.diag[0], key), getattr(i0.diag[0], key)
+        assert_close(a, b, "tight", rel=True, msg=key)
     comp.warn_infeasible = True
-    with torch.no_grad(), pytest.warns(InfeasibleQPWarning, match="info.infeasible_fraction"):
+    with (
+        torch.no_grad(),
+        pytest.warns(InfeasibleQPWarning, match="info.infeasible_fraction"),
+    ):
         comp(x.clone(), u_nom)
     comp.warn_infeasible = False
 
@@ -154,7 +159,7 @@ def test_compiled_filter_equals_eager(panda):
 def test_compile_defaults(monkeypatch):
     """torchcbf's torch.compile defaults: fullgraph and inductor's C++ wrapper,
     each overridable; no C++ wrapper option next to a ``mode``."""
-    from torchcbf._compile import compile_fn
+    from torchcbf.fastpath.compiled import compile_fn
 
     seen = []
     monkeypatch.setattr(torch, "compile", lambda fn, **kw: seen.append(kw) or fn)

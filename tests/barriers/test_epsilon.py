@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 from torchcbf.barriers.epsilon import LEARNABLE_LAM_START, MonotoneSigmoidEpsilon
 from torchcbf.errors import ConfigurationError, NonFiniteError
 
@@ -357,7 +358,7 @@ def test_adam_through_gp_p_hocbf_keeps_the_shrink_valid():
     to reach ∂γ_2/∂ψ_1 ≥ 1 and raise; now every step is valid."""
     for shrink_order in (0, 1):
         eps = tb.BoundedExpEpsilon(1.0, 3.0, 0.1, learnable=True)
-        m = tb.GPPHOCBF(
+        m = tm.GPPHOCBF(
             lambda x: 1.5 * (x[..., 0] - 0.4),
             Integrator1D(2),
             StubGP(),
@@ -370,7 +371,7 @@ def test_adam_through_gp_p_hocbf_keeps_the_shrink_valid():
         opt = torch.optim.Adam(eps.parameters(), lr=0.2)
         for _ in range(100):
             opt.zero_grad()
-            A, b, _ = m.constraints(x)
+            A, b, _, _ = m.constraints(x)
             (
                 eps.lam + eps.log_eps0 - eps.log_eps_min + 1e-3 * b.pow(2).mean()
             ).backward()

@@ -16,7 +16,7 @@ import torch
 from helpers import assert_close, pick_feasible_infeasible
 
 import torchcbf as tc
-from torchcbf.benchmark import Arm7
+from torchcbf.apps.benchmark import Arm7
 from torchcbf.errors import (
     ConfigurationError,
     InfeasibleQPWarning,
@@ -64,8 +64,9 @@ def _assert_same_step(out, ref, msg=""):
     assert_close(i1.slack, i0.slack, "tight", rel=True, msg=msg)
     assert_close(i1.A, i0.A, "tight", msg=msg)
     assert_close(i1.b, i0.b, "tight", rel=True, msg=msg)
-    for key in i0.diag[0]:
-        assert_close(i1.diag[0][key], i0.diag[0][key], "tight", rel=True, msg=key)
+    for key in i0.diag[0]._fields:
+        a, b = getattr(i1.diag[0], key), getattr(i0.diag[0], key)
+        assert_close(a, b, "tight", rel=True, msg=key)
     for field in ("certified", "fallback", "rows_repaired"):
         assert torch.equal(getattr(i1, field), getattr(i0, field)), field
 
@@ -264,7 +265,7 @@ def test_exported_gp_p_hocbf_panda_equals_filter():
     from barrier_toys import random_panda_states
     from test_fast_chain import ETA, _barriers
 
-    from torchcbf.benchmark import _panda_gp
+    from torchcbf.apps.benchmark import panda_gp as _panda_gp
 
     panda = tc.robots.Panda()
     lim = 0.05 * panda.torque_limits
@@ -317,7 +318,7 @@ def test_exported_step_raises_the_epsilon_check():
 
     x, u = _arm_states(256, seed=7)
     with torch.no_grad():
-        psi1 = _arm_filter().rows(x)[2][0]["psi"][:, 1]
+        psi1 = _arm_filter().rows(x).diagnostics[0].psi[:, 1]
     low, high = int(torch.argmin(psi1)), int(torch.argmax(psi1))
     assert psi1[low] < -1.0 < 1.0 < psi1[high]
     cbf = tc.GPPHOCBF(_barrier(), Arm7(), ZeroGP(), (1.0, 1.0), 1.0, Growing())

@@ -8,6 +8,7 @@ from barrier_toys import DoubleIntegrator2D, random_panda_states
 from helpers import assert_close
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 from torchcbf import robots
 from torchcbf.classk import Linear
 from torchcbf.errors import ConfigurationError
@@ -38,19 +39,19 @@ def _disc(x):
 def _methods(h, system, gp):
     """Every method (and GP-P-HOCBF variant) the fast path must reproduce."""
     out = {
-        "hocbf": tb.HOCBF(h, system, (5.0, 10.0)),
-        "gp-hocbf": tb.GPHOCBF(h, system, gp, (5.0, 10.0)),
-        "gp-rhocbf": tb.GPRHOCBF(h, system, gp, (5.0, 10.0), ETA),
-        "issf-hocbf": tb.ISSfHOCBF(
+        "hocbf": tm.HOCBF(h, system, (5.0, 10.0)),
+        "gp-hocbf": tm.GPHOCBF(h, system, gp, (5.0, 10.0)),
+        "gp-rhocbf": tm.GPRHOCBF(h, system, gp, (5.0, 10.0), ETA),
+        "issf-hocbf": tm.ISSfHOCBF(
             h, system, gp, (5.0, 10.0), ETA, tb.ExpEpsilon(1.0, 10.0)
         ),
     }
     for s in (0, 1):
         for lam in (0.0, 10.0, 100.0):
-            out[f"gpp-s{s}-lam{lam:g}"] = tb.GPPHOCBF(
+            out[f"gpp-s{s}-lam{lam:g}"] = tm.GPPHOCBF(
                 h, system, gp, (5.0, 10.0), ETA, tb.ExpEpsilon(1.0, lam), s
             )
-        out[f"gpp-s{s}-bounded"] = tb.GPPHOCBF(
+        out[f"gpp-s{s}-bounded"] = tm.GPPHOCBF(
             h, system, gp, (5.0, 10.0), ETA, tb.BoundedExpEpsilon(1.0, 10.0, 0.1), s
         )
     return out
@@ -82,12 +83,13 @@ def _barriers(panda):
 def _compare(m, x):
     m.constraints(x[:1])  # the validated first call (generic path)
     assert m.chain_path != "generic"
-    A0, b0, d0 = m.with_chain("generic").constraints(x)
-    A1, b1, d1 = m.constraints(x)
+    A0, b0, d0, _ = m.with_chain("generic").constraints(x)
+    A1, b1, d1, _ = m.constraints(x)
     assert_close(A1, A0, "tight")
     assert_close(b1, b0, "tight", rel=True)
-    for key in d0:
-        assert_close(d1[key], d0[key], "tight", rel=True, msg=key)
+    for key in d0._fields:
+        a1, a0 = getattr(d1, key), getattr(d0, key)
+        assert_close(a1, a0, "tight", rel=True, msg=key)
 
 
 @pytest.mark.parametrize("barrier", ["sphere", "joint"])
@@ -119,7 +121,7 @@ def test_chain_result_fast_equals_generic(panda, panda_states):
 
 def test_fast_path_skips_dynamics_graph(panda, panda_states):
     """After validation the fast path never calls ``f`` (only dynamics_terms)."""
-    m = tb.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA)
+    m = tm.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA)
     m.constraints(panda_states[:1])
 
     class NoF(type(panda)):
@@ -128,14 +130,14 @@ def test_fast_path_skips_dynamics_graph(panda, panda_states):
 
     m.system.__class__ = NoF
     try:
-        A, b, _ = m.constraints(panda_states)
+        A, b, _, _ = m.constraints(panda_states)
     finally:
         m.system.__class__ = robots.Panda
     assert torch.isfinite(A).all() and torch.isfinite(b).all()
 
 
 def test_fast_batched_equals_loop(panda, panda_states):
-    m = tb.GPPHOCBF(
+    m = tm.GPPHOCBF(
         _barriers(panda)["sphere"],
         panda,
         PandaGP(),
@@ -145,20 +147,20 @@ def test_fast_batched_equals_loop(panda, panda_states):
         0,
     )
     x = panda_states[:6].reshape(2, 3, 14)
-    A, b, diag = m.constraints(x)
+    A, b, diag, _ = m.constraints(x)
     for i in range(2):
         for j in range(3):
-            Ai, bi, di = m.constraints(x[i, j])
+            Ai, bi, di, _ = m.constraints(x[i, j])
             assert_close(Ai, A[i, j], "exact")
             assert_close(bi, b[i, j], "tight", rel=True)
-            assert_close(di["psi_star"], diag["psi_star"][i, j], "tight", rel=True)
+            assert_close(di.psi_star, diag.psi_star[i, j], "tight", rel=True)
 
 
 @pytest.mark.parametrize("s", [0, 1])
 def test_fast_gradcheck(panda, panda_states, s):
     # λ = 1: with λ = 10 the second state's ε^{-1} ~ e^{53} saturates the row
     # normalisation and central differences fail on either path
-    m = tb.GPPHOCBF(
+    m = tm.GPPHOCBF(
         _barriers(panda)["sphere"],
         panda,
         PandaGP(),
@@ -171,7 +173,7 @@ def test_fast_gradcheck(panda, panda_states, s):
     x = panda_states[:2].clone().requires_grad_(True)
 
     def rows(y):
-        A, b, _ = m.constraints(y)
+        A, b, _, _ = m.constraints(y)
         return A, b
 
     assert torch.autograd.gradcheck(rows, (x,), eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -185,7 +187,7 @@ def row_gradients(m, x, paths) -> list[torch.Tensor]:
     grads = []
     for path in paths:
         xs = x.clone().requires_grad_(True)
-        A, b, _ = m.with_chain(path).constraints(xs)
+        A, b, _, _ = m.with_chain(path).constraints(xs)
         grads.append(torch.autograd.grad((A.sum(-1) + b).sum(), xs)[0])
     return grads
 
@@ -193,11 +195,11 @@ def row_gradients(m, x, paths) -> list[torch.Tensor]:
 def test_learnable_gain_keeps_graph(panda, panda_states):
     """A parameter that requires grad keeps the fast path's outputs differentiable."""
     k1 = Linear(5.0, learnable=True)
-    m = tb.HOCBF(_barriers(panda)["sphere"], panda, (k1, 10.0))
+    m = tm.HOCBF(_barriers(panda)["sphere"], panda, (k1, 10.0))
     m.constraints(panda_states[:1])
     grads = []
     for path in ("analytic", "generic"):
-        _, b, _ = m.with_chain(path).constraints(panda_states[:4])
+        _, b, _, _ = m.with_chain(path).constraints(panda_states[:4])
         grads.append(torch.autograd.grad(b.sum(), k1.log_k)[0])
     assert_close(grads[0], grads[1], "tight", rel=True)
 
@@ -205,7 +207,7 @@ def test_learnable_gain_keeps_graph(panda, panda_states):
 def test_wrong_declarations_raise(di_states):
     vel = tb.Barrier(lambda x: x[..., 0] - 0.1 * x[..., 2], position_only=True)
     with pytest.raises(ConfigurationError, match="position_only"):
-        tb.HOCBF(vel, SecondOrderDI(), (1.0, 1.0)).constraints(di_states[:3])
+        tm.HOCBF(vel, SecondOrderDI(), (1.0, 1.0)).constraints(di_states[:3])
 
     class NotSecondOrder(SecondOrderDI):
         def D(self, x):
@@ -213,6 +215,6 @@ def test_wrong_declarations_raise(di_states):
 
     h = tb.Barrier(_disc, position_only=True)
     with pytest.raises(ConfigurationError, match="second_order"):
-        tb.GPHOCBF(h, NotSecondOrder(), PlanarGP(), (1.0, 1.0)).constraints(
+        tm.GPHOCBF(h, NotSecondOrder(), PlanarGP(), (1.0, 1.0)).constraints(
             di_states[:3]
         )

@@ -11,6 +11,7 @@ from barrier_toys import Integrator1D, StubGP, stub_mean
 from helpers import assert_close
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 
 C, P_LIM, K1, K2, K3, ETA = 1.5, 0.4, 2.0, 3.0, 1.7, 0.7
 EPS0, LAM = 0.8, 0.5
@@ -31,7 +32,7 @@ def _norm(A, b):
 
 
 def _rows(method, x):
-    A, b, diag = method.constraints(x)
+    A, b, diag, _ = method.constraints(x)
     assert A.shape == x.shape[:-1] + (1, 1) and b.shape == x.shape[:-1] + (1,)
     return A[..., 0, 0], b[..., 0], diag
 
@@ -51,10 +52,10 @@ def test_double_integrator_hocbf_family(di):
     gp = StubGP()
     lf = K1 * C * v
     cases = {
-        tb.HOCBF(_h, sys, (K1, K2)): -(lf + K2 * psi1),
-        tb.GPHOCBF(_h, sys, gp, (K1, K2)): -(lf + C * mu + K2 * psi1),
-        tb.GPRHOCBF(_h, sys, gp, (K1, K2), ETA): -(lf + C * mu - C * ETA + K2 * psi1),
-        tb.ISSfHOCBF(_h, sys, gp, (K1, K2), ETA, 0.6): -(
+        tm.HOCBF(_h, sys, (K1, K2)): -(lf + K2 * psi1),
+        tm.GPHOCBF(_h, sys, gp, (K1, K2)): -(lf + C * mu + K2 * psi1),
+        tm.GPRHOCBF(_h, sys, gp, (K1, K2), ETA): -(lf + C * mu - C * ETA + K2 * psi1),
+        tm.ISSfHOCBF(_h, sys, gp, (K1, K2), ETA, 0.6): -(
             lf + C * mu - C**2 / 0.6 + K2 * psi1
         ),
     }
@@ -63,11 +64,11 @@ def test_double_integrator_hocbf_family(di):
         A_ref, b_ref = _norm(torch.full_like(p, C), b_raw)
         assert_close(A, A_ref, "exact", msg=method.name)
         assert_close(b, b_ref, "exact", rel=True, msg=method.name)
-        assert_close(diag["psi"], torch.stack([h, psi1], -1), "exact")
+        assert_close(diag.psi, torch.stack([h, psi1], -1), "exact")
         # no shrinking in these methods: ψ* and h* are the closed-form ψ and h
         # (not the code's own ψ, which the code copies into ψ*)
-        assert_close(diag["psi_star"], torch.stack([h, psi1], -1), "exact")
-        assert_close(diag["h_star"], h, "exact")
+        assert_close(diag.psi_star, torch.stack([h, psi1], -1), "exact")
+        assert_close(diag.h_star, h, "exact")
 
 
 def test_double_integrator_gpphocbf_s1(di):
@@ -77,14 +78,14 @@ def test_double_integrator_gpphocbf_s1(di):
     gam, dgam = K * eps, -LAM * K * eps
     A_raw = (1 - dgam) * C
     b_raw = -((1 - dgam) * (K1 * C * v + C * mu) - A_raw**2 / eps + K2 * (psi1 - gam))
-    m = tb.GPPHOCBF(_h, sys, StubGP(), (K1, K2), ETA, tb.ExpEpsilon(EPS0, LAM))
+    m = tm.GPPHOCBF(_h, sys, StubGP(), (K1, K2), ETA, tb.ExpEpsilon(EPS0, LAM))
     A, b, diag = _rows(m, x)
     A_ref, b_ref = _norm(A_raw, b_raw)
     assert_close(A, A_ref, "exact")
     assert_close(b, b_ref, "exact", rel=True)
-    assert_close(diag["psi_star"], torch.stack([h, psi1 - gam], -1), "exact")
+    assert_close(diag.psi_star, torch.stack([h, psi1 - gam], -1), "exact")
     K0 = ETA**2 / (4 * K1 * K2)
-    assert_close(diag["h_star"], h - K0 * EPS0 * torch.exp(-LAM * h), "exact")
+    assert_close(diag.h_star, h - K0 * EPS0 * torch.exp(-LAM * h), "exact")
 
 
 def test_double_integrator_gpphocbf_s0(di):
@@ -98,16 +99,16 @@ def test_double_integrator_gpphocbf_s0(di):
     dp = -g2 * C * C * v + K1 * (1 - g1) * C
     Lg = (1 - g1) * C
     b_raw = -(dp * v + Lg * mu - Lg**2 / eps + K2 * star1)
-    m = tb.GPPHOCBF(
+    m = tm.GPPHOCBF(
         _h, sys, StubGP(), (K1, K2), ETA, tb.ExpEpsilon(EPS0, LAM), shrink_order=0
     )
     A, b, diag = _rows(m, x)
     A_ref, b_ref = _norm(Lg, b_raw)
     assert_close(A, A_ref, "exact")
     assert_close(b, b_ref, "exact", rel=True)
-    assert_close(diag["psi"], torch.stack([h, psi1], -1), "exact")
-    assert_close(diag["psi_star"], torch.stack([star0, star1], -1), "exact")
-    assert_close(diag["h_star"], star0, "exact")
+    assert_close(diag.psi, torch.stack([h, psi1], -1), "exact")
+    assert_close(diag.psi_star, torch.stack([star0, star1], -1), "exact")
+    assert_close(diag.h_star, star0, "exact")
 
 
 def _sympy_rows(m, ks, s):
@@ -150,9 +151,9 @@ def test_triple_integrator(s):
     x = 0.5 * _states(3, (5,))
     gp = StubGP()
     if s is None:
-        method = tb.HOCBF(_h, sys, ks)
+        method = tm.HOCBF(_h, sys, ks)
     else:
-        method = tb.GPPHOCBF(_h, sys, gp, ks, ETA, tb.ExpEpsilon(EPS0, LAM), s)
+        method = tm.GPPHOCBF(_h, sys, gp, ks, ETA, tb.ExpEpsilon(EPS0, LAM), s)
     A, b, _ = _rows(method, x)
     ref = _sympy_rows(3, ks, s)
     mu = stub_mean(x)
@@ -167,8 +168,8 @@ def test_triple_integrator(s):
 def test_safe_top_row_matches_generic_chain(di):
     """The overflow-safe s = m-1 row equals the plain autograd shrink (moderate ε)."""
     sys, x, *_ = di
-    m = tb.GPPHOCBF(_h, sys, StubGP(), (K1, K2), ETA, tb.ExpEpsilon(EPS0, LAM))
-    A, b, _ = m.constraints(x)
+    m = tm.GPPHOCBF(_h, sys, StubGP(), (K1, K2), ETA, tb.ExpEpsilon(EPS0, LAM))
+    A, b, _, _ = m.constraints(x)
     K = m.shrink_gain(1, x)
     eps = m.epsilon
     shrink = tb.ChainShrink(
@@ -178,7 +179,7 @@ def test_safe_top_row_matches_generic_chain(di):
     e = eps.value(c.psi[..., 1])
     b_raw = -(c.lie_f + c.grad_D[..., 0] * stub_mean(x) - c.grad_D[..., 0] ** 2 / e)
     b_raw = b_raw - K2 * c.phi
-    A2, b2 = tb.normalise_rows(c.lie_g, b_raw)
+    A2, b2 = tm.normalise_rows(c.lie_g, b_raw)
     assert_close(A[..., 0, :], A2, "exact")
     assert_close(b[..., 0], b2, "exact", rel=True)
     assert math.isfinite(float(b.abs().max()))

@@ -8,6 +8,7 @@ from barrier_toys import random_panda_states
 from helpers import assert_close
 
 import torchcbf.barriers as tb
+import torchcbf.methods as tm
 from torchcbf import robots
 from torchcbf.classk import Linear
 
@@ -78,13 +79,13 @@ class _StubGP:
 
 def test_gpphocbf_batched_equals_loop(panda, states):
     h = tb.SphereBarrier(panda, CENTER, RADIUS)
-    m = tb.GPPHOCBF(h, panda, _StubGP(), (5.0, 10.0), 3.56, tb.ExpEpsilon(1.0, 10.0))
+    m = tm.GPPHOCBF(h, panda, _StubGP(), (5.0, 10.0), 3.56, tb.ExpEpsilon(1.0, 10.0))
     x = states[:6].reshape(2, 3, 14)
-    A, b, diag = m.constraints(x)
+    A, b, diag, _ = m.constraints(x)
     assert A.shape == (2, 3, 1, 7) and b.shape == (2, 3, 1)
     for i in range(2):
         for j in range(3):
-            Ai, bi, di = m.constraints(x[i, j])
+            Ai, bi, di, _ = m.constraints(x[i, j])
             assert_close(Ai, A[i, j], "exact")
             assert_close(bi, b[i, j], "exact", rel=True)
-            assert_close(di["h_star"], diag["h_star"][i, j], "exact")
+            assert_close(di.h_star, diag.h_star[i, j], "exact")

@@ -7,7 +7,7 @@ import torch
 from barriers.barrier_toys import DoubleIntegrator2D
 
 from torchcbf import Barrier, SafetyFilter
-from torchcbf.barriers.methods import GPPHOCBF
+from torchcbf.methods import GPPHOCBF
 
 CENTER = torch.tensor([0.0, 0.0], dtype=torch.float64)
 RADIUS = 0.3

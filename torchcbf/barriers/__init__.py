@@ -1,4 +1,5 @@
-"""Barriers, the autograd HOCBF chain, ε functions and the constraint methods."""
+"""Barriers, the HOCBF chain and the ε functions (the constraint methods built on
+them are in :mod:`torchcbf.methods`)."""
 
 from torchcbf.barriers.barrier import Barrier, as_barrier
 from torchcbf.barriers.chain import (
@@ -16,22 +17,8 @@ from torchcbf.barriers.epsilon import (
     MonotoneSigmoidEpsilon,
     as_epsilon,
 )
-from torchcbf.barriers.methods import (
-    GPHOCBF,
-    GPPHOCBF,
-    GPRHOCBF,
-    HOCBF,
-    METHOD_NAMES,
-    ConstraintMethod,
-    ISSfHOCBF,
-    method_from_name,
-    normalise_rows,
-)
-from torchcbf.barriers.sphere import (
-    JointLimitBarrier,
-    SphereBarrier,
-    joint_limit_barriers,
-)
+from torchcbf.barriers.joint_limits import JointLimitBarrier, joint_limit_barriers
+from torchcbf.barriers.sphere import SphereBarrier
 
 __all__ = [
     "Barrier",
@@ -50,13 +37,4 @@ __all__ = [
     "BoundedExpEpsilon",
     "MonotoneSigmoidEpsilon",
     "as_epsilon",
-    "ConstraintMethod",
-    "HOCBF",
-    "GPHOCBF",
-    "GPRHOCBF",
-    "ISSfHOCBF",
-    "GPPHOCBF",
-    "METHOD_NAMES",
-    "method_from_name",
-    "normalise_rows",
 ]

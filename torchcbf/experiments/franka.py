@@ -21,7 +21,6 @@ from torchcbf.barriers import (
     ConstantEpsilon,
     ExpEpsilon,
     SphereBarrier,
-    method_from_name,
 )
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 from torchcbf.filter import SafetyFilter
@@ -32,6 +31,7 @@ from torchcbf.gp import (
     subsample,
 )
 from torchcbf.gp.data import disturbance_targets
+from torchcbf.methods import method_from_name
 from torchcbf.qp import solve_cbf_qp
 from torchcbf.robots import Panda
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference, SimLog
@@ -320,7 +320,7 @@ class BatchedMethods:
             u[i] = ui[0]
             extras["feasible"][i] = float(info.feasible[0])
             extras["slack"][i] = info.slack[0]
-            extras["h_star"][i] = info.diag[0]["h_star"][0]
+            extras["h_star"][i] = info.diag[0].h_star[0]
             extras["solver_flags"][i] = solver_flags(info)[0]
             free = solve_cbf_qp(u_nom[i : i + 1], info.A, info.b, -1e12, 1e12)
             extras["u_unboxed"][i] = free.u[0]

@@ -21,19 +21,23 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from torchcbf._compile import tracing_autograd
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
-from torchcbf.filter import step_info
+from torchcbf.fastpath.compiled import tracing_autograd
+from torchcbf.info import FilterStep, step_info
+from torchcbf.rows import ConstraintRows, RowChecks, RowDiagnostics
+
+__all__ = ["ExportedFilter", "export_filter", "fingerprint"]
 
 _RERUN = 1  # flag bit: non-finite input or QP check, or an ε check failed
 _REPORT = 2  # flag bit: some element infeasible, uncertified or with a repaired row
 
 
 class _Step(nn.Module):
-    """The filter's compiled step, its checks folded into ``stats`` =
-    ``[flag, infeasible, uncertified, repaired, largest slack]`` (float64;
-    the middle three are counts of elements)."""
+    """The filter's step (:meth:`SafetyFilter.step
+    <torchcbf.SafetyFilter.step>`) as flat tensors, its checks folded into
+    ``stats`` = ``[flag, infeasible, uncertified, repaired, largest slack]``
+    (float64; the middle three are counts of elements)."""
 
     def __init__(self, filt, box, info: bool) -> None:
         super().__init__()
@@ -42,20 +46,45 @@ class _Step(nn.Module):
         self.info = info
 
     def forward(self, x: torch.Tensor, u_nom: torch.Tensor):
-        sink: list = []
-        u, check, fields = self.filt._hot_step(x, u_nom, self.box, sink, None)
+        step = self.filt.step(x, u_nom, self.box)
         finite = torch.isfinite(x).all() & torch.isfinite(u_nom).all()
-        rerun = ~(finite & torch.isfinite(check).all())
-        for bad, _ in sink:
-            rerun = rerun | bad.any()
-        feasible, slack, certified, repaired = (fields[i] for i in (0, 1, 3, -1))
-        counts = [(~feasible).sum(), (~certified).sum(), repaired.sum()]
+        rerun = ~(finite & torch.isfinite(step.check).all())
+        if step.rows.checks.gamma_violated is not None:
+            rerun = rerun | step.rows.checks.gamma_violated.any()
+        repaired = step.rows.checks.rows_repaired
+        counts = [(~step.feasible).sum(), (~step.certified).sum(), repaired.sum()]
         flag = rerun.long() * _RERUN + (sum(counts) > 0).long() * _REPORT
-        stats = torch.stack([flag, *counts]).to(slack.dtype)
-        stats = torch.cat([stats, slack.amax().reshape(1)])
+        stats = torch.stack([flag, *counts]).to(step.slack.dtype)
+        stats = torch.cat([stats, step.slack.amax().reshape(1)])
         if not self.info:
-            return (u, stats)
-        return (u, *fields, stats)
+            return (step.u, stats)
+        return (step.u, *_flatten(step), stats)
+
+
+def _flatten(step: FilterStep) -> tuple:
+    """The tensors of a step's :class:`FilterInfo`, in the order
+    :func:`_unflatten` reads them (the library's outputs)."""
+    rows = step.rows
+    d = rows.diagnostics
+    return (
+        step.feasible,
+        step.slack,
+        step.active,
+        step.certified,
+        rows.A,
+        rows.b,
+        d.psi,
+        d.psi_star,
+        d.h_star,
+        rows.checks.rows_repaired,
+    )
+
+
+def _unflatten(u, outputs) -> FilterStep:
+    feasible, slack, active, certified, A, b, psi, psi_star, h_star, repaired = outputs
+    diagnostics = RowDiagnostics(psi, psi_star, psi[..., 0], h_star)
+    rows = ConstraintRows(A, b, diagnostics, RowChecks(repaired))
+    return FilterStep(u, None, feasible, slack, active, certified, rows)
 
 
 def _tensors(module: nn.Module) -> list:
@@ -269,7 +298,7 @@ class ExportedFilter:
         code = int(stats[0])
         if code & _RERUN:
             with torch.no_grad():
-                u, info = self.filter._eager_forward(x, u_nom)
+                u, info = self.filter.eager_forward(x, u_nom)
             return (u, info) if self.info else u
         if not self.info:
             if code & _REPORT:
@@ -278,7 +307,7 @@ class ExportedFilter:
                     n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0
                 )
             return out[0]
-        info = step_info(*out[1:], "exported")
+        info = step_info(_unflatten(out[0], out[1:]), "exported")
         if code & _REPORT:
             self.filter.report(info)
         return out[0], info
@@ -290,7 +319,7 @@ def _chunkable(filt, x, u_nom, chunk: int) -> bool:
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", InfeasibleQPWarning)
-            u, _ = filt._eager_forward(x[:chunk], u_nom[:chunk])
+            u, _ = filt.eager_forward(x[:chunk], u_nom[:chunk])
     except (RuntimeError, ValueError):
         return False
     return tuple(u.shape) == (chunk, u_nom.shape[-1])
@@ -301,7 +330,7 @@ def export_filter(
 ):
     """Export and AOT-compile ``filt``'s no-grad step at the shapes of ``x``
     and ``u_nom``; see :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`."""
-    if not filt._step_compilable():
+    if not filt.step_compilable():
         raise ConfigurationError(
             "export() needs a filter of one constraint method with rows "
             "(e.g. GPPHOCBF, HOCBF), the 'exact' or 'auto' backend and a finite "
@@ -335,7 +364,7 @@ def export_filter(
     c = filt.constraint_modules[0]
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", InfeasibleQPWarning)  # only an example
-        filt._eager_forward(x, u_nom)  # checks the example, validates the method
+        filt.eager_forward(x, u_nom)  # checks the example, validates the method
         applies = c.hot_path_applies(x)
     if not applies:
         raise ConfigurationError(
@@ -344,7 +373,7 @@ def export_filter(
         )
     if chunk is not None:  # the library is built for one chunk
         x, u_nom = x[:chunk].contiguous(), u_nom[:chunk].contiguous()
-    _, _, box = filt._bounds(u_nom.dtype, u_nom.shape[-1])
+    _, _, box = filt.bounds(u_nom.dtype, u_nom.shape[-1])
     step = _Step(filt, box, bool(info))
     configs = dict(inductor_configs or {})
     configs["aot_inductor.metadata"] = {

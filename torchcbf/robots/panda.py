@@ -21,7 +21,6 @@ import mujoco
 import numpy as np
 import torch
 
-from torchcbf._compile import compile_fn
 from torchcbf._validation import check_finite, check_last_dim
 from torchcbf.dynamics.rigid_body import (
     RigidBodyDynamics,
@@ -30,6 +29,7 @@ from torchcbf.dynamics.rigid_body import (
     spd_solve,
 )
 from torchcbf.errors import ModelError, ShapeError
+from torchcbf.fastpath.compiled import compile_fn
 from torchcbf.systems.control_affine import ControlAffineSystem
 
 if TYPE_CHECKING:
@@ -339,7 +339,7 @@ class Panda(ControlAffineSystem):
 
         Args:
             options: ``torch.compile`` options, on top of torchcbf's defaults
-                (:func:`torchcbf._compile.compile_fn`).
+                (:func:`torchcbf.fastpath.compiled.compile_fn`).
 
         Returns:
             ``self``.

@@ -31,11 +31,11 @@ from torch import nn
 
 from torchcbf.barriers import SphereBarrier
 from torchcbf.barriers.epsilon import BoundedExpEpsilon, MonotoneSigmoidEpsilon
-from torchcbf.barriers.methods import GPPHOCBF
 from torchcbf.classk import Linear
 from torchcbf.errors import ConfigurationError, NonFiniteError
 from torchcbf.experiments.config import MethodSpec
 from torchcbf.filter import SafetyFilter
+from torchcbf.methods import GPPHOCBF
 
 __all__ = [
     "METHOD",
