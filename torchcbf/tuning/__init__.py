@@ -1,5 +1,6 @@
 """Learning the trade-off: ε(ψ) and the class-K gains of GP-P-HOCBF tuned by
-gradient through the differentiable filter (``torchcbf tune``)."""
+gradient through the differentiable filter (``torchcbf tune``), and a policy
+trained end to end through the filter (:mod:`torchcbf.tuning.policy`)."""
 
 from torchcbf.tuning.objective import LossWeights, gain_penalty
 from torchcbf.tuning.params import (
@@ -8,6 +9,17 @@ from torchcbf.tuning.params import (
     gp_fingerprint,
     load_parameters,
     save_parameters,
+)
+from torchcbf.tuning.policy import (
+    FilteredPolicy,
+    ImitationData,
+    NominalMLP,
+    collect_imitation_data,
+    evaluate_in_mujoco,
+    fit_policy,
+    imitation_filter,
+    scenario_gps,
+    train_policy,
 )
 from torchcbf.tuning.rollout import (
     DISTURBANCE_MODES,
@@ -20,6 +32,15 @@ from torchcbf.tuning.rollout import (
 
 __all__ = [
     "DISTURBANCE_MODES",
+    "FilteredPolicy",
+    "ImitationData",
+    "NominalMLP",
+    "collect_imitation_data",
+    "evaluate_in_mujoco",
+    "fit_policy",
+    "imitation_filter",
+    "scenario_gps",
+    "train_policy",
     "METHOD",
     "LossWeights",
     "PandaScenarios",
