@@ -76,6 +76,21 @@ class SafetyFilter(nn.Module):
 
     Raises:
         ConfigurationError: no constraint, unknown backend, ``u_min > u_max``.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> filt = tc.SafetyFilter(
+        ...     [tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))], u_min=-5.0, u_max=5.0)
+        >>> u, info = filt(x, torch.tensor([[2.0], [2.0]], dtype=torch.float64))
+        >>> u.tolist(), info.feasible.tolist(), info.path  # the first command is cut to -2
+        ([[-2.0], [2.0]], [True, True], 'eager')
     """
 
     def __init__(

@@ -18,6 +18,18 @@ class JointLimitBarrier(Barrier):
         joint: index ``i`` into ``q = x[..., :nq]``.
         limit: the joint limit.
         upper: whether ``limit`` is an upper bound.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.sim import PANDA_Q0
+        >>> panda = Panda()
+        >>> x = torch.cat([torch.tensor(PANDA_Q0, dtype=torch.float64), torch.zeros(7, dtype=torch.float64)])
+        >>> from torchcbf.barriers import JointLimitBarrier, joint_limit_barriers
+        >>> round(JointLimitBarrier(3, -0.0698)(x).item(), 4)  # q_max - q_3
+        2.2864
+        >>> len(joint_limit_barriers(panda, margin=0.1))  # both limits of 7 joints
+        14
     """
 
     def __init__(self, joint: int, limit: float, *, upper: bool = True):

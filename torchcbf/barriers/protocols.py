@@ -17,6 +17,18 @@ class AnalyticBarrier(Protocol):
 
     Attributes:
         position_only: ``True``: ``h`` depends on ``q = x[..., :nq]`` only.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.sim import PANDA_Q0
+        >>> panda = Panda()
+        >>> x = torch.cat([torch.tensor(PANDA_Q0, dtype=torch.float64), torch.zeros(7, dtype=torch.float64)])
+        >>> from torchcbf.barriers import SphereBarrier
+        >>> from torchcbf.barriers.protocols import AnalyticBarrier
+        >>> sphere = SphereBarrier(panda, [0.43, 0.0, 0.3], 0.1)
+        >>> isinstance(sphere, AnalyticBarrier), sphere.analytic_applies(panda)
+        (True, True)
     """
 
     position_only: bool

@@ -32,6 +32,16 @@ class SphereBarrier(Barrier):
         ShapeError: ``center`` is not `(..., 3)`.
         NonFiniteError: ``center`` holds NaN/inf.
         ConfigurationError: ``radius`` is not > 0.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.sim import PANDA_Q0
+        >>> panda = Panda()
+        >>> x = torch.cat([torch.tensor(PANDA_Q0, dtype=torch.float64), torch.zeros(7, dtype=torch.float64)])
+        >>> from torchcbf.barriers import SphereBarrier
+        >>> round(SphereBarrier(panda, [0.43, 0.0, 0.3], 0.1)(x).item(), 4)  # ‖p - c‖² - r²
+        0.0866
     """
 
     def __init__(self, robot, center, radius: float, *, relative_degree: int = 2):

@@ -152,6 +152,22 @@ class ExportedFilter:
         info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
         package_path: the ``.pt2`` package, when one was kept (reload it with
             :meth:`load`).
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> filt = tc.SafetyFilter(
+        ...     [tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))], u_min=-5.0, u_max=5.0)
+        >>> u_nom = torch.tensor([[2.0], [2.0]], dtype=torch.float64)
+        >>> exported = filt.export(x, u_nom)  # doctest: +SKIP
+        >>> exported(x, u_nom)[0].tolist()  # doctest: +SKIP
+        [[-2.0], [2.0]]
     """
 
     def __init__(

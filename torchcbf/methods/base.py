@@ -78,6 +78,20 @@ class ConstraintMethod(nn.Module):
     Raises:
         ConfigurationError: bad ``alphas`` or a length that contradicts
             ``h.relative_degree``.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> method = tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))
+        >>> rows = method.constraints(x)  # A u >= b, unit-norm rows
+        >>> rows.A.shape, rows.b.squeeze(-1).tolist(), method.chain_path
+        (torch.Size([2, 1, 1]), [2.0, -2.0], 'generic')
     """
 
     name: ClassVar[str] = ""

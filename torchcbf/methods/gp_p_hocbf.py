@@ -39,6 +39,22 @@ class GPPHOCBF(ConstraintMethod):
     Raises:
         ConfigurationError: a non-linear alpha, ``s`` out of range, bad ``eta_bar``;
             at call time, ``∂γ/∂ψ ≥ 1`` at some state (``epsilon`` grows too fast).
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> eps = tc.BoundedExpEpsilon(1.0, 1.0, 0.1)  # ε(ψ) = max(e^{-ψ}, 0.1)-like
+        >>> method = tc.GPPHOCBF(
+        ...     h, DoubleIntegrator(), ZeroMean(), alphas=(1.0, 2.0), eta_bar=0.5, epsilon=eps)
+        >>> rows = method.constraints(x)
+        >>> rows.b.flatten().round(decimals=4).tolist(), rows.diagnostics.h_star.round(decimals=4).tolist()
+        ([2.7109, 0.3908], [0.4798, 0.9865])
     """
 
     name = "gp-p-hocbf"

@@ -17,6 +17,19 @@ class HOCBF(ConstraintMethod):
     """Nominal HOCBF, ignores the disturbance: ``a(f + g u) + α_m(φ) ≥ 0``.
 
     Only ``L_g ψ_i = 0`` (``i < m-1``) is checked, not ``∂ψ_i/∂x D``.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> rows = tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0)).constraints(x)
+        >>> rows.A.flatten().tolist(), rows.b.flatten().tolist()  # -u >= 2: u <= -2 at p = 0.5, v = 1
+        ([-1.0, -1.0], [2.0, -2.0])
     """
 
     name = "hocbf"
@@ -38,6 +51,19 @@ class GPHOCBF(ConstraintMethod):
 
     Args:
         gp: any object with ``mean(x)`` `(..., n)` -> `(..., p)`.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> rows = tc.GPHOCBF(h, DoubleIntegrator(), ZeroMean(), alphas=(1.0, 2.0)).constraints(x)
+        >>> rows.b.flatten().tolist()  # a zero mean: the nominal HOCBF's rows
+        [2.0, -2.0]
     """
 
     name = "gp-hocbf"

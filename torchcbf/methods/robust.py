@@ -24,6 +24,20 @@ class GPRHOCBF(ConstraintMethod):
         gp: any object with ``mean(x)`` `(..., p)`.
         eta_bar: ``η̄ > 0`` (the bound itself, not squared); a float, or a `(...,)`
             torch.Tensor of one ``η̄`` per batch element.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> method = tc.GPRHOCBF(
+        ...     h, DoubleIntegrator(), ZeroMean(), alphas=(1.0, 2.0), eta_bar=0.5)
+        >>> method.constraints(x).b.flatten().tolist()  # each row tighter by ‖a_D‖ η̄ = 0.5
+        [2.5, -1.5]
     """
 
     name = "gp-rhocbf"
@@ -52,6 +66,20 @@ class ISSfHOCBF(ConstraintMethod):
         gp: any object with ``mean(x)`` `(..., p)`.
         eta_bar: ``η̄ > 0``, recorded for reporting (not used in the row).
         epsilon: ``ε > 0`` or an :class:`~torchcbf.barriers.Epsilon`.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> class ZeroMean:  # any object with mean(x) -> (..., p): here the GP's mean is 0
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)  # keep p <= 1
+        >>> x = torch.tensor([[0.5, 1.0], [0.0, 0.0]], dtype=torch.float64)
+        >>> method = tc.ISSfHOCBF(
+        ...     h, DoubleIntegrator(), ZeroMean(), alphas=(1.0, 2.0), epsilon=0.5)
+        >>> method.constraints(x).b.flatten().tolist()  # the row times ε = 0.5, minus ‖a_D‖²
+        [4.0, -0.0]
     """
 
     name = "issf-hocbf"
