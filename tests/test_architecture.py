@@ -158,3 +158,32 @@ def test_no_reference_outside_the_repository(kind):
             if is_path == (kind == "paths"):
                 bad.append(f"{rel}: {match.group(0)!r}")
     assert bad == [], bad[:20]
+
+
+def _package(module: str) -> str:
+    """The subpackage (or top-level module) a module belongs to."""
+    return ".".join(module.split(".")[:2])
+
+
+def test_no_cycle_between_subpackages():
+    # The layers of docs/architecture.md: a subpackage may use those below it
+    # only. The top-level package's lazy names (PEP 562) are not imports.
+    packages: dict[str, set[str]] = {}
+    for module, targets in GRAPH.items():
+        out = packages.setdefault(_package(module), set())
+        out.update(_package(t) for t in targets if _package(t) != _package(module))
+    packages.pop("torchcbf", None)
+    for deps in packages.values():
+        deps.discard("torchcbf")
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in packages.get(todo.pop(), ()):
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return seen
+
+    cycles = sorted(p for p in packages if p in reach(p))
+    assert cycles == [], f"subpackages on an import cycle: {cycles}"

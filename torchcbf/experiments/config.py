@@ -47,6 +47,13 @@ class MethodSpec:
         if not self.lam >= 0.0:
             raise ConfigurationError(f"expected `lam` >= 0, got {self.lam}")
 
+    def own_filter(self, config, panda, gp, eta_bar, center=None):
+        """The filter of a method that builds its own (e.g. the tuned method,
+        whose parameters come from a file), or ``None``: then
+        :func:`~torchcbf.experiments.franka.build_filter` builds it from the
+        fields above."""
+        return None
+
 
 def _default_methods() -> tuple[MethodSpec, ...]:
     methods = [

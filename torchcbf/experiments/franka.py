@@ -254,10 +254,9 @@ def build_filter(
     """
     if spec.kind == "nominal":
         return None
-    if getattr(spec, "params", None):  # gp-p-hocbf-tuned: parameters from a file
-        from torchcbf.tuning.params import tuned_filter
-
-        return tuned_filter(spec, config, panda, gp, eta_bar, center=center)
+    own = spec.own_filter(config, panda, gp, eta_bar, center)
+    if own is not None:  # e.g. gp-p-hocbf-tuned: its parameters from a file
+        return own
     center = config.obstacle_center if center is None else center
     h = SphereBarrier(panda, center, config.obstacle_radius)
     if spec.kind == "issf-hocbf":

@@ -288,8 +288,7 @@ def load_parameters(
 class TunedMethodSpec(MethodSpec):
     """The ``gp-p-hocbf-tuned`` method of ``torchcbf evaluate`` /
     ``reproduce``: GP-P-HOCBF (``s = 1``) with the parameters of ``params``
-    (a ``tuned.pt``); :func:`~torchcbf.experiments.franka.build_filter` builds
-    it with :func:`tuned_filter`."""
+    (a ``tuned.pt``), whose filter :func:`tuned_filter` builds."""
 
     params: str = ""
 
@@ -300,6 +299,10 @@ class TunedMethodSpec(MethodSpec):
                 f"method {self.label!r} needs `params`, the tuned.pt of `torchcbf "
                 f"tune` (--params DIR/tuned.pt)"
             )
+
+    def own_filter(self, config, panda, gp, eta_bar, center=None) -> SafetyFilter:
+        """:func:`tuned_filter`."""
+        return tuned_filter(self, config, panda, gp, eta_bar, center=center)
 
 
 def tuned_spec(params_path, label: str = METHOD) -> TunedMethodSpec:

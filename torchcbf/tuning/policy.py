@@ -303,9 +303,8 @@ class _CachedRows(nn.Module):
         super().__init__()
         self.inner = inner
         self.x = x
-        with torch.no_grad():
-            A, b, diag = inner.constraints(x)
-        self.rows = (A.detach(), b.detach(), diag)
+        with torch.no_grad():  # no graph: detached rows
+            self.rows = inner.constraints(x)
 
     def constraints(self, x: torch.Tensor):
         return self.rows if x is self.x else self.inner.constraints(x)
