@@ -20,6 +20,7 @@ import torch
 
 from torchcbf._validation import check_last_dim
 from torchcbf.errors import ConfigurationError, ShapeError
+from torchcbf.systems.protocols import SecondOrderSystem
 
 __all__ = ["ComputedTorquePD"]
 
@@ -103,7 +104,8 @@ class ComputedTorquePD:
         # One pass for M and C q' + G where the robot offers it: the shared pass
         # of Panda.second_order_terms (a safety filter on the same x reuses it),
         # else Panda.rigid_body's fused M and bias.
-        self._terms = getattr(robot, "second_order_terms", None)
+        is_second_order = isinstance(robot, SecondOrderSystem)
+        self._terms = robot.second_order_terms if is_second_order else None
         self._fused = getattr(robot, "mass_matrix_and_bias", None) or getattr(
             getattr(robot, "rigid_body", None), "mass_matrix_and_bias", None
         )

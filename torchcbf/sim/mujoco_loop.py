@@ -56,7 +56,7 @@ from torchcbf.errors import (
     NumericalWarning,
     ShapeError,
 )
-from torchcbf.systems.protocols import shared_terms
+from torchcbf.systems.protocols import SharedPassSystem, shared_terms
 
 __all__ = [
     "ROLLOUT_MIN_ENVS",
@@ -612,7 +612,7 @@ class MujocoLoop:
         if stepper == "rollout" and missing:
             raise ConfigurationError(f"`stepper`='rollout' is not available: {missing}")
         if stepper == "auto":
-            shared = callable(getattr(self.robot, "cached_terms", None))
+            shared = isinstance(self.robot, SharedPassSystem)
             least = ROLLOUT_MIN_ENVS_SHARED if shared else ROLLOUT_MIN_ENVS
             fast = not missing and self.n_envs >= least
             stepper = "rollout" if fast else "loop"
