@@ -1,4 +1,4 @@
-"""Time the torchcbf pipeline and compare with the peers (see torchcbf.benchmark).
+"""Time the torchcbf pipeline and compare with the peers (see torchcbf.apps.benchmark).
 
 Same as ``torchcbf benchmark``:
     python scripts/benchmark.py [--out benchmarks/latest.json] [--quick] [--no-progress]

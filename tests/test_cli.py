@@ -59,8 +59,8 @@ def _evaluate_help(capsys) -> str:
 
 
 def test_evaluate_help_lists_the_names_methods_accepts(capsys):
+    from torchcbf.apps.evaluation import DEFAULT_METHODS, EVALUATION_METHODS
     from torchcbf.cli import build_parser
-    from torchcbf.experiments.evaluate import DEFAULT_METHODS, EVALUATION_METHODS
 
     text = _evaluate_help(capsys)
     # Printed whole (no line break inside a hyphenated name) ...
@@ -93,7 +93,8 @@ def test_evaluate_rejects_unknown_method(tmp_path, capsys):
 
 def test_evaluation_method_table_is_the_evaluations():
     # The command line reads the torch-free table; the evaluation runs the same.
-    from torchcbf.experiments import evaluate, evaluation_methods
+    from torchcbf.apps import evaluation as evaluate
+    from torchcbf.experiments import evaluation_methods
 
     assert evaluate.EVALUATION_METHODS == evaluation_methods.EVALUATION_METHODS
     assert evaluate.DEFAULT_METHODS == evaluation_methods.DEFAULT_METHODS

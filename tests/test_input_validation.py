@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import torchcbf as tc
+from torchcbf.apps.evaluation import Randomisation, run_evaluation
 from torchcbf.errors import (
     ConfigurationError,
     ModelError,
@@ -21,7 +22,6 @@ from torchcbf.errors import (
     ShapeError,
 )
 from torchcbf.experiments.config import MethodSpec
-from torchcbf.experiments.evaluate import Randomisation, run_evaluation
 from torchcbf.gp import DisturbanceDataset, disturbance_targets
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
 

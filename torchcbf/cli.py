@@ -1,7 +1,9 @@
 """Command line: ``torchcbf reproduce | evaluate | tune | benchmark``.
 
-Printing help, the version or an argument error imports no torch (seconds
-by itself): the commands import what they run inside their functions.
+The sub-commands reach the experiment pipeline, the tuning and the
+applications (:mod:`torchcbf.apps`). Printing help, the version or an argument
+error imports no torch (seconds by itself): the commands import what they run
+inside their functions.
 """
 
 from __future__ import annotations
@@ -75,17 +77,20 @@ class _HelpFormatter(argparse.HelpFormatter):
         )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="torchcbf",
-        formatter_class=_HelpFormatter,
-        description="torchcbf: GP-P-HOCBF safety filters. Reproduce the paper's Franka "
-        "experiment, evaluate, benchmark.",
-    )
+def _add_out(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--version", action="version", version=f"torchcbf {__version__}"
+        "--out",
+        type=_writable_dir,
+        required=True,
+        help="output directory (created if missing)",
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+
+
+def _add_no_progress(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def _add_reproduce(sub) -> None:
     rep = sub.add_parser(
         "reproduce",
         formatter_class=_HelpFormatter,
@@ -95,12 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         "write metrics.json plus fig1_trajectory.png, fig1_h.png, fig2_h_hstar.png and "
         "fig3_u2.png to --out.",
     )
-    rep.add_argument(
-        "--out",
-        type=_writable_dir,
-        required=True,
-        help="output directory (created if missing)",
-    )
+    _add_out(rep)
     rep.add_argument(
         "--quick",
         action="store_true",
@@ -131,8 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="a tuned.pt of `torchcbf tune`: adds the method gp-p-hocbf-tuned to "
         "the table and figures",
     )
-    rep.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    _add_no_progress(rep)
 
+
+def _add_evaluate(sub) -> None:
     ev = sub.add_parser(
         "evaluate",
         formatter_class=_HelpFormatter,
@@ -145,12 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
         "tracking, GP bound checks) and min_h.png. Results are rewritten after each "
         "method, so an interrupted run keeps them.",
     )
-    ev.add_argument(
-        "--out",
-        type=_writable_dir,
-        required=True,
-        help="output directory (created if missing)",
-    )
+    _add_out(ev)
     ev.add_argument(
         "--episodes",
         type=_positive_int,
@@ -172,6 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=3.0,
         help="simulated seconds per episode (default 3, past the obstacle)",
     )
+    _add_evaluate_randomisation(ev)
+    _add_evaluate_running(ev)
+
+
+def _add_evaluate_randomisation(ev: argparse.ArgumentParser) -> None:
+    """The GP groups and how the episodes' scales relate to them."""
     ev.add_argument(
         "--gp-seeds",
         type=_positive_int,
@@ -192,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=8,
         help="obstacle / q(0) draws each GP collection explores (default 8)",
     )
+
+
+def _add_evaluate_running(ev: argparse.ArgumentParser) -> None:
+    """How the evaluation runs (stepper, processes), the tuned parameters and the
+    seed."""
     ev.add_argument(
         "--stepper",
         choices=("auto", "rollout", "loop"),
@@ -214,8 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the tuned.pt of `torchcbf tune`, needed by the method gp-p-hocbf-tuned",
     )
     ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
-    ev.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    _add_no_progress(ev)
 
+
+def _add_tune(sub) -> None:
     tune = sub.add_parser(
         "tune",
         formatter_class=_HelpFormatter,
@@ -230,12 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
         "with `torchcbf evaluate --methods ...,gp-p-hocbf-tuned --params "
         "DIR/tuned.pt`.",
     )
-    tune.add_argument(
-        "--out",
-        type=_writable_dir,
-        required=True,
-        help="output directory (created if missing)",
-    )
+    _add_out(tune)
     tune.add_argument(
         "--torque-scale",
         type=_positive_float,
@@ -257,8 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument(
         "--resume", action="store_true", help="continue from --out/checkpoint.pt"
     )
-    tune.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    _add_no_progress(tune)
 
+
+def _add_benchmark(sub) -> None:
     bench = sub.add_parser(
         "benchmark",
         formatter_class=_HelpFormatter,
@@ -280,6 +287,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--no-progress", action="store_true", help="do not print section names"
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``torchcbf`` parser: one sub-command per application."""
+    parser = argparse.ArgumentParser(
+        prog="torchcbf",
+        formatter_class=_HelpFormatter,
+        description="torchcbf: GP-P-HOCBF safety filters. Reproduce the paper's Franka "
+        "experiment, evaluate, benchmark.",
+    )
+    parser.add_argument(
+        "--version", action="version", version=f"torchcbf {__version__}"
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_reproduce, _add_evaluate, _add_tune, _add_benchmark):
+        add(sub)
     return parser
 
 
@@ -308,11 +331,8 @@ def _reproduce(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from torchcbf.experiments.evaluate import (
-        Randomisation,
-        run_evaluation,
-        summary_table,
-    )
+    from torchcbf.apps.evaluation import run_evaluation, summary_table
+    from torchcbf.experiments.randomisation import Randomisation
     from torchcbf.experiments.reproduce import torch_threads
 
     with torch_threads(1):
@@ -362,7 +382,7 @@ def _tune(args) -> int:
 
 
 def _benchmark(args) -> int:
-    from torchcbf.benchmark import format_table, run_benchmark
+    from torchcbf.apps.benchmark import format_table, run_benchmark
 
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -9,12 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from torchcbf.benchmark import (
-    BenchmarkSizes,
-    _section_startup,
-    format_table,
-    run_benchmark,
-)
+from torchcbf.apps.benchmark import BenchmarkSizes, format_table, run_benchmark
+from torchcbf.apps.benchmark.startup import section_startup
 
 TINY = BenchmarkSizes(
     filter_steps=5,
@@ -139,7 +135,7 @@ def test_benchmark_compiled_and_exported_sections(tmp_path):
 
 
 def test_startup_rows():
-    st = _section_startup(replace(TINY, startup_repeats=2), log=lambda _: None)
+    st = section_startup(replace(TINY, startup_repeats=2), log=lambda _: None)
     for key in ("python", "import_torchcbf", "import_filter", "help"):
         assert st[key]["n"] == 2
         assert 0 < st[key]["min_s"] <= st[key]["median_s"] <= st[key]["max_s"]

@@ -12,11 +12,16 @@ from dataclasses import replace
 import pytest
 import torch
 
+from torchcbf.apps import evaluation as ev
+from torchcbf.apps.evaluation import study, workers
+from torchcbf.apps.evaluation.results import method_result
 from torchcbf.errors import ConfigurationError
-from torchcbf.experiments import evaluate as ev
+from torchcbf.experiments import randomisation as rnd
 from torchcbf.experiments.config import FrankaScenario
+from torchcbf.experiments.episodes import Episodes, EvaluationController
+from torchcbf.experiments.franka import true_disturbance
 from torchcbf.robots import Panda
-from torchcbf.sim import SimLog
+from torchcbf.sim import MujocoLoop, SimLog
 
 EPISODES = 8
 FAULT = 3
@@ -34,7 +39,7 @@ SCENARIO = replace(
 )
 
 
-class RecordingLoop(ev.MujocoLoop):
+class RecordingLoop(MujocoLoop):
     """MujocoLoop that records the disturbance scales it is built with."""
 
     scales: list = []
@@ -60,7 +65,9 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("evaluate")
     RecordingLoop.scales = []
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(ev, "MujocoLoop", RecordingLoop)
+        # the GP collections' loops and the methods' loops
+        mp.setattr(rnd, "MujocoLoop", RecordingLoop)
+        mp.setattr(workers, "MujocoLoop", RecordingLoop)
         result = ev.run_evaluation(out, **FIXTURE_SETTINGS)
     return out, result, list(RecordingLoop.scales)
 
@@ -159,7 +166,7 @@ def test_each_gp_group_has_its_own_scale(run):
     """Group g's collection and its episodes run at c_g; the GP was trained on
     data at that scale only (one cached collection per group, keyed on it)."""
     out, result, loop_scales = run
-    c = ev.gp_scales(GROUPS, ev.Randomisation())
+    c = rnd.gp_scales(GROUPS, ev.Randomisation())
     assert c.tolist() == pytest.approx([0.1, 0.3])
     assert [gp["disturbance_scale"] for gp in result["gps"]] == pytest.approx(c)
     assert [gp["seed"] for gp in result["gps"]] == [0, 1]
@@ -182,11 +189,11 @@ def test_each_gp_group_has_its_own_scale(run):
 
 
 def test_independent_scale_mode_is_the_stress_test():
-    per_gp = ev.draw_episodes(400, 4, SCENARIO, ev.Randomisation(), seed=3)
-    stress = ev.draw_episodes(
+    per_gp = rnd.draw_episodes(400, 4, SCENARIO, ev.Randomisation(), seed=3)
+    stress = rnd.draw_episodes(
         400, 4, SCENARIO, ev.Randomisation(scale_mode="independent"), seed=3
     )
-    c = ev.gp_scales(4, ev.Randomisation())
+    c = rnd.gp_scales(4, ev.Randomisation())
     assert torch.equal(per_gp.scale, c[per_gp.group])
     assert torch.equal(stress.gp_scale, per_gp.scale)
     # Same obstacles and starts (common random numbers), scales drawn freely.
@@ -194,7 +201,7 @@ def test_independent_scale_mode_is_the_stress_test():
     assert torch.equal(stress.q0, per_gp.q0)
     assert ((stress.scale >= 0.1) & (stress.scale <= 0.3)).all()
     assert (stress.scale != stress.gp_scale).all()
-    assert ev.gp_scales(1, ev.Randomisation()).tolist() == pytest.approx([0.2])
+    assert rnd.gp_scales(1, ev.Randomisation()).tolist() == pytest.approx([0.2])
     with pytest.raises(ConfigurationError, match="scale_mode"):
         ev.Randomisation(scale_mode="jitter")
 
@@ -206,7 +213,7 @@ class FixedErrorGP:
         self.panda, self.scale = panda, scale
 
     def mean(self, x):
-        mu = ev.true_disturbance(self.panda, x, self.scale).clone()
+        mu = true_disturbance(self.panda, x, self.scale).clone()
         mu[..., 0] += 0.5
         return mu
 
@@ -224,7 +231,7 @@ def test_gp_bound_counting_by_hand():
     q = torch.tensor(SCENARIO.q0, dtype=f64).repeat(T, 2, 1)
     q[:, 0, 0], q[:, 1, 0] = -0.1, 0.1
     qd = 0.1 * torch.ones(T, 2, 7, dtype=f64)
-    eps = ev.Episodes(
+    eps = Episodes(
         center=torch.zeros(2, 3, dtype=f64),
         scale=torch.tensor([0.2, 0.2], dtype=f64),
         q0=q[0],
@@ -258,7 +265,7 @@ def test_gp_bound_counting_by_hand():
 
     gps = [(FixedErrorGP(panda, 0.2), 0.55)]
     spec = ev.EVALUATION_METHODS["gp-rhocbf"]
-    m = ev._method_result(spec, SCENARIO, panda, log, Ctrl(), eps, gps, 0.0)
+    m = method_result(spec, SCENARIO, panda, log, Ctrl(), eps, gps, 0.0)
     per = m["per_episode"]
     k = T // stride
     assert per["gp_states_checked"] == [k, k]
@@ -278,15 +285,15 @@ def test_collection_explores_randomised_obstacles(monkeypatch):
     draws (variation 0 the scenario's), each group at its own scale and GP."""
     seen = []
 
-    class Recording(ev.EvaluationController):
+    class Recording(EvaluationController):
         def __init__(self, panda, scenario, spec, gps, episodes, **kw):
             seen.append((list(spec), [e for _, e in gps], episodes))
             super().__init__(panda, scenario, spec, gps, episodes, **kw)
 
-    monkeypatch.setattr(ev, "EvaluationController", Recording)
+    monkeypatch.setattr(rnd, "EvaluationController", Recording)
     sc = replace(SCENARIO, collection_rounds=2, duration=0.05)
-    configs = [ev._group_config(sc, c, s) for c, s in ((0.1, 0), (0.3, 1))]
-    data = ev.collect_group_transitions(
+    configs = [rnd._group_config(sc, c, s) for c, s in ((0.1, 0), (0.3, 1))]
+    data = rnd.collect_group_transitions(
         configs,
         Panda(),
         ev.Randomisation(),
@@ -331,11 +338,9 @@ def test_filter_never_sees_nan_rows():
     from torchcbf.gp import DisturbanceGP
 
     gp = DisturbanceGP(x_train, y_train, noise_bound=0.02, rkhs_bound=1.0)
-    episodes = ev.draw_episodes(4, 2, SCENARIO, ev.Randomisation(), seed=0)
+    episodes = rnd.draw_episodes(4, 2, SCENARIO, ev.Randomisation(), seed=0)
     spec = ev.EVALUATION_METHODS["gp-p-hocbf-lam0"]
-    ctrl = ev.EvaluationController(
-        panda, SCENARIO, spec, [(gp, 2.0), (gp, 3.0)], episodes
-    )
+    ctrl = EvaluationController(panda, SCENARIO, spec, [(gp, 2.0), (gp, 3.0)], episodes)
     seen = []
     forward = ctrl.filter.forward
 
@@ -361,7 +366,7 @@ def test_filter_never_sees_nan_rows():
 def test_interrupt_keeps_finished_methods(run, monkeypatch):
     out, _, _ = run  # same directory: the GP transitions come from its cache
     calls = {"n": 0}
-    original = ev.MujocoLoop.run
+    original = MujocoLoop.run
 
     def interrupt_second(self, *args, **kwargs):
         calls["n"] += 1
@@ -369,7 +374,7 @@ def test_interrupt_keeps_finished_methods(run, monkeypatch):
             raise KeyboardInterrupt
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(ev.MujocoLoop, "run", interrupt_second)
+    monkeypatch.setattr(MujocoLoop, "run", interrupt_second)
     with pytest.raises(KeyboardInterrupt):
         ev.run_evaluation(
             out,
@@ -422,7 +427,7 @@ def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
         assert b["safety_rate"] == a["safety_rate"]
 
     writes = {"n": 0}
-    original = ev.write_json
+    original = study.write_json
 
     def interrupt_after_first_method(path, res):
         original(path, res)
@@ -431,7 +436,7 @@ def test_worker_processes_give_the_same_evaluation(run, tmp_path, monkeypatch):
             if writes["n"] == 1:
                 raise KeyboardInterrupt
 
-    monkeypatch.setattr(ev, "write_json", interrupt_after_first_method)
+    monkeypatch.setattr(study, "write_json", interrupt_after_first_method)
     with pytest.raises(KeyboardInterrupt):
         ev.run_evaluation(out, workers=2, **kwargs)
     on_disk = json.loads((out / "evaluation.json").read_text())

@@ -135,7 +135,7 @@ def test_bad_settings_are_refused():
 
 
 def test_evaluate_method_needs_a_good_params_file(tmp_path):
-    from torchcbf.experiments.evaluate import _method_specs
+    from torchcbf.apps.evaluation import method_specs as _method_specs
     from torchcbf.tuning.params import TunedMethodSpec
 
     with pytest.raises(ConfigurationError, match=r"needs `params`.*--params"):

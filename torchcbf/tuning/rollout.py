@@ -221,7 +221,7 @@ def draw_scenarios(
         seed: seed of the draws (use seeds the evaluation does not).
         mode_fractions: three fractions summing to 1.
     """
-    from torchcbf.experiments.evaluate import draw_episodes
+    from torchcbf.experiments.randomisation import draw_episodes
 
     fr = torch.tensor(mode_fractions, dtype=torch.float64)
     if fr.numel() != 3 or bool((fr < 0).any()) or abs(float(fr.sum()) - 1) > 1e-9:

@@ -122,7 +122,8 @@ QUICK = TuneSettings(
 
 def _gps(settings: TuneSettings, seed: int, panda, out: Path, progress: bool):
     from torchcbf.experiments.config import FrankaScenario
-    from torchcbf.experiments.evaluate import Randomisation, _fit_gps, gp_scales
+    from torchcbf.experiments.randomisation import Randomisation, gp_scales
+    from torchcbf.experiments.randomisation import fit_gps as _fit_gps
 
     scenario = FrankaScenario(
         torque_scale=settings.torque_scale,

@@ -1,0 +1,228 @@
+"""The plain-text summary of a benchmark's results, one block per section."""
+
+from __future__ import annotations
+
+from torchcbf.apps.benchmark.startup import HEAVY_MODULES
+
+__all__ = ["format_table"]
+
+
+def _rate(v: float) -> str:
+    if v >= 1e6:
+        return f"{v / 1e6:.2f}M/s"
+    if v >= 1e3:
+        return f"{v / 1e3:.1f}k/s"
+    return f"{v:.0f}/s"
+
+
+def _machine(results: dict) -> list[str]:
+    m = results["machine"]
+    return [
+        f"torchcbf {m['torchcbf']}  torch {m['torch']}  mujoco {m['mujoco']}  "
+        f"{m['cpu']} ({m['cores']} cores, {m['torch_threads']} threads)"
+        + ("  [quick]" if results.get("quick") else ""),
+    ]
+
+
+def _startup(results: dict) -> list[str]:
+    st = results.get("startup")  # absent from files written before it existed
+    if not st:
+        return []
+    lines = ["", "0. Start-up, fresh process (median wall s)"]
+    for key in ("python", "import_torchcbf", "import_filter", "help"):
+        r = st[key]
+        lines.append(
+            f"   {r['command']:<40} {r['median_s']:7.3f} s"
+            f"  (min {r['min_s']:.3f}, max {r['max_s']:.3f}, n = {r['n']})"
+        )
+    neither = "neither " + " nor ".join(HEAVY_MODULES)
+    for code, mods in st["heavy_modules_imported"].items():
+        lines.append(f"   {code}: imports {', '.join(mods) or neither}")
+    return lines
+
+
+def _panda_eager(results: dict) -> list[str]:
+    pf = results["panda_filter"]
+    lines = ["", f"1. Panda GP-P-HOCBF filter (M = {pf['config']['gp_points']})"]
+    s1 = pf["B1"]
+    f = s1["full_step"]
+    lines.append(
+        f"   B=1 full step      median {f['median_ms']:.3f} ms"
+        f"  p99 {f['p99_ms']:.3f} ms"
+        f"  ({f['n']} steps, QP active on {100 * s1['qp_active_fraction']:.0f}%)"
+    )
+    for k, v in s1["stages"].items():
+        lines.append(
+            f"   B=1 {k:<14} median {v['median_ms']:.3f} ms  p99 {v['p99_ms']:.3f} ms"
+        )
+    f1 = s1.get("full_step_1_thread")
+    if f1:
+        lines.append(f"   B=1 full step, 1 thread  median {f1['median_ms']:.3f} ms")
+    for B, v in pf["batched"].items():
+        lines.append(
+            f"   B={B:<5} {_rate(v['states_per_s']):>10}  ({v['median_ms']:.2f} ms)"
+        )
+    return lines
+
+
+def _panda_fast(fast: dict, label: str, verb: str, seconds: str, chunk) -> list[str]:
+    """The rows of the compiled or the exported step."""
+    f1, f1t = fast["B1"], fast["B1_1_thread"]
+    lines = [
+        f"   {label} step: B=1 median {f1['median_ms']:.3f} ms "
+        f"p99 {f1['p99_ms']:.3f} ms (1 thread {f1t['median_ms']:.3f} ms), "
+        f"{verb} " + ", ".join(f"{k} {v:.0f} s" for k, v in fast[seconds].items())
+    ]
+    if "B1_command" in fast:
+        fc = fast["B1_command"]
+        lines.append(
+            f"   {label} step, command only (info=False): B=1 median "
+            f"{fc['median_ms']:.3f} ms p99 {fc['p99_ms']:.3f} ms"
+        )
+    rows = [(B, v, "") for B, v in fast["batched"].items()]
+    rows += [(B, v, f", chunks of {chunk}") for B, v in fast.get("chunked", {}).items()]
+    for B, v, note in rows:
+        lines.append(
+            f"   {label} B={B:<5} {_rate(v['states_per_s']):>10}"
+            f"  ({v['median_ms']:.2f} ms){note}"
+        )
+    return lines
+
+
+def _panda(results: dict) -> list[str]:
+    lines = _panda_eager(results)
+    chunk = results["sizes"].get("export_chunk")
+    for key, label, verb, seconds in (
+        ("compiled", "compiled", "compile", "compile_seconds"),
+        ("exported", "exported", "export", "export_seconds"),
+    ):
+        fast = results["panda_filter"].get(key)
+        if fast:
+            lines += _panda_fast(fast, label, verb, seconds, chunk)
+    return lines
+
+
+def _qp(results: dict) -> list[str]:
+    lines = ["", "2. QP, one row + box, s=7 (median ms fwd / bwd)"]
+    lines.append(
+        f"   {'B':>5} {'exact':>17} {'qpth (torchcbf)':>19} {'qpth raw':>19}"
+        "  qpth/exact fwd, bwd"
+    )
+    for B, r in results["qp_backends"]["batches"].items():
+        cells = [
+            f"{r[k]['forward']['median_ms']:8.3f}/{r[k]['backward']['median_ms']:<8.3f}"
+            for k in ("exact", "qpth", "qpth_raw")
+        ]
+        lines.append(
+            f"   {B:>5} {cells[0]:>17} {cells[1]:>19} {cells[2]:>19}"
+            f"  {r['qpth_raw_over_exact_forward']:.1f}x, "
+            f"{r['qpth_raw_over_exact_backward']:.1f}x (raw)"
+        )
+    return lines
+
+
+def _closed_loop(results: dict) -> list[str]:
+    cl = results["closed_loop"]
+    lines = ["", f"3. Closed loop (MuJoCo + nominal + filter, {cl['horizon_s']} s)"]
+    for N, r in cl["envs"].items():
+        extra = (
+            f"  real-time factor {r['real_time_factor']:.3f}"
+            if "real_time_factor" in r
+            else ""
+        )
+        lines.append(
+            f"   N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
+            f"  ({r['ms_per_step']:.2f} ms/step){extra}"
+        )
+    rows = (
+        ("envs_compiled", "compiled step"),
+        ("envs_compiled_pass", "compiled pass"),
+        ("envs_compiled_both", "compiled pass + step"),
+        ("envs_exported", "exported step"),
+    )
+    for key, label in rows:
+        for N, r in cl.get(key, {}).items():
+            rtf = r.get("real_time_factor")
+            lines.append(
+                f"   {label} N={N:<4} {_rate(r['env_steps_per_s']):>10} env-steps"
+                f"  ({r['ms_per_step']:.2f} ms/step)"
+                + ("" if rtf is None else f"  real-time factor {rtf:.3f}")
+            )
+    return lines
+
+
+def _gp(results: dict) -> list[str]:
+    lines = ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
+    lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
+    for n, r in results["gp"]["queries"].items():
+        cells = []
+        for w in ("mean", "mean_variance"):
+            a, g = r[w]["torchcbf"]["median_ms"], r[w]["gpytorch"]["median_ms"]
+            cells.append(
+                f"{a:8.3f} vs {g:8.3f} ({r[w]['gpytorch_over_torchcbf']:.0f}x)"
+            )
+        lines.append(f"   {n:>6} {cells[0]:>26} {cells[1]:>28}")
+    return lines
+
+
+def _peer_rows(row: dict, batches: list[str]) -> list[str]:
+    """One peer's figures (a range where the peer gives one)."""
+    cells = []
+    for b in batches:
+        hi, lo = row["states_per_s"].get(b), row.get("range_low", {}).get(b)
+        cell = "-" if hi is None else _rate(hi)
+        if lo is not None:
+            cell = f"{_rate(lo)[:-2]}-{cell}"
+        cells.append(f"{cell:>15}")
+    label = "  (peers' figures)"
+    return [f"   {row['library']}: {row['what']}", f"   {label:<40}" + "".join(cells)]
+
+
+def _peer(results: dict) -> list[str]:
+    pp = results["peer_problem"]
+    lines = ["", "5. Shared 7-DOF peer problem, states/s"]
+    batches = list(pp["torchcbf"].keys())
+    lines.append(f"   {'':<40}" + "".join(f"{'B=' + b:>15}" for b in batches))
+    lines.append(
+        f"   {'torchcbf (this run): HOCBF + box QP':<40}"
+        + "".join(f"{_rate(pp['torchcbf'][b]['states_per_s']):>15}" for b in batches)
+    )
+    pe_all = pp.get("torchcbf_exported", {})
+    for suffix, label in (
+        ("", "exported step"),
+        ("_command", "exported, command only"),
+    ):
+        pe = {b: pe_all[b + suffix] for b in batches if b + suffix in pe_all}
+        if pe:
+            lines.append(
+                f"   {'torchcbf (this run): ' + label:<40}"
+                + "".join(
+                    f"{_rate(pe[b]['states_per_s']) if b in pe else '-':>15}"
+                    for b in batches
+                )
+            )
+    for row in pp["peers"]["rows"]:
+        lines += _peer_rows(row, batches)
+    lines.append("   (peer rows: " + pp["peers"]["note"] + ")")
+    nv = pp["nominal_violation"]
+    lines.append(
+        f"   nominal breaks row or box on {100 * nv['row_or_box']:.1f}% of "
+        f"{nv['states']} states (peers' figure: {100 * nv['facts_say']:.0f}%)"
+    )
+    return lines
+
+
+def _footer(results: dict) -> list[str]:
+    lines = []
+    if results.get("warnings"):
+        lines.append("\nwarnings during the run:")
+        lines += [f"   {n} x {k}" for k, n in results["warnings"].items()]
+    lines.append(f"total wall time {results['total_wall_s']:.1f} s")
+    return lines
+
+
+def format_table(results: dict) -> str:
+    """A plain-text summary of :func:`~torchcbf.apps.benchmark.run_benchmark`'s
+    results."""
+    sections = (_machine, _startup, _panda, _qp, _closed_loop, _gp, _peer, _footer)
+    return "\n".join(line for section in sections for line in section(results))
