@@ -1,4 +1,5 @@
-"""The paper's Franka experiment: scenario config and pipeline."""
+"""The paper's Franka experiment: scenario config, the randomised scenario
+(:mod:`~torchcbf.experiments.randomisation`) and the pipeline."""
 
 from torchcbf.experiments.config import FrankaScenario, MethodSpec
 
