@@ -55,7 +55,7 @@ def problem(panda):
     """Two scenarios of the Franka experiment, the bounded-ε GP-P-HOCBF with a
     zero GP, and 40 rollout steps of the expert through it."""
     from torchcbf.experiments.config import FrankaScenario
-    from torchcbf.experiments.evaluate import Randomisation
+    from torchcbf.experiments.randomisation import Randomisation
 
     scenario = FrankaScenario()
     gps = [(ZeroGP(), 0.5)]

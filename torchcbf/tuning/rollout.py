@@ -209,14 +209,14 @@ def draw_scenarios(
     mode_fractions=(0.5, 0.25, 0.25),
 ) -> PandaScenarios:
     """``n`` scenarios split over the GP groups as ``torchcbf evaluate`` draws
-    its episodes (:func:`~torchcbf.experiments.evaluate.draw_episodes`, same
+    its episodes (:func:`~torchcbf.experiments.randomisation.draw_episodes`, same
     randomisation), with the disturbance modes assigned in the proportions
     ``mode_fractions`` (true, random, worst) within each group.
 
     Args:
         n: number of scenarios (at least one per group).
         scenario: the :class:`~torchcbf.experiments.FrankaScenario`.
-        randomisation: the :class:`~torchcbf.experiments.evaluate.Randomisation`.
+        randomisation: the :class:`~torchcbf.experiments.randomisation.Randomisation`.
         gps: one ``(gp, eta_bar)`` per group.
         seed: seed of the draws (use seeds the evaluation does not).
         mode_fractions: three fractions summing to 1.

@@ -1,7 +1,7 @@
 """``torchcbf tune``: Adam on ε(ψ) and the gains through the differentiable filter.
 
 One run: per GP group its own MuJoCo data collection and GP, as ``torchcbf
-evaluate`` builds them (:func:`~torchcbf.experiments.evaluate._fit_gps`, on
+evaluate`` builds them (:func:`~torchcbf.experiments.randomisation.fit_gps`, on
 seeds ``seed + g`` that the evaluation's default seeds do not use) → a fixed
 batch of randomised scenarios (obstacle, ``q(0)``, scale, disturbance mode) →
 ``iterations`` Adam steps, each on the gradient of one rollout of the whole
