@@ -26,6 +26,19 @@ class MethodSpec:
         shrink_order: GP-P-HOCBF shrink order ``s`` (``None`` = ``m − 1``).
         epsilon: ``"exp"`` or ``"bounded-exp"`` (``ε_min + (ε_0 − ε_min) exp(−λψ)``).
         eps_min: ``ε_min`` of the bounded variant.
+
+    Example:
+        >>> from torchcbf.experiments.config import MethodSpec
+        >>> spec = MethodSpec("gp-p-hocbf s=1 lam=10", "gp-p-hocbf", lam=10.0,
+        ...                   shrink_order=1)
+        >>> spec.kind, spec.lam, spec.shrink_order, spec.epsilon
+        ('gp-p-hocbf', 10.0, 1, 'exp')
+        >>> spec.own_filter(None, None, None, 0.1) is None  # build_filter builds it
+        True
+        >>> MethodSpec("mine", "mpc")
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: unknown method kind `kind`='mpc'; ...
     """
 
     label: str
@@ -139,6 +152,21 @@ class FrankaScenario:
     region for ``η̄_D`` is the tube of ``region_radius`` (rad, rad/s) around every
     visited state. ``torque_scale`` scales the Panda's torque limits (claim 4
     with tighter bounds).
+
+    Example:
+        >>> from torchcbf.experiments.config import FrankaScenario
+        >>> config = FrankaScenario()
+        >>> config.obstacle_center, config.obstacle_radius, config.alphas
+        ((0.295, 0.038, 0.458), 0.02, (5.0, 10.0))
+        >>> len(config.methods), config.methods[0].label
+        (16, 'nominal')
+        >>> quick = config.quick(horizon=1.0)  # fewer methods and rollouts
+        >>> len(quick.methods), quick.horizon, quick.collection_envs
+        (7, 1.0, 6)
+        >>> FrankaScenario(obstacle_radius=0.0)
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: expected `obstacle_radius` > 0, got 0.0
     """
 
     obstacle_center: tuple[float, float, float] = (0.295, 0.038, 0.458)

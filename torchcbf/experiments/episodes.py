@@ -46,6 +46,17 @@ class Episodes:
             ``scale`` in the ``"per-gp"`` mode).
         method: `(E,)` int64 index into the controller's methods (exploration
             runs several methods in one batch); ``None``: all the first.
+
+    Example:
+        Four episodes in two GP groups, drawn around the scenario:
+
+        >>> from torchcbf.experiments.config import FrankaScenario
+        >>> from torchcbf.experiments.randomisation import Randomisation, draw_episodes
+        >>> eps = draw_episodes(4, 2, FrankaScenario(), Randomisation(), seed=0)
+        >>> len(eps), eps.center.shape, eps.q0.shape, eps.method
+        (4, torch.Size([4, 3]), torch.Size([4, 7]), None)
+        >>> eps.group.tolist(), eps.scale.tolist()  # "per-gp": the group's scale
+        ([0, 0, 1, 1], [0.1, 0.1, 0.3, 0.3])
     """
 
     center: torch.Tensor
@@ -60,7 +71,20 @@ class Episodes:
 
 
 class quiet_divergence:
-    """Divergence is reported in the results; silence the loop's warning."""
+    """Divergence is reported in the results; silence the loop's warning.
+
+    Example:
+        >>> import warnings
+        >>> from torchcbf.errors import NumericalWarning
+        >>> from torchcbf.experiments.episodes import quiet_divergence
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     with quiet_divergence():
+        ...         warnings.warn("1 of 2 environments diverged", NumericalWarning)
+        ...     warnings.warn("outside", NumericalWarning)
+        >>> [str(w.message) for w in caught]
+        ['outside']
+    """
 
     def __enter__(self):
         self._cm = warnings.catch_warnings()
@@ -108,6 +132,36 @@ class EvaluationController:
         fault_episodes: episodes whose state is overwritten with NaN from
             ``fault_time`` on (fault injection, for testing the fault path).
         fault_time: time [s] of the injected fault.
+
+    Example:
+        HOCBF on two episodes (a zero GP mean, ``η̄ = 0.1``); episode 1's state
+        turns NaN at the second step:
+
+        >>> import torch
+        >>> from torchcbf.experiments.config import FrankaScenario, MethodSpec
+        >>> from torchcbf.experiments.episodes import Episodes, EvaluationController
+        >>> from torchcbf.robots import Panda
+        >>> class ZeroMean:  # any object with mean(x) -> (..., 7)
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 7, dtype=x.dtype)
+        >>> config = FrankaScenario()
+        >>> f64 = torch.float64
+        >>> eps = Episodes(
+        ...     center=torch.tensor([config.obstacle_center] * 2, dtype=f64),
+        ...     scale=torch.full((2,), 0.2, dtype=f64),
+        ...     q0=torch.tensor([config.q0] * 2, dtype=f64),
+        ...     group=torch.zeros(2, dtype=torch.int64),
+        ...     gp_scale=torch.full((2,), 0.2, dtype=f64))
+        >>> ctrl = EvaluationController(
+        ...     Panda(), config, MethodSpec("hocbf", "hocbf"), [(ZeroMean(), 0.1)], eps)
+        >>> x = torch.cat([eps.q0, torch.zeros(2, 7, dtype=f64)], -1)  # at rest
+        >>> u, extras = ctrl(0.0, x)
+        >>> u.shape, extras["feasible"].tolist(), ctrl.fault.tolist()
+        (torch.Size([2, 7]), [1.0, 1.0], [0, 0])
+        >>> x[1] = float("nan")
+        >>> u, extras = ctrl(0.001, x)
+        >>> ctrl.fault.tolist(), ctrl.fault_step.tolist(), bool(u[1].isnan().all())
+        ([0, 1], [-1, 1], True)
     """
 
     def __init__(

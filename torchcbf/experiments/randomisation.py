@@ -80,6 +80,22 @@ class Randomisation:
             ``"independent"``: the stress test, each episode draws its scale from
             ``U[c_lo, c_hi]`` regardless of its GP (the RKHS assumption is
             broken by construction).
+
+    Example:
+        >>> from torchcbf.experiments.config import FrankaScenario
+        >>> from torchcbf.experiments.randomisation import (
+        ...     Randomisation, draw_episodes, gp_scales)
+        >>> r = Randomisation(scale_range=(0.1, 0.3))
+        >>> gp_scales(3, r).tolist()  # the groups' training scales c_g
+        [0.1, 0.2, 0.3]
+        >>> stress = Randomisation(scale_mode="independent")
+        >>> eps = draw_episodes(3, 1, FrankaScenario(), stress, seed=0)
+        >>> eps.gp_scale.tolist(), eps.scale.round(decimals=3).tolist()  # U[0.1, 0.3]
+        ([0.2, 0.2, 0.2], [0.191, 0.135, 0.171])
+        >>> Randomisation(scale_range=(0.3, 0.1))
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: expected `scale_range` (lo, hi) ...
     """
 
     center_std: float = 0.015
@@ -145,7 +161,31 @@ def draw_episodes(
 # ------------------------------------------------------------ GP data per group
 @dataclass
 class GPModel:
-    """One group's GP, its ``η̄`` and where its data came from."""
+    """One group's GP, its ``η̄`` and where its data came from.
+
+    What :func:`fit_gps` returns per group; ``(model.gp, model.eta_bar)`` is
+    the pair that :class:`~torchcbf.experiments.episodes.EvaluationController`
+    and the tuning take.
+
+    Example:
+        A record around a small 1-D GP (the real ones are fitted on collected
+        Panda transitions):
+
+        >>> import torch
+        >>> from torchcbf.gp import DisturbanceGP, estimate_rkhs_bound
+        >>> from torchcbf.experiments.randomisation import GPModel
+        >>> x = torch.linspace(-1, 1, 20, dtype=torch.float64).unsqueeze(-1)
+        >>> y = 0.2 * torch.sin(3 * x)
+        >>> B = estimate_rkhs_bound(x, y, lengthscale=0.5, noise_bound=0.01)
+        >>> gp = DisturbanceGP(x, y, lengthscale=0.5, noise_bound=0.01, rkhs_bound=B)
+        >>> region = torch.linspace(-1, 1, 50, dtype=torch.float64).unsqueeze(-1)
+        >>> model = GPModel(seed=0, scale=0.2, gp=gp,
+        ...                 eta_bar=float(gp.max_error_bound(region)),
+        ...                 rkhs_bound=gp.rkhs_bound.tolist(), transitions=20,
+        ...                 region_states=50, cached=False)
+        >>> round(model.eta_bar, 4), model.transitions, model.cached
+        (0.0435, 20, False)
+    """
 
     seed: int
     scale: float

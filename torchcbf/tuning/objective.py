@@ -49,6 +49,20 @@ class LossWeights:
         gain: weight of the soft cap on the gains.
         k_max: the cap: ``k dt`` must stay small for the 1 ms loop and the
             tuning step alike.
+
+    Example:
+        >>> from torchcbf.classk import Linear
+        >>> from torchcbf.tuning import LossWeights, gain_penalty
+        >>> w = LossWeights(unsafe=100.0)
+        >>> w.tracking, w.slack, w.unsafe, w.k_max
+        (1.0, 1.0, 100.0, 40.0)
+        >>> # the soft gain cap: only k = 80 > k_max counts, (log 80 - log 40)² = log² 2
+        >>> round(float(gain_penalty([Linear(5.0), Linear(80.0)], w)), 4)
+        0.4805
+        >>> LossWeights(slack=-1.0)
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: expected `slack` >= 0, got -1.0
     """
 
     tracking: float = 1.0

@@ -76,6 +76,31 @@ class TunedParameters(nn.Module):
 
     Raises:
         ConfigurationError: unknown ``epsilon_kind``, or bad gains / centres.
+
+    Example:
+        The ``"bounded-exp"`` kind starts at the hand-set ``ε = 0.1 + 0.9
+        e^{-100ψ}``, ``k = (5, 10)`` (the default ``"sigmoid"`` kind is first
+        fitted to it, which takes seconds):
+
+        >>> import torch
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.tuning import TunedParameters
+        >>> params = TunedParameters("bounded-exp")
+        >>> [round(k, 6) for k in params.gains]
+        [5.0, 10.0]
+        >>> {k: round(v, 6) for k, v in params.summary().items() if k != "gains"}
+        {'eps_min': 0.1, 'eps0': 1.0, 'lam': 100.0}
+        >>> class ZeroMean:  # any object with mean(x) -> (..., 7)
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 7, dtype=x.dtype)
+        >>> panda = Panda()
+        >>> filt = params.safety_filter(panda, (0.295, 0.038, 0.458), 0.02,
+        ...                             ZeroMean(), 0.1, panda.torque_limits)
+        >>> x = torch.tensor([[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785] + [0.0] * 7],
+        ...                  dtype=torch.float64)
+        >>> u, info = filt(x, torch.zeros(1, 7, dtype=torch.float64))
+        >>> u.shape, bool(info.feasible.all())
+        (torch.Size([1, 7]), True)
     """
 
     def __init__(
@@ -288,7 +313,32 @@ def load_parameters(
 class TunedMethodSpec(MethodSpec):
     """The ``gp-p-hocbf-tuned`` method of ``torchcbf evaluate`` /
     ``reproduce``: GP-P-HOCBF (``s = 1``) with the parameters of ``params``
-    (a ``tuned.pt``), whose filter :func:`tuned_filter` builds."""
+    (a ``tuned.pt``), whose filter :func:`tuned_filter` builds.
+
+    Example:
+        >>> import os, tempfile
+        >>> import torch
+        >>> from torchcbf.experiments.config import FrankaScenario
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.tuning import TunedParameters, save_parameters
+        >>> from torchcbf.tuning.params import TunedMethodSpec, tuned_spec
+        >>> class ZeroMean:  # any object with mean(x) -> (..., 7)
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 7, dtype=x.dtype)
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     path = save_parameters(os.path.join(d, "tuned.pt"),
+        ...                            TunedParameters("bounded-exp"), fingerprint=None)
+        ...     spec = tuned_spec(path)  # checks the file now
+        ...     filt = spec.own_filter(FrankaScenario(), Panda(), ZeroMean(), 0.1)
+        >>> spec.label, spec.kind, spec.shrink_order, spec.params.endswith("tuned.pt")
+        ('gp-p-hocbf-tuned', 'gp-p-hocbf', 1, True)
+        >>> type(filt).__name__
+        'SafetyFilter'
+        >>> TunedMethodSpec("tuned", "gp-p-hocbf")
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: method 'tuned' needs `params`, ...
+    """
 
     params: str = ""
 

@@ -204,6 +204,17 @@ class ImitationData:
         u_nominal: `(N, 7)` the computed-torque nominal itself.
         center, eta_bar, group: `(N, 3)`, `(N,)`, `(N,)` the row's obstacle,
             η̄ and GP.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.tuning import ImitationData
+        >>> def rows(n):  # n zero rows
+        ...     z = lambda *shape: torch.zeros(n, *shape, dtype=torch.float64)
+        ...     return ImitationData(z(14), z(21), z(7), z(7), z(3), z(),
+        ...                          torch.zeros(n, dtype=torch.int64))
+        >>> data = ImitationData.cat([rows(3), rows(2)])  # e.g. two DAgger rounds
+        >>> len(data), data.x.shape, data.ref.shape, data.u_expert.shape
+        (5, torch.Size([5, 14]), torch.Size([5, 21]), torch.Size([5, 7]))
     """
 
     x: torch.Tensor

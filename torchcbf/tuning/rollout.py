@@ -65,6 +65,34 @@ class RolloutResult:
         min_h: `(B,)` smallest barrier value per element (detached).
         infeasible_steps: `(B,)` int64 steps with an infeasible QP.
         x: `(T + 1, B, n)` detached states (when ``record``), else ``None``.
+
+    Example:
+        A double integrator ``p'' = u`` whose PD nominal heads for ``p = 2``,
+        behind the wall ``p ≤ 1`` of an HOCBF filter:
+
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> from torchcbf.tuning import simulate
+        >>> class Toy:  # what simulate needs of a model
+        ...     nq = 1
+        ...     def nominal(self, t, x):
+        ...         return 10.0 * (2.0 - x[:, :1]) - 5.0 * x[:, 1:]
+        ...     def acceleration(self, t, x, u):
+        ...         return u
+        ...     def stage(self, t, x, u, info):
+        ...         h = 1.0 - x[:, 0]
+        ...         return {"tracking": (x[:, 0] - 2.0) ** 2, "slack": info.slack,
+        ...                 "unsafe": torch.relu(-h), "h": h}
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)
+        >>> filt = tc.SafetyFilter([tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))],
+        ...                        u_min=-10.0, u_max=10.0)
+        >>> x0 = torch.tensor([[0.0, 0.0], [0.5, 0.0]], dtype=torch.float64)
+        >>> res = simulate(Toy(), filt, x0, dt=0.05, steps=20, record=True)
+        >>> res.x.shape, res.infeasible_steps.tolist(), bool((res.min_h > 0).all())
+        (torch.Size([21, 2, 2]), [0, 0], True)
+        >>> sorted(res.parts), round(float(res.loss), 3)  # loss: a 0-d tensor here
+        (['gain_penalty', 'slack', 'tracking', 'unsafe'], 2.676)
     """
 
     loss: torch.Tensor | float
@@ -183,6 +211,26 @@ class PandaScenarios:
         mode: `(B,)` int64 :data:`DISTURBANCE_MODES`.
         direction: `(B, 7)` unit directions of the random mode.
         radius: `(B,)` ``ρ ∈ [0, 1]`` of the random mode.
+
+    Example:
+        Four scenarios over two GP groups, drawn as ``torchcbf evaluate``
+        draws its episodes (:func:`draw_scenarios`):
+
+        >>> import torch
+        >>> from torchcbf.experiments.config import FrankaScenario
+        >>> from torchcbf.experiments.randomisation import Randomisation
+        >>> from torchcbf.tuning import draw_scenarios
+        >>> class ZeroMean:  # any object with mean(x) -> (..., 7)
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 7, dtype=x.dtype)
+        >>> gps = [(ZeroMean(), 0.1), (ZeroMean(), 0.2)]  # (gp, eta_bar) per group
+        >>> sc = draw_scenarios(4, FrankaScenario(), Randomisation(), gps, seed=0)
+        >>> len(sc), sc.group.tolist(), sc.eta_bar.tolist()
+        (4, [0, 0, 1, 1], [0.1, 0.1, 0.2, 0.2])
+        >>> sc.mode.tolist()  # DISTURBANCE_MODES: 0 true, 1 random, 2 worst
+        [0, 2, 0, 2]
+        >>> sc.center.shape, sc.q0.shape, sc.direction.norm(dim=-1).round(decimals=6).tolist()
+        (torch.Size([4, 3]), torch.Size([4, 7]), [1.0, 1.0, 1.0, 1.0])
     """
 
     center: torch.Tensor
@@ -287,6 +335,23 @@ class PandaTuningModel:
             reference, obstacle radius).
         scenarios: :class:`PandaScenarios`.
         gps: one ``(gp, eta_bar)`` per group.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.experiments.config import FrankaScenario
+        >>> from torchcbf.experiments.randomisation import Randomisation
+        >>> from torchcbf.robots import Panda
+        >>> from torchcbf.tuning import PandaTuningModel, draw_scenarios
+        >>> class ZeroMean:  # any object with mean(x) -> (..., 7)
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 7, dtype=x.dtype)
+        >>> config, gps = FrankaScenario(), [(ZeroMean(), 0.1)]
+        >>> sc = draw_scenarios(2, config, Randomisation(), gps, seed=0)
+        >>> model = PandaTuningModel(Panda(), config, sc, gps)
+        >>> x0 = model.x0()  # at rest at each scenario's q(0)
+        >>> u = model.nominal(0.0, x0)  # the computed-torque PD
+        >>> x0.shape, u.shape, model.acceleration(0.0, x0, u).shape
+        (torch.Size([2, 14]), torch.Size([2, 7]), torch.Size([2, 7]))
     """
 
     nq = 7

@@ -72,6 +72,22 @@ class TuneSettings:
             enlarges the shrink, the guarantee holding for every parameter.
         mode_fractions: disturbance modes (true, random, worst).
         weights: the :class:`LossWeights`.
+
+    Example:
+        >>> from torchcbf.tuning.tune import QUICK, TuneSettings, quick_settings
+        >>> settings = TuneSettings(iterations=10, epsilon_kind="bounded-exp")
+        >>> settings.iterations, settings.scenarios, settings.weights.unsafe
+        (10, 16, 10.0)
+        >>> round(settings.horizon / settings.dt)  # rollout steps per Adam step
+        150
+        >>> QUICK.iterations, QUICK.gp_points, quick_settings(iterations=1).iterations
+        (3, 100, 1)
+        >>> TuneSettings(gp_seeds=4, scenarios=2)
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: expected `gp_seeds` <= `scenarios`, got 4 > 2
+        >>> from torchcbf.tuning.tune import run_tuning
+        >>> result = run_tuning("runs/tune", QUICK)  # doctest: +SKIP
     """
 
     iterations: int = 24

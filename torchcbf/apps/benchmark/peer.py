@@ -57,6 +57,25 @@ PEER_RESULTS = {
 
 
 class Arm7(tc.ControlAffineSystem):  # n = 14, s = 7 (docs/peer_problem.md)
+    """The peer problem's 7-DOF arm: ``x = [q, q']``, ``f = [q'; 0]``, ``g = [0; I_7]``.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.apps.benchmark.peer import Arm7, peer_problem
+        >>> arm = Arm7()
+        >>> arm.second_order, arm.nq
+        (True, 7)
+        >>> x = torch.cat([torch.zeros(1, 7), torch.ones(1, 7)], -1).double()
+        >>> arm.f(x)[0].tolist() == [1.0] * 7 + [0.0] * 7  # f = [q'; 0]
+        True
+        >>> arm.g(x).shape  # g = [0; I_7]
+        torch.Size([1, 14, 7])
+        >>> filt, X, U = peer_problem(4, torch.Generator().manual_seed(0))
+        >>> u, info = filt(X, U)  # the HOCBF filter on Arm7, 4 states
+        >>> X.shape, u.shape, bool(info.feasible.all())
+        (torch.Size([4, 14]), torch.Size([4, 7]), True)
+    """
+
     # x = [q, q'], f = [q'; 0], g = [0; I]: declared, so the chain differentiates
     # the kinematics only (checked on the filter's first, validated call)
     second_order = True

@@ -32,6 +32,19 @@ class BenchmarkSizes:
         export_chunk: the chunked exported rows use ``export(chunk=...)`` for
             batches above it (and divisible by it).
         startup_repeats: fresh interpreters timed per start-up row.
+
+    Example:
+        >>> from torchcbf.apps.benchmark.sizes import BenchmarkSizes
+        >>> sizes = BenchmarkSizes(peer_batches=(1, 64))
+        >>> sizes.filter_steps, sizes.peer_batches, sizes.compiled
+        (1000, (1, 64), True)
+        >>> quick = sizes.quick()  # the ``--quick`` run
+        >>> quick.filter_steps, quick.sim_envs, quick.qp_batches, quick.compiled
+        (200, (1, 16), (1, 256), False)
+        >>> BenchmarkSizes(repeats=0)
+        Traceback (most recent call last):
+        ...
+        torchcbf.errors.ConfigurationError: expected `repeats` >= 1
     """
 
     filter_steps: int = 1000
