@@ -1,4 +1,8 @@
-"""Shared test helpers: one ``assert_close`` with named tolerances."""
+"""Shared test helpers: one ``assert_close`` with named tolerances.
+
+Tests take these as fixtures (``assert_close``, ``tol``,
+``pick_feasible_infeasible`` in tests/conftest.py) rather than importing this
+module."""
 
 from __future__ import annotations
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import assert_close
 
 from torchcbf.classk import ClassK, Linear, as_class_k
 from torchcbf.errors import ConfigurationError, NonFiniteError
@@ -16,7 +15,7 @@ def _cbrt(s):
     return torch.sign(s) * s.abs() ** (1.0 / 3.0)
 
 
-def test_linear():
+def test_linear(assert_close):
     a = Linear(2.5)
     assert_close(a(S), 2.5 * S, "exact")
     assert_close(a.inverse(a(S)), S, "exact")
@@ -41,7 +40,7 @@ def test_numbers_become_linear():
         as_class_k("fast")
 
 
-def test_from_functions_cubic():
+def test_from_functions_cubic(assert_close):
     a = ClassK.from_functions(lambda s: s**3, _cbrt)
     assert_close(a(S), S**3, "exact")
     assert_close(a.derivative(S), 3 * S**2, "exact")  # autograd default

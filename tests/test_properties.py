@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import assert_close
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -32,7 +31,7 @@ def panda():
     shrink=st.sampled_from([0, 1]),
     scale=st.floats(0.1, 3.0),
 )
-def test_filter_properties(panda, seed, radius, lam, shrink, scale):
+def test_filter_properties(panda, seed, radius, lam, shrink, scale, assert_close):
     """For random states, obstacles, nominals and ε: the command is finite and
     in the box; a feasible element meets its row; a nominal that already meets
     the row and the box is returned unchanged; and where the clipped nominal

@@ -1,10 +1,18 @@
-"""Toy systems and a stub GP for the barrier tests."""
+"""Toy systems, stub GPs and the Panda set-up shared by the tests of the
+barriers, methods, fast path and filter.
+
+Tests take this module through the ``toys`` fixture (tests/conftest.py), not
+by importing it."""
 
 from __future__ import annotations
 
 import torch
 
+import torchcbf.barriers as tb
 from torchcbf.systems import ControlAffineSystem
+
+# the Panda's sphere obstacle (centre, radius) and the η̄ of its GP methods
+PANDA_CENTER, PANDA_RADIUS, PANDA_ETA = (0.295, 0.038, 0.458), 0.02, 3.56
 
 
 class Integrator1D(ControlAffineSystem):
@@ -68,3 +76,19 @@ def random_panda_states(panda, n: int, seed: int) -> torch.Tensor:
     )
     qd = 0.5 * torch.randn(n, 7, generator=g, dtype=torch.float64)
     return torch.cat([q, qd], -1)
+
+
+class PandaGP:
+    """A smooth stub GP mean for the Panda (p = 7)."""
+
+    def mean(self, x):
+        return 0.2 * torch.tanh(x[..., 7:]) + 0.1 * torch.sin(x[..., :7])
+
+
+def panda_barriers(panda):
+    """The Panda's two barriers: a sphere obstacle (analytic chain) and a
+    joint limit."""
+    return {
+        "sphere": tb.SphereBarrier(panda, PANDA_CENTER, PANDA_RADIUS),
+        "joint": tb.JointLimitBarrier(3, float(panda.q_max[3]) - 0.1),
+    }

@@ -6,17 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from barrier_toys import random_panda_states
-from helpers import assert_close
-from test_fast_chain import (
-    CENTER,
-    ETA,
-    RADIUS,
-    PandaGP,
-    _barriers,
-    _methods,
-    row_gradients,
-)
+from test_fast_chain import _methods, row_gradients
 
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
@@ -30,8 +20,8 @@ def panda():
 
 
 @pytest.fixture(scope="module")
-def states(panda):
-    return random_panda_states(panda, 64, seed=5)
+def states(panda, toys):
+    return toys.random_panda_states(panda, 64, seed=5)
 
 
 def _site_terms(panda, x):
@@ -39,7 +29,7 @@ def _site_terms(panda, x):
     return panda.rigid_body.terms(x[..., :7], x[..., 7:], (ee.link, ee.offset))
 
 
-def test_site_terms_match_autograd(panda, states):
+def test_site_terms_match_autograd(panda, states, assert_close):
     t = _site_terms(panda, states)
     q, qd = states[:, :7], states[:, 7:]
     fk = panda._ee  # the site FK without input checks (vmap cannot branch)
@@ -58,7 +48,7 @@ def test_site_terms_match_autograd(panda, states):
     assert_close(t.bias, bias, "exact")
 
 
-def test_site_terms_match_mujoco(panda, states):
+def test_site_terms_match_mujoco(panda, states, assert_close):
     """J from ``mj_jacSite``, ``J' q'`` from ``mj_jacDot`` (independent reference)."""
     model = panda.model
     data = mujoco.MjData(model)
@@ -82,7 +72,7 @@ def test_site_terms_match_mujoco(panda, states):
 CHAIN_KEYS = ("generic", "second-order", "analytic")
 
 
-def _compare_paths(m, x):
+def _compare_paths(assert_close, m, x):
     """Rows of the analytic, the autograd fast and the generic path agree."""
     m.constraints(x[:1])  # validated first call
     assert m.chain_path == "analytic"
@@ -98,41 +88,45 @@ def _compare_paths(m, x):
 
 
 @pytest.mark.parametrize("barrier", ["sphere", "joint"])
-def test_analytic_rows_equal_reference(panda, states, barrier):
-    h = _barriers(panda)[barrier]
-    for name, m in _methods(h, panda, PandaGP()).items():
+def test_analytic_rows_equal_reference(panda, states, barrier, assert_close, toys):
+    h = toys.panda_barriers(panda)[barrier]
+    for name, m in _methods(h, panda, toys.PandaGP(), toys.PANDA_ETA).items():
         assert analytic_chain_applies(m.h, m.system, m.relative_degree), name
-        _compare_paths(m, states)
+        _compare_paths(assert_close, m, states)
 
 
 @pytest.mark.parametrize("s", [0, 1])
-def test_analytic_gradients_equal_autograd(panda, states, s):
+def test_analytic_gradients_equal_autograd(panda, states, s, assert_close, toys):
     """Row gradients w.r.t. x through the analytic chain equal those through
     autograd over the kinematics (gradcheck of the default, analytic path is in
     test_fast_chain.py::test_fast_gradcheck)."""
     eps = tb.ExpEpsilon(1.0, 1.0)
-    h = _barriers(panda)["sphere"]
-    m = tm.GPPHOCBF(h, panda, PandaGP(), (5.0, 10.0), ETA, eps, s)
+    h = toys.panda_barriers(panda)["sphere"]
+    m = tm.GPPHOCBF(h, panda, toys.PandaGP(), (5.0, 10.0), toys.PANDA_ETA, eps, s)
     m.constraints(states[:1])
     analytic, autograd = row_gradients(m, states[:8], ("analytic", "second-order"))
     assert_close(analytic, autograd, "tight", rel=True)
 
 
-def test_other_robot_falls_back(panda, states):
+def test_other_robot_falls_back(panda, states, assert_close, toys):
     """A sphere on another Panda instance cannot use this one's site terms."""
     other = robots.Panda()
-    h = tb.SphereBarrier(other, CENTER, RADIUS)
+    h = tb.SphereBarrier(other, toys.PANDA_CENTER, toys.PANDA_RADIUS)
     assert not analytic_chain_applies(h, panda, 2)
     assert analytic_chain_applies(h, other, 2)
     m = tm.HOCBF(h, panda, (5.0, 10.0))
-    ref = tm.HOCBF(tb.SphereBarrier(panda, CENTER, RADIUS), panda, (5.0, 10.0))
+    ref = tm.HOCBF(
+        tb.SphereBarrier(panda, toys.PANDA_CENTER, toys.PANDA_RADIUS),
+        panda,
+        (5.0, 10.0),
+    )
     A, b, _, _ = m.constraints(states)
     A0, b0, _, _ = ref.constraints(states)
     assert_close(A, A0, "tight")
     assert_close(b, b0, "tight", rel=True)
 
 
-def test_terms_cache_follows_the_state(panda, states):
+def test_terms_cache_follows_the_state(panda, states, assert_close):
     """The shared pass is reused for the same tensor only while it is unchanged."""
     x = states[:4].clone()
     t1 = panda.second_order_terms(x)
@@ -152,7 +146,7 @@ def test_terms_cache_follows_the_state(panda, states):
     assert_close(t2.B, g[:, 7:], 1e-12, rel=True)
 
 
-def test_one_kinematics_pass_per_control_step(panda, states, monkeypatch):
+def test_one_kinematics_pass_per_control_step(panda, states, monkeypatch, toys):
     """Nominal and every constraint of the filter share one pass at the same x."""
     from torchcbf.filter import SafetyFilter
     from torchcbf.sim import ComputedTorquePD, QuinticReference
@@ -160,13 +154,21 @@ def test_one_kinematics_pass_per_control_step(panda, states, monkeypatch):
     lim = panda.torque_limits
     filt = SafetyFilter(
         [
-            tm.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA),
-            tm.HOCBF(_barriers(panda)["joint"], panda, (5.0, 10.0)),
+            tm.GPPHOCBF(
+                toys.panda_barriers(panda)["sphere"],
+                panda,
+                toys.PandaGP(),
+                (5.0, 10.0),
+                toys.PANDA_ETA,
+            ),
+            tm.HOCBF(toys.panda_barriers(panda)["joint"], panda, (5.0, 10.0)),
         ],
         u_min=-lim,
         u_max=lim,
     )
-    nominal = ComputedTorquePD(panda, QuinticReference(), disturbance_model=PandaGP())
+    nominal = ComputedTorquePD(
+        panda, QuinticReference(), disturbance_model=toys.PandaGP()
+    )
     filt(states[:4], nominal(0.0, states[:4]))  # validated first calls
     calls = []
     terms = panda.rigid_body.terms

@@ -6,8 +6,6 @@ import math
 
 import pytest
 import torch
-from barrier_toys import Integrator1D, StubGP
-from helpers import assert_close
 
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
@@ -34,48 +32,54 @@ def _cbrt(s):
 ALL = ["hocbf", "gp-hocbf", "gp-rhocbf", "issf-hocbf", "gp-p-hocbf"]
 
 
-def _make(name, **kw):
+def _make(toys, name, **kw):
     kw.setdefault("epsilon", tb.ExpEpsilon(0.8, 0.5) if name == "gp-p-hocbf" else None)
     return tm.method_from_name(
-        name, _h, Integrator1D(2), StubGP(), alphas=(2.0, 3.0), eta_bar=ETA, **kw
+        name,
+        _h,
+        toys.Integrator1D(2),
+        toys.StubGP(),
+        alphas=(2.0, 3.0),
+        eta_bar=ETA,
+        **kw,
     )
 
 
-def test_control_enters_early_raises():
-    m = tm.HOCBF(lambda x: x[..., 1], Integrator1D(2), (1.0, 1.0))
+def test_control_enters_early_raises(toys):
+    m = tm.HOCBF(lambda x: x[..., 1], toys.Integrator1D(2), (1.0, 1.0))
     with pytest.raises(RelativeDegreeError, match="control input enters at order 1"):
         m.constraints(_x(5))
 
 
-def test_disturbance_enters_early_raises_for_gp_methods_only():
-    class PosDisturbed(Integrator1D):
+def test_disturbance_enters_early_raises_for_gp_methods_only(toys):
+    class PosDisturbed(toys.Integrator1D):
         def D(self, x):  # δ acts on the position: relative degree 1 for δ
             return torch.ones(*x.shape[:-1], 2, 1, dtype=x.dtype)
 
     sys = PosDisturbed(2)
     tm.HOCBF(_h, sys, (1.0, 1.0)).constraints(_x(5))  # HOCBF ignores D
-    m = tm.GPHOCBF(_h, sys, StubGP(), (1.0, 1.0))
+    m = tm.GPHOCBF(_h, sys, toys.StubGP(), (1.0, 1.0))
     with pytest.raises(RelativeDegreeError, match="disturbance enters at order 1"):
         m.constraints(_x(5))
 
 
-def test_third_order_error_names_order_two():
-    m = tm.HOCBF(_h, Integrator1D(2), (1.0, 1.0, 1.0))
+def test_third_order_error_names_order_two(toys):
+    m = tm.HOCBF(_h, toys.Integrator1D(2), (1.0, 1.0, 1.0))
     with pytest.raises(RelativeDegreeError, match="order 2"):
         m.constraints(_x(4))
 
 
-def test_increasing_epsilon_raises():
+def test_increasing_epsilon_raises(toys):
     class Growing(tb.Epsilon):
         def log_value(self, psi):
             return 30.0 * psi  # autograd log_derivative = 30 > 0
 
-    m = tm.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, Growing())
+    m = tm.GPPHOCBF(_h, toys.Integrator1D(2), toys.StubGP(), (2.0, 3.0), ETA, Growing())
     with pytest.raises(ConfigurationError, match="epsilon"):
         m.constraints(torch.tensor([[1.0, 1.0]], dtype=torch.float64))
 
 
-def test_never_increasing_epsilon_skips_only_a_needless_check():
+def test_never_increasing_epsilon_skips_only_a_needless_check(toys):
     """ExpEpsilon / BoundedExpEpsilon with λ ≥ 0 cannot fail the ∂γ/∂ψ < 1 check;
     a fixed λ edited negative in place (a learnable one cannot go below 0) is
     checked again and raises."""
@@ -83,7 +87,7 @@ def test_never_increasing_epsilon_skips_only_a_needless_check():
     assert tb.BoundedExpEpsilon(1.0, 3.0, 0.1).never_increases()
     assert tb.ExpEpsilon(1.0, 3.0, learnable=True).never_increases()
     eps = tb.ExpEpsilon(1.0, 3.0)
-    m = tm.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps)
+    m = tm.GPPHOCBF(_h, toys.Integrator1D(2), toys.StubGP(), (2.0, 3.0), ETA, eps)
     x = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
     m.constraints(x)
     with torch.no_grad():
@@ -107,30 +111,30 @@ def test_never_increasing_epsilon_skips_only_a_needless_check():
         ),
     ],
 )
-def test_configuration_errors(kwargs, match):
+def test_configuration_errors(kwargs, match, toys):
     h = tb.Barrier(_h, relative_degree=2)
     kw = dict(alphas=(1.0, 2.0), eta_bar=ETA, shrink_order=None) | kwargs
     with pytest.raises(ConfigurationError, match=match):
-        tm.GPPHOCBF(h, Integrator1D(2), StubGP(), **kw)
+        tm.GPPHOCBF(h, toys.Integrator1D(2), toys.StubGP(), **kw)
 
 
-def test_unknown_method_lists_choices():
+def test_unknown_method_lists_choices(toys):
     with pytest.raises(ConfigurationError, match="gp-p-hocbf"):
-        tm.method_from_name("cbf", _h, Integrator1D(2), alphas=(1.0, 1.0))
+        tm.method_from_name("cbf", _h, toys.Integrator1D(2), alphas=(1.0, 1.0))
 
 
-def test_barrier_shape_error():
-    m = tm.HOCBF(lambda x: x[..., :1], Integrator1D(2), (1.0, 1.0))
+def test_barrier_shape_error(toys):
+    m = tm.HOCBF(lambda x: x[..., :1], toys.Integrator1D(2), (1.0, 1.0))
     with pytest.raises(ShapeError, match="expected h"):
         m.constraints(_x(3))
     with pytest.raises(ShapeError, match=r"\(\.\.\., 2\)"):
-        tm.HOCBF(_h, Integrator1D(2), (1.0, 1.0)).constraints(_x(3, n=3))
+        tm.HOCBF(_h, toys.Integrator1D(2), (1.0, 1.0)).constraints(_x(3, n=3))
 
 
 @pytest.mark.parametrize("name", ALL)
 @pytest.mark.parametrize("shape", [(), (7,), (2, 3)])
-def test_batched_equals_loop(name, shape):
-    m = _make(name)
+def test_batched_equals_loop(name, shape, assert_close, toys):
+    m = _make(toys, name)
     x = _x(*shape)
     A, b, diag, _ = m.constraints(x)
     assert A.shape == (*shape, 1, 1) and b.shape == (*shape, 1)
@@ -145,13 +149,13 @@ def test_batched_equals_loop(name, shape):
 
 @pytest.mark.parametrize("s", [0, 1])
 @pytest.mark.parametrize("eps_cls", ["exp", "bounded"])
-def test_rows_finite_for_huge_lambda_psi(s, eps_cls):
+def test_rows_finite_for_huge_lambda_psi(s, eps_cls, toys):
     eps = (
         tb.ExpEpsilon(1.0, 100.0)
         if eps_cls == "exp"
         else tb.BoundedExpEpsilon(1.0, 100.0, 0.1)
     )
-    m = tm.GPPHOCBF(_h, Integrator1D(2), StubGP(), (2.0, 3.0), ETA, eps, s)
+    m = tm.GPPHOCBF(_h, toys.Integrator1D(2), toys.StubGP(), (2.0, 3.0), ETA, eps, s)
     # ψ_s ≈ ±10, so λψ ≈ ±1e3: 1/ε or ε overflows in float64
     p = torch.tensor([7.0, -6.0, 0.5, 0.41])
     v = torch.tensor([0.0, 0.0, 8.0, -8.0])
@@ -166,8 +170,8 @@ def test_rows_finite_for_huge_lambda_psi(s, eps_cls):
         assert float(far[0].abs().max()) == 0.0 and float(far[1].min()) > 0.0
 
 
-def test_no_graph_unless_needed():
-    m = _make("gp-p-hocbf")
+def test_no_graph_unless_needed(toys):
+    m = _make(toys, "gp-p-hocbf")
     x = _x(4)
     A, b, _, _ = m.constraints(x)
     assert not A.requires_grad and not b.requires_grad
@@ -182,9 +186,9 @@ def test_no_graph_unless_needed():
     "name, s",
     [("gp-p-hocbf", 1), ("gp-p-hocbf", 0), ("gp-rhocbf", None), ("issf-hocbf", None)],
 )
-def test_gradcheck_state(name, s):
+def test_gradcheck_state(name, s, toys):
     eps = tb.ExpEpsilon(0.8, 0.5) if name == "gp-p-hocbf" else tb.ExpEpsilon(0.8, 0.0)
-    m = _make(name, shrink_order=s, epsilon=eps)
+    m = _make(toys, name, shrink_order=s, epsilon=eps)
     x = _x(3).requires_grad_(True)
 
     def fn(x):
@@ -195,10 +199,16 @@ def test_gradcheck_state(name, s):
 
 
 @pytest.mark.parametrize("s", [0, 1])
-def test_gradcheck_learnable_epsilon_and_gain(s):
+def test_gradcheck_learnable_epsilon_and_gain(s, toys):
     eps = tb.ExpEpsilon(0.8, 0.5, learnable=True)
     m = tm.GPPHOCBF(
-        _h, Integrator1D(2), StubGP(), (2.0, Linear(3.0, learnable=True)), ETA, eps, s
+        _h,
+        toys.Integrator1D(2),
+        toys.StubGP(),
+        (2.0, Linear(3.0, learnable=True)),
+        ETA,
+        eps,
+        s,
     )
     x = _x(3).requires_grad_(True)
     names = ["epsilon.lam_raw", "epsilon.log_eps0", "alphas.1.log_k"]
@@ -214,7 +224,7 @@ def test_gradcheck_learnable_epsilon_and_gain(s):
     assert torch.autograd.gradcheck(fn, (x, *params), eps=1e-6, atol=1e-6)
 
 
-def test_epsilon_functions():
+def test_epsilon_functions(assert_close):
     psi = torch.linspace(-3, 3, 13, dtype=torch.float64)
     for e in (
         tb.ConstantEpsilon(0.5),
@@ -239,11 +249,11 @@ def test_epsilon_functions():
             bad()
 
 
-def test_float32_system_and_float32_state():
+def test_float32_system_and_float32_state(assert_close, toys):
     # g, D come back float32 from the toy; state float64: rows are float64
-    A, b, _, _ = _make("gp-p-hocbf").constraints(_x(3))
+    A, b, _, _ = _make(toys, "gp-p-hocbf").constraints(_x(3))
     assert A.dtype == torch.float64
-    A32, b32, _, _ = _make("gp-p-hocbf").constraints(_x(3).float())
+    A32, b32, _, _ = _make(toys, "gp-p-hocbf").constraints(_x(3).float())
     assert A32.dtype == torch.float32
     assert_close(A32, A, 1e-6)
     assert_close(b32, b, 1e-5)
@@ -264,7 +274,7 @@ class _ZeroGP:
         return torch.zeros_like(x)
 
 
-def test_relative_degree_one():
+def test_relative_degree_one(assert_close):
     m = tm.GPPHOCBF(lambda x: x[..., 0], _Plane(), _ZeroGP(), 2.0, ETA)
     A, b, diag, _ = m.constraints(_x(5))
     x = _x(5)

@@ -12,7 +12,6 @@ import math
 
 import pytest
 import torch
-from barrier_toys import Integrator1D, StubGP
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -353,15 +352,15 @@ def test_adam_against_spline_bounds():
         assert bool((e.log_value(psi) >= e.log_eps_min).all())
 
 
-def test_adam_through_gp_p_hocbf_keeps_the_shrink_valid():
+def test_adam_through_gp_p_hocbf_keeps_the_shrink_valid(toys):
     """The user-level failure: λ pushed negative through the filter's rows used
     to reach ∂γ_2/∂ψ_1 ≥ 1 and raise; now every step is valid."""
     for shrink_order in (0, 1):
         eps = tb.BoundedExpEpsilon(1.0, 3.0, 0.1, learnable=True)
         m = tm.GPPHOCBF(
             lambda x: 1.5 * (x[..., 0] - 0.4),
-            Integrator1D(2),
-            StubGP(),
+            toys.Integrator1D(2),
+            toys.StubGP(),
             (2.0, 3.0),
             ETA,
             eps,

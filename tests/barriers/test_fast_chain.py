@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from barrier_toys import DoubleIntegrator2D, random_panda_states
-from helpers import assert_close
 
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
@@ -13,13 +11,7 @@ from torchcbf import robots
 from torchcbf.classk import Linear
 from torchcbf.errors import ConfigurationError
 
-CENTER, RADIUS, ETA = (0.295, 0.038, 0.458), 0.02, 3.56
 N_STATES = 100
-
-
-class PandaGP:
-    def mean(self, x):
-        return 0.2 * torch.tanh(x[..., 7:]) + 0.1 * torch.sin(x[..., :7])
 
 
 class PlanarGP:
@@ -27,32 +19,27 @@ class PlanarGP:
         return 0.3 * torch.sin(x[..., :2]) + 0.1 * x[..., 2:]
 
 
-class SecondOrderDI(DoubleIntegrator2D):
-    second_order = True
-    nq = 2
-
-
 def _disc(x):
     return (x[..., 0] - 1.0) ** 2 + 2.0 * (x[..., 1] + 0.5) ** 2 - 0.25
 
 
-def _methods(h, system, gp):
+def _methods(h, system, gp, eta):
     """Every method (and GP-P-HOCBF variant) the fast path must reproduce."""
     out = {
         "hocbf": tm.HOCBF(h, system, (5.0, 10.0)),
         "gp-hocbf": tm.GPHOCBF(h, system, gp, (5.0, 10.0)),
-        "gp-rhocbf": tm.GPRHOCBF(h, system, gp, (5.0, 10.0), ETA),
+        "gp-rhocbf": tm.GPRHOCBF(h, system, gp, (5.0, 10.0), eta),
         "issf-hocbf": tm.ISSfHOCBF(
-            h, system, gp, (5.0, 10.0), ETA, tb.ExpEpsilon(1.0, 10.0)
+            h, system, gp, (5.0, 10.0), eta, tb.ExpEpsilon(1.0, 10.0)
         ),
     }
     for s in (0, 1):
         for lam in (0.0, 10.0, 100.0):
             out[f"gpp-s{s}-lam{lam:g}"] = tm.GPPHOCBF(
-                h, system, gp, (5.0, 10.0), ETA, tb.ExpEpsilon(1.0, lam), s
+                h, system, gp, (5.0, 10.0), eta, tb.ExpEpsilon(1.0, lam), s
             )
         out[f"gpp-s{s}-bounded"] = tm.GPPHOCBF(
-            h, system, gp, (5.0, 10.0), ETA, tb.BoundedExpEpsilon(1.0, 10.0, 0.1), s
+            h, system, gp, (5.0, 10.0), eta, tb.BoundedExpEpsilon(1.0, 10.0, 0.1), s
         )
     return out
 
@@ -63,8 +50,19 @@ def panda():
 
 
 @pytest.fixture(scope="module")
-def panda_states(panda):
-    return random_panda_states(panda, N_STATES, seed=11)
+def panda_states(panda, toys):
+    return toys.random_panda_states(panda, N_STATES, seed=11)
+
+
+@pytest.fixture(scope="module")
+def second_order_di(toys):
+    """The planar double integrator declared second order (``q = p``)."""
+
+    class SecondOrderDI(toys.DoubleIntegrator2D):
+        second_order = True
+        nq = 2
+
+    return SecondOrderDI
 
 
 @pytest.fixture(scope="module")
@@ -73,14 +71,7 @@ def di_states():
     return torch.randn(N_STATES, 4, generator=g, dtype=torch.float64)
 
 
-def _barriers(panda):
-    return {
-        "sphere": tb.SphereBarrier(panda, CENTER, RADIUS),
-        "joint": tb.JointLimitBarrier(3, float(panda.q_max[3]) - 0.1),
-    }
-
-
-def _compare(m, x):
+def _compare(assert_close, m, x):
     m.constraints(x[:1])  # the validated first call (generic path)
     assert m.chain_path != "generic"
     A0, b0, d0, _ = m.with_chain("generic").constraints(x)
@@ -93,21 +84,23 @@ def _compare(m, x):
 
 
 @pytest.mark.parametrize("barrier", ["sphere", "joint"])
-def test_fast_equals_generic_panda(panda, panda_states, barrier):
-    h = _barriers(panda)[barrier]
-    for name, m in _methods(h, panda, PandaGP()).items():
+def test_fast_equals_generic_panda(panda, panda_states, barrier, assert_close, toys):
+    h = toys.panda_barriers(panda)[barrier]
+    for name, m in _methods(h, panda, toys.PandaGP(), toys.PANDA_ETA).items():
         assert tb.fast_chain_applies(m.h, m.system, m.relative_degree), name
-        _compare(m, panda_states)
+        _compare(assert_close, m, panda_states)
 
 
-def test_fast_equals_generic_double_integrator(di_states):
+def test_fast_equals_generic_double_integrator(
+    di_states, assert_close, toys, second_order_di
+):
     h = tb.Barrier(_disc, relative_degree=2, position_only=True)
-    for m in _methods(h, SecondOrderDI(), PlanarGP()).values():
-        _compare(m, di_states)
+    for m in _methods(h, second_order_di(), PlanarGP(), toys.PANDA_ETA).values():
+        _compare(assert_close, m, di_states)
 
 
-def test_chain_result_fast_equals_generic(panda, panda_states):
-    h = _barriers(panda)["sphere"]
+def test_chain_result_fast_equals_generic(panda, panda_states, assert_close, toys):
+    h = toys.panda_barriers(panda)["sphere"]
     alphas = (Linear(5.0), Linear(10.0))
     shrink = tb.ChainShrink(
         0, lambda p: 0.3 * torch.tanh(p), lambda p: 0.3 / p.cosh() ** 2
@@ -119,9 +112,15 @@ def test_chain_result_fast_equals_generic(panda, panda_states):
             assert_close(a, b, "tight", rel=True)
 
 
-def test_fast_path_skips_dynamics_graph(panda, panda_states):
+def test_fast_path_skips_dynamics_graph(panda, panda_states, toys):
     """After validation the fast path never calls ``f`` (only dynamics_terms)."""
-    m = tm.GPPHOCBF(_barriers(panda)["sphere"], panda, PandaGP(), (5.0, 10.0), ETA)
+    m = tm.GPPHOCBF(
+        toys.panda_barriers(panda)["sphere"],
+        panda,
+        toys.PandaGP(),
+        (5.0, 10.0),
+        toys.PANDA_ETA,
+    )
     m.constraints(panda_states[:1])
 
     class NoF(type(panda)):
@@ -136,13 +135,13 @@ def test_fast_path_skips_dynamics_graph(panda, panda_states):
     assert torch.isfinite(A).all() and torch.isfinite(b).all()
 
 
-def test_fast_batched_equals_loop(panda, panda_states):
+def test_fast_batched_equals_loop(panda, panda_states, assert_close, toys):
     m = tm.GPPHOCBF(
-        _barriers(panda)["sphere"],
+        toys.panda_barriers(panda)["sphere"],
         panda,
-        PandaGP(),
+        toys.PandaGP(),
         (5.0, 10.0),
-        ETA,
+        toys.PANDA_ETA,
         tb.ExpEpsilon(1.0, 10.0),
         0,
     )
@@ -157,15 +156,15 @@ def test_fast_batched_equals_loop(panda, panda_states):
 
 
 @pytest.mark.parametrize("s", [0, 1])
-def test_fast_gradcheck(panda, panda_states, s):
+def test_fast_gradcheck(panda, panda_states, s, assert_close, toys):
     # λ = 1: with λ = 10 the second state's ε^{-1} ~ e^{53} saturates the row
     # normalisation and central differences fail on either path
     m = tm.GPPHOCBF(
-        _barriers(panda)["sphere"],
+        toys.panda_barriers(panda)["sphere"],
         panda,
-        PandaGP(),
+        toys.PandaGP(),
         (5.0, 10.0),
-        ETA,
+        toys.PANDA_ETA,
         tb.ExpEpsilon(1.0, 1.0),
         s,
     )
@@ -192,10 +191,10 @@ def row_gradients(m, x, paths) -> list[torch.Tensor]:
     return grads
 
 
-def test_learnable_gain_keeps_graph(panda, panda_states):
+def test_learnable_gain_keeps_graph(panda, panda_states, assert_close, toys):
     """A parameter that requires grad keeps the fast path's outputs differentiable."""
     k1 = Linear(5.0, learnable=True)
-    m = tm.HOCBF(_barriers(panda)["sphere"], panda, (k1, 10.0))
+    m = tm.HOCBF(toys.panda_barriers(panda)["sphere"], panda, (k1, 10.0))
     m.constraints(panda_states[:1])
     grads = []
     for path in ("analytic", "generic"):
@@ -204,12 +203,12 @@ def test_learnable_gain_keeps_graph(panda, panda_states):
     assert_close(grads[0], grads[1], "tight", rel=True)
 
 
-def test_wrong_declarations_raise(di_states):
+def test_wrong_declarations_raise(di_states, second_order_di):
     vel = tb.Barrier(lambda x: x[..., 0] - 0.1 * x[..., 2], position_only=True)
     with pytest.raises(ConfigurationError, match="position_only"):
-        tm.HOCBF(vel, SecondOrderDI(), (1.0, 1.0)).constraints(di_states[:3])
+        tm.HOCBF(vel, second_order_di(), (1.0, 1.0)).constraints(di_states[:3])
 
-    class NotSecondOrder(SecondOrderDI):
+    class NotSecondOrder(second_order_di):
         def D(self, x):
             return torch.ones(*x.shape[:-1], 4, 2, dtype=x.dtype)
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from barrier_toys import random_panda_states
-from helpers import assert_close
 
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
@@ -27,8 +25,8 @@ def panda():
 
 
 @pytest.fixture(scope="module")
-def states(panda):
-    return random_panda_states(panda, N_STATES, seed=7)
+def states(panda, toys):
+    return toys.random_panda_states(panda, N_STATES, seed=7)
 
 
 def _d(fn, x, d):
@@ -53,7 +51,7 @@ def _directional(fn, x, dirs):
     return _d(fn, xs, dirs.reshape(-1, n)).reshape(B, k)
 
 
-def test_chain_matches_finite_differences(panda, states):
+def test_chain_matches_finite_differences(panda, states, assert_close):
     h = tb.SphereBarrier(panda, CENTER, RADIUS)
     x = states
     with torch.no_grad():
@@ -77,7 +75,7 @@ class _StubGP:
         return 0.2 * torch.tanh(x[..., 7:])
 
 
-def test_gpphocbf_batched_equals_loop(panda, states):
+def test_gpphocbf_batched_equals_loop(panda, states, assert_close):
     h = tb.SphereBarrier(panda, CENTER, RADIUS)
     m = tm.GPPHOCBF(h, panda, _StubGP(), (5.0, 10.0), 3.56, tb.ExpEpsilon(1.0, 10.0))
     x = states[:6].reshape(2, 3, 14)

@@ -6,7 +6,6 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from helpers import assert_close
 
 from torchcbf.dynamics import RigidBodyDynamics
 from torchcbf.errors import ModelError
@@ -48,7 +47,7 @@ def mujoco_reference(model, q, qd):
     return np.stack(Ms), np.stack(bs), np.stack(Rs), np.stack(ps)
 
 
-def test_matches_mujoco(model, rb):
+def test_matches_mujoco(model, rb, assert_close):
     q, qd = random_states(model, N_STATES)
     M_ref, b_ref, R_ref, p_ref = mujoco_reference(model, q, qd)
     qt, qdt = torch.as_tensor(q), torch.as_tensor(qd)
@@ -63,7 +62,7 @@ def test_matches_mujoco(model, rb):
     assert_close(p, p_ref[:, bodies], "tight", msg="link origins")
 
 
-def test_armature_on_diagonal(model, rb):
+def test_armature_on_diagonal(model, rb, assert_close):
     q = torch.zeros(model.nv, dtype=torch.float64)
     no_arm = mujoco.MjModel.from_xml_path(str(DEFAULT_MJCF))
     no_arm.dof_armature[:] = 0.0
@@ -72,7 +71,7 @@ def test_armature_on_diagonal(model, rb):
 
 
 @pytest.mark.parametrize("batch", [(4, 50), (3, 1, 2)])
-def test_batched_equals_loop(model, rb, batch):
+def test_batched_equals_loop(model, rb, batch, assert_close):
     n = int(np.prod(batch))
     q, qd = random_states(model, n, seed=1)
     q = torch.as_tensor(q).reshape(*batch, model.nv)
@@ -97,7 +96,7 @@ def test_gradcheck(model, rb):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_dtype_follows_input(model, rb, dtype):
+def test_dtype_follows_input(model, rb, dtype, assert_close):
     q, qd = random_states(model, 5, seed=3)
     M, b = rb.mass_matrix_and_bias(
         torch.as_tensor(q, dtype=dtype), torch.as_tensor(qd, dtype=dtype)
@@ -109,7 +108,7 @@ def test_dtype_follows_input(model, rb, dtype):
     assert_close(b, b64, tol * 10)
 
 
-def test_gravity_disabled(model):
+def test_gravity_disabled(model, assert_close):
     m = mujoco.MjModel.from_xml_path(str(DEFAULT_MJCF))
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
     q = torch.as_tensor(random_states(m, 3, seed=4)[0])
@@ -144,7 +143,7 @@ def test_unsupported_models(t0, extra, match):
         RigidBodyDynamics(model)
 
 
-def test_small_chain_on_welded_base_matches_mujoco():
+def test_small_chain_on_welded_base_matches_mujoco(assert_close):
     # An off-axis chain on a welded, rotated base, joint anchors away from the
     # body origins and a jointless body hanging from the last link.
     xml = """
@@ -175,7 +174,7 @@ def test_small_chain_on_welded_base_matches_mujoco():
     assert_close(b, b_ref, 1e-10)
 
 
-def test_elementwise_spd_solve_equals_lapack(rb):
+def test_elementwise_spd_solve_equals_lapack(rb, assert_close):
     """``spd_solve`` (the compiled graphs' Cholesky) equals LAPACK's
     ``cholesky_solve`` on Panda mass matrices and random SPD matrices, flags
     matrices that are not positive definite, and differentiates (gradcheck)."""

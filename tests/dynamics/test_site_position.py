@@ -6,7 +6,6 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-from helpers import assert_close
 
 from torchcbf import robots
 from torchcbf.dynamics.rigid_body import SitePosition
@@ -25,7 +24,7 @@ def _q(panda, n=100, seed=5):
 
 
 @pytest.mark.parametrize("site", ["tcp", None])
-def test_site_position_matches_mujoco(panda, site):
+def test_site_position_matches_mujoco(panda, site, assert_close):
     model = panda.model
     names = [model.site(i).name for i in range(model.nsite)]
     for name in names if site is None else [site]:
@@ -41,7 +40,7 @@ def test_site_position_matches_mujoco(panda, site):
         assert_close(fk(q), torch.as_tensor(np.array(ref)), 1e-14, msg=name)
 
 
-def test_ee_position_matches_pytorch_kinematics(panda):
+def test_ee_position_matches_pytorch_kinematics(panda, assert_close):
     q = _q(panda).reshape(4, 25, 7)
     assert_close(panda.ee_position(q), panda._ee_position_pk(q), 1e-14)
 

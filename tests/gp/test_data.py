@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import assert_close
 
 from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
 from torchcbf.gp import (
@@ -96,7 +95,7 @@ def test_targets_recover_the_disturbance(system):
     assert noisy.noise_bound == sigma and noisy.metadata["noise_added"]
 
 
-def test_targets_exact_for_an_euler_step():
+def test_targets_exact_for_an_euler_step(assert_close):
     system = DoubleIntegrator()
     gen = torch.Generator().manual_seed(1)
     x = torch.randn(50, 4, generator=gen, dtype=F64)
@@ -106,7 +105,7 @@ def test_targets_exact_for_an_euler_step():
     assert_close(data.y, delta(x), 1e-9)
 
 
-def test_targets_second_order_shortcut_equals_pinv():
+def test_targets_second_order_shortcut_equals_pinv(assert_close):
     """A declared second-order system with D = [0; I] takes the lower rows (and
     chunked dynamics); the result equals the general D⁺ formula."""
 

@@ -7,7 +7,6 @@ import warnings
 
 import pytest
 import torch
-from helpers import assert_close
 
 from torchcbf.errors import (
     ConfigurationError,
@@ -57,7 +56,7 @@ def _plain_gp(x, y, xq, lengthscale, sigma):
 
 
 @pytest.mark.parametrize("lengthscale", [1.0, 0.7])
-def test_posterior_matches_plain_cholesky_and_gpytorch(lengthscale):
+def test_posterior_matches_plain_cholesky_and_gpytorch(lengthscale, assert_close):
     x, y = _data()
     xq = _queries(x)
     gp = DisturbanceGP(
@@ -79,7 +78,7 @@ def test_posterior_matches_plain_cholesky_and_gpytorch(lengthscale):
 
 
 @pytest.mark.parametrize("lengthscale", [1.0, 0.4])
-def test_factorised_mean_equals_direct_formula(lengthscale):
+def test_factorised_mean_equals_direct_formula(lengthscale, assert_close):
     """``mean`` on ≥ 64 queries takes e^{-|x_c|²/2} e^{x_c·z_c} α_w; it equals the
     squared-distance kernel (and its gradient) and falls back far from the data."""
     x, y = _data()
@@ -102,7 +101,7 @@ def test_factorised_mean_equals_direct_formula(lengthscale):
         assert_close(gp.mean(q), mean_ref, "tight")
 
 
-def test_variance_range_and_training_points():
+def test_variance_range_and_training_points(assert_close):
     x, y = _data(M=100, d=3, p=2)
     gp = DisturbanceGP(x, y, noise_bound=SIGMA)
     var = gp.variance(x)
@@ -110,7 +109,7 @@ def test_variance_range_and_training_points():
     assert_close(gp.variance(100.0 + x[:3]), torch.ones(3, 2), "tight")
 
 
-def test_batched_query_equals_loop():
+def test_batched_query_equals_loop(assert_close):
     x, y = _data(M=60, d=4, p=3)
     gp = DisturbanceGP(x, y, noise_bound=SIGMA, rkhs_bound=1000.0)
     xq = torch.rand(3, 5, 4, dtype=F64) - 0.5
@@ -135,7 +134,7 @@ def test_autograd_matches_finite_differences():
     assert torch.autograd.gradcheck(gp.error_bound, (xq,))
 
 
-def test_gradient_at_a_training_point_is_exact():
+def test_gradient_at_a_training_point_is_exact(assert_close):
     """The value clamp of squared distances must not zero derivatives."""
     x, y = _data(M=30, d=3, p=2)
     gp = DisturbanceGP(x, y, noise_bound=SIGMA)
@@ -287,7 +286,7 @@ def test_jitter_is_warned_not_silent():
         DisturbanceGP(*_data(M=50, d=3, p=2), noise_bound=SIGMA)
 
 
-def test_dtype_conversion_and_float32_queries():
+def test_dtype_conversion_and_float32_queries(assert_close):
     x, y = _data(M=40, d=3, p=2)
     gp = DisturbanceGP(x, y, noise_bound=SIGMA, rkhs_bound=1000.0)
     xq = torch.rand(7, 3, dtype=F64) - 0.5
@@ -300,7 +299,7 @@ def test_dtype_conversion_and_float32_queries():
     assert_close(m32, ref, 1e-3, rel=True)
 
 
-def test_estimate_rkhs_bound():
+def test_estimate_rkhs_bound(assert_close):
     delta, norms = _rkhs_function(2, 2, 15, seed=5)
     gen = torch.Generator().manual_seed(6)
     x = 2.0 * torch.rand(200, 2, generator=gen, dtype=F64) - 1.0
@@ -326,7 +325,7 @@ def test_estimate_rkhs_bound():
         estimate_rkhs_bound(x, y, lengthscale=1.0, noise_bound=0.01, safety_factor=0.5)
 
 
-def test_fit_hyperparameters():
+def test_fit_hyperparameters(assert_close):
     gen = torch.Generator().manual_seed(7)
     x = 2.0 * torch.rand(80, 1, generator=gen, dtype=F64) - 1.0
     y = torch.cat([torch.sin(4 * x), torch.cos(4 * x)], -1)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import assert_close
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from problems import U_MAX, random_problems, ref_one_row, ref_rows
@@ -16,7 +15,7 @@ from torchcbf.qp.solve import solve_cbf_qp_with_report
 f64 = torch.float64
 
 
-def test_one_row_matches_bisection():
+def test_one_row_matches_bisection(assert_close):
     u_nom, A, b, _ = random_problems(4000, 1, seed=1)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
     assert rep.n_active > 2500 and bool(sol.feasible.all())
@@ -28,7 +27,7 @@ def test_one_row_matches_bisection():
 # problems in the default run, the full 1000 (with the 4000 one-row problems,
 # the README's 5,000) under -m slow.
 @pytest.mark.parametrize("n", [250, pytest.param(1000, marks=pytest.mark.slow)])
-def test_three_rows_match_dual_reference(n):
+def test_three_rows_match_dual_reference(n, assert_close):
     u_nom, A, b, _ = random_problems(n, 3, seed=2)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
     ref, ok = ref_rows(u_nom, A, b)
@@ -39,7 +38,7 @@ def test_three_rows_match_dual_reference(n):
 
 
 @pytest.mark.parametrize("r", [1, 3])
-def test_infeasible_members_flagged_and_do_not_spoil(r):
+def test_infeasible_members_flagged_and_do_not_spoil(r, assert_close):
     u_nom, A, b, bad = random_problems(300, r, seed=3, infeasible_frac=0.2)
     sol = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
     assert torch.equal(sol.feasible, ~bad)
@@ -54,7 +53,7 @@ def test_infeasible_members_flagged_and_do_not_spoil(r):
     assert bool((sol.u.abs() <= U_MAX).all()) and bool(torch.isfinite(sol.u).all())
 
 
-def test_one_row_infeasible_slack_is_relaxed_optimum():
+def test_one_row_infeasible_slack_is_relaxed_optimum(assert_close):
     # a = e_1, box ±1, b = 3: relaxed min (u1-0)^2 + rho s^2, u1 + s >= 3 -> u1 = 1
     u_nom = torch.zeros(1, 3, dtype=f64)
     A = torch.tensor([[[1.0, 0.0, 0.0]]], dtype=f64)
@@ -73,7 +72,7 @@ def test_one_row_infeasible_slack_is_relaxed_optimum():
     assert bool(sol.feasible[0])  # feasible: the penalty plays no part
 
 
-def test_zero_row():
+def test_zero_row(assert_close):
     u_nom = torch.ones(2, 3, dtype=f64)
     A = torch.zeros(2, 1, 3, dtype=f64)
     b = torch.tensor([[-1.0], [1.0]], dtype=f64)
@@ -83,7 +82,7 @@ def test_zero_row():
     assert_close(sol.slack, torch.tensor([0.0, 1.0], dtype=f64))
 
 
-def test_batch_shapes_and_loop_consistency():
+def test_batch_shapes_and_loop_consistency(assert_close):
     u_nom, A, b, _ = random_problems(24, 2, seed=4)
     sol = solve_cbf_qp(
         u_nom.view(4, 6, 7), A.view(4, 6, 2, 7), b.view(4, 6, 2), -U_MAX, U_MAX

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import assert_close
 from problems import U_MAX, random_problems, ref_one_row
 
 from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
@@ -45,7 +44,7 @@ def _both(*args, **kw):
     return fast, ref, rf, rr
 
 
-def _assert_same(fast, ref, tol="tight"):
+def _assert_same(assert_close, fast, ref, tol="tight"):
     assert torch.equal(fast.feasible, ref.feasible)
     assert fast.u.shape == ref.u.shape and fast.u.dtype == ref.u.dtype
     assert fast.slack.shape == ref.slack.shape and fast.slack.dtype == ref.slack.dtype
@@ -64,11 +63,11 @@ def value_form(request, monkeypatch):
 
 @pytest.mark.parametrize("s", [1, 2, 7, 12])
 @pytest.mark.parametrize("rho", [1.0, 1e6])
-def test_equals_general_path(s, rho, value_form):
+def test_equals_general_path(s, rho, value_form, assert_close):
     for seed in range(4):
         u, A, b, lo, hi = _hard_problems(400, s, seed + 10 * s)
         fast, ref, rf, rr = _both(u, A, b, lo, hi, slack_penalty=rho)
-        _assert_same(fast, ref)
+        _assert_same(assert_close, fast, ref)
         assert rf.n_active == rr.n_active and rf.n_active > 100
         assert torch.equal(rf.reliable, rr.reliable)
         assert 20 < int((~fast.feasible).sum()) < 300
@@ -76,7 +75,7 @@ def test_equals_general_path(s, rho, value_form):
         assert bool(box.all()) and bool(torch.isfinite(fast.u).all())
 
 
-def test_equals_bisection_and_qpth():
+def test_equals_bisection_and_qpth(assert_close):
     u_nom, A, b, _ = random_problems(1500, 1, seed=31)
     sol = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
     assert_close(sol.u, ref_one_row(u_nom, A[:, 0], b[:, 0]), 1e-9)
@@ -89,7 +88,7 @@ def test_equals_bisection_and_qpth():
     assert_close(sol.slack, qp.slack, 1e-5)
 
 
-def test_broadcast_and_unbatched_shapes(value_form):
+def test_broadcast_and_unbatched_shapes(value_form, assert_close):
     u, A, b, lo, hi = _hard_problems(24, 7, 3)
     cases = [
         (u.view(4, 6, 7), A.view(4, 6, 1, 7), b.view(4, 6, 1), lo.amin(0), hi[0]),
@@ -102,12 +101,12 @@ def test_broadcast_and_unbatched_shapes(value_form):
     ]
     for args in cases:
         fast, ref, _, _ = _both(*args)
-        _assert_same(fast, ref)
+        _assert_same(assert_close, fast, ref)
     # float32 in, float32 out; the box rounded as given
     args32 = (u.float(), A.float(), b.float(), lo.float(), hi.float().double())
     fast, ref, _, _ = _both(*args32)
     assert fast.u.dtype == torch.float32
-    _assert_same(fast, ref)
+    _assert_same(assert_close, fast, ref)
     # a batched call equals the loop over its elements
     sol = solve_cbf_qp(u, A, b, lo, hi)
     loop = torch.stack(
@@ -116,19 +115,19 @@ def test_broadcast_and_unbatched_shapes(value_form):
     assert_close(sol.u, loop, 1e-12)
 
 
-def test_borderline_feasible_stays_in_box():
+def test_borderline_feasible_stays_in_box(assert_close):
     # b just above max_box aᵀu, within the feasibility tolerance: hard problem,
     # answer the box corner that maximises aᵀu
     a = torch.tensor([[[1.0, -2.0, 0.0]]], dtype=f64)
     u_nom = torch.tensor([[0.5, 0.5, 3.0]], dtype=f64)
     b = torch.tensor([[3.0 + 1e-11]], dtype=f64)
     fast, ref, _, _ = _both(u_nom, a, b, -1.0, 1.0)
-    _assert_same(fast, ref)
+    _assert_same(assert_close, fast, ref)
     assert bool(fast.feasible[0])
     assert_close(fast.u, torch.tensor([[1.0, -1.0, 1.0]], dtype=f64), "exact")
 
 
-def test_gradients_equal_general_path(value_form):
+def test_gradients_equal_general_path(value_form, assert_close):
     for seed, rho in ((0, 10.0), (1, 1e6), (2, 3.0)):
         u, A, b, lo, hi = _hard_problems(300, 7, 100 + seed)
         g = torch.Generator().manual_seed(seed)
@@ -215,12 +214,12 @@ def test_overflow_is_not_an_error():
     assert torch.equal(fast.u, ref.u) and torch.equal(fast.feasible, ref.feasible)
 
 
-def test_solve_in_box_reports_active_rows():
+def test_solve_in_box_reports_active_rows(assert_close):
     u, A, b, lo, hi = _hard_problems(200, 7, 9)
     box = make_box(lo, hi, 7, u.device)
     sol, active = solve_in_box(u, A, b, lo, hi, box, active_tol=1e-7)
     ref = solve_cbf_qp_with_report(u, A, b, lo, hi, one_row=False)[0]
-    _assert_same(sol, ref)
+    _assert_same(assert_close, sol, ref)
     gap = (A @ ref.u.unsqueeze(-1)).squeeze(-1) - b
     assert torch.equal(active, gap <= 1e-7 * (1.0 + b.abs()))
     assert 20 < int(active.sum()) < 200

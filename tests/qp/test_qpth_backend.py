@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import assert_close
 from problems import U_MAX, random_problems, ref_one_row, ref_rows
 
 import torchcbf.qp.qpth_backend as qb
@@ -14,7 +13,7 @@ from torchcbf.qp.solve import solve_cbf_qp_with_report
 f64 = torch.float64
 
 
-def test_one_row_matches_bisection_and_exact():
+def test_one_row_matches_bisection_and_exact(assert_close):
     u_nom, A, b, _ = random_problems(1200, 1, seed=11)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
     assert bool(rep.reliable.all()) and bool(sol.feasible.all())
@@ -23,7 +22,7 @@ def test_one_row_matches_bisection_and_exact():
     assert_close(sol.u, exact.u, 1e-6)
 
 
-def test_three_rows_match_dual_reference():
+def test_three_rows_match_dual_reference(assert_close):
     # 200 problems (one scipy dual solve each for the reference); the 5000-problem
     # study below runs under -m slow
     u_nom, A, b, _ = random_problems(200, 3, seed=12)
@@ -34,7 +33,7 @@ def test_three_rows_match_dual_reference():
 
 
 @pytest.mark.parametrize("r", [1, 3])
-def test_infeasible_members_do_not_spoil_feasible(r):
+def test_infeasible_members_do_not_spoil_feasible(r, assert_close):
     u_nom, A, b, bad = random_problems(200, r, seed=13, infeasible_frac=0.25)
     sol = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
     ex = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")
@@ -52,7 +51,7 @@ def test_infeasible_members_do_not_spoil_feasible(r):
     ("r", "fast"),
     [(1, True), (3, True), (1, False), pytest.param(3, False, marks=pytest.mark.slow)],
 )
-def test_gradcheck_qpth_and_agreement(r, fast):
+def test_gradcheck_qpth_and_agreement(r, fast, assert_close):
     # qpth's backward clamps multipliers and slacks at 1e-8: tolerance 1e-4
     u_nom, A, b, _ = random_problems(4, r, seed=14)
     u_nom.requires_grad_()
@@ -72,7 +71,7 @@ def test_gradcheck_qpth_and_agreement(r, fast):
 
 
 @pytest.mark.parametrize("r", [1, 3])
-def test_kkt_check_catches_a_wrong_answer(r, monkeypatch):
+def test_kkt_check_catches_a_wrong_answer(r, monkeypatch, assert_close):
     """qpth's first answer is spoiled for two members (moved by 1e-3 along u_1):
     the KKT check counts exactly those two, the re-solve fixes them, and the
     returned command equals the exact backend's."""
@@ -100,7 +99,7 @@ def test_kkt_check_catches_a_wrong_answer(r, monkeypatch):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("r", [1, 3])
-def test_qpth_5000_problems_against_references(r, capsys):
+def test_qpth_5000_problems_against_references(r, capsys, assert_close):
     # The issue's full-size study (not in the default run: the 3-row reference
     # is a per-problem dual solve). Run with `pytest -m slow`.
     u_nom, A, b, _ = random_problems(5000, r, seed=21 + r)

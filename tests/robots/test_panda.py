@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import pytorch_kinematics as pk
 import torch
-from helpers import assert_close
 
 from torchcbf import ControlAffineSystem
 from torchcbf.errors import ModelError, NonFiniteError, ShapeError
@@ -53,7 +52,7 @@ def test_pytorch_kinematics_builds_chain_from_our_mjcf():
     assert "tcp" in chain.frame_to_idx
 
 
-def test_attributes(panda):
+def test_attributes(panda, assert_close):
     assert isinstance(panda, ControlAffineSystem)
     assert (panda.state_dim, panda.input_dim, panda.disturbance_dim) == (14, 7, 7)
     assert panda.nq == 7 and panda.ee_site == "tcp"
@@ -66,7 +65,7 @@ def test_attributes(panda):
     assert_close(torch.as_tensor(panda.model.dof_armature), [0.1] * 7, "exact")
 
 
-def test_tcp_and_gravity_at_q0_match_facts(panda):
+def test_tcp_and_gravity_at_q0_match_facts(panda, assert_close):
     q0 = torch.tensor(Q0, dtype=torch.float64)
     assert_close(panda.ee_position(q0), [0.4299, 0.0, 0.6107], 1e-4)
     G = panda.bias(q0, torch.zeros(7, dtype=torch.float64))
@@ -74,7 +73,7 @@ def test_tcp_and_gravity_at_q0_match_facts(panda):
     assert_close(G, [0.0, -4.53, -0.64, 22.56, 0.63, 2.82, -0.02], 6e-3)
 
 
-def test_ee_position_matches_mujoco_site(panda):
+def test_ee_position_matches_mujoco_site(panda, assert_close):
     q, _ = random_states(panda, N_STATES, seed=1)
     model = panda.model
     data = mujoco.MjData(model)
@@ -96,7 +95,7 @@ def test_ee_position_second_derivatives(panda):
     assert torch.autograd.gradgradcheck(panda.ee_position, (q,))
 
 
-def test_mass_matrix_and_bias_match_mujoco(panda):
+def test_mass_matrix_and_bias_match_mujoco(panda, assert_close):
     q, qd = random_states(panda, N_STATES, seed=3)
     model, data = panda.model, mujoco.MjData(panda.model)
     M_ref, b_ref = [], []
@@ -113,7 +112,7 @@ def test_mass_matrix_and_bias_match_mujoco(panda):
 
 
 @pytest.mark.parametrize("scale", [0.0, 0.2])
-def test_one_step_accelerations_match_mujoco(panda, scale):
+def test_one_step_accelerations_match_mujoco(panda, scale, assert_close):
     """qacc from MuJoCo equals f + g u (+ D δ with δ = -M^{-1} scale (C q' + G))."""
     q, qd = random_states(panda, N_STATES, seed=4, margin=0.05)
     rng = np.random.default_rng(5)
@@ -144,7 +143,7 @@ def test_one_step_accelerations_match_mujoco(panda, scale):
         assert_close(panda.forward_dynamics(x, ut), xdot[..., 7:], 1e-10)
 
 
-def test_f_g_D_shapes_and_consistency(panda):
+def test_f_g_D_shapes_and_consistency(panda, assert_close):
     q, qd = random_states(panda, 12, seed=6)
     x = panda.state(torch.as_tensor(q), torch.as_tensor(qd)).reshape(3, 4, 14)
     f, g = panda.dynamics_terms(x)
@@ -174,7 +173,7 @@ def test_gradcheck_f_and_g(panda):
     assert torch.autograd.gradcheck(panda.g, (x,), fast_mode=True)
 
 
-def test_float32_inputs(panda):
+def test_float32_inputs(panda, assert_close):
     q, qd = random_states(panda, 3, seed=8)
     x64 = panda.state(torch.as_tensor(q), torch.as_tensor(qd))
     x32 = x64.float()
@@ -251,7 +250,7 @@ def test_wrong_robot_model(tmp_path):
         Panda(mjcf_path=path)
 
 
-def test_other_mjcf_path_and_site(tmp_path):
+def test_other_mjcf_path_and_site(tmp_path, assert_close):
     path = tmp_path / "copy.xml"
     shutil.copy(DEFAULT_MJCF, path)
     panda = Panda(mjcf_path=str(path), ee_site="flange")
@@ -267,7 +266,7 @@ def test_other_mjcf_path_and_site(tmp_path):
 
 
 @pytest.mark.slow
-def test_compiled_kinematics_pass_equals_eager():
+def test_compiled_kinematics_pass_equals_eager(assert_close):
     """``Panda.compile()``: the no-grad float64 ``second_order_terms`` run one
     compiled graph (the elementwise Cholesky included) equal to the eager pass
     to 1e-10; gradient calls stay eager; the input checks still run; the

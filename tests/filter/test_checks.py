@@ -8,8 +8,6 @@ import warnings
 
 import pytest
 import torch
-from barriers.barrier_toys import DoubleIntegrator2D
-from helpers import assert_close
 
 import torchcbf as tc
 from torchcbf.errors import (
@@ -30,8 +28,8 @@ def _gp(seed: int = 0, M: int = 40) -> tc.DisturbanceGP:
     return tc.DisturbanceGP(X, Y, lengthscale=1.0, noise_bound=0.01, rkhs_bound=1.0)
 
 
-def _filter(gp=None, epsilon=None, *, u_lim=5.0, alphas=(2.0, 2.0)):
-    sys = DoubleIntegrator2D()
+def _filter(toys, gp=None, epsilon=None, *, u_lim=5.0, alphas=(2.0, 2.0)):
+    sys = toys.DoubleIntegrator2D()
     h = tc.Barrier(lambda x: (x[..., :2] ** 2).sum(-1) - 0.5**2)
     gp = _gp() if gp is None else gp
     cbf = tc.GPPHOCBF(h, sys, gp, alphas=alphas, eta_bar=0.2, epsilon=epsilon)
@@ -45,8 +43,8 @@ def _states(B: int, seed: int = 1) -> torch.Tensor:
     return torch.cat([p, v], -1)
 
 
-def test_non_finite_state_raises_on_every_call():
-    filt = _filter()
+def test_non_finite_state_raises_on_every_call(toys):
+    filt = _filter(toys)
     x, u = _states(8), torch.zeros(8, 2, dtype=f64)
     filt(x, u)  # the first, validated call
     for _ in range(3):  # later calls too, each time
@@ -63,9 +61,9 @@ def test_non_finite_state_raises_on_every_call():
         filt.constraint_modules[0].constraints(bad)
 
 
-def test_non_finite_parameter_raises_naming_it():
+def test_non_finite_parameter_raises_naming_it(toys):
     eps = tc.ExpEpsilon(1.0, 0.5, learnable=True)
-    filt = _filter(epsilon=eps)
+    filt = _filter(toys, epsilon=eps)
     x, u = _states(4), torch.zeros(4, 2, dtype=f64)
     filt(x, u)
     with torch.no_grad():
@@ -76,15 +74,15 @@ def test_non_finite_parameter_raises_naming_it():
         filt(x, u)
 
 
-def test_mixed_dtypes_refused():
-    filt = _filter()
+def test_mixed_dtypes_refused(toys):
+    filt = _filter(toys)
     x = _states(4)
     with pytest.raises(TypeError, match="`u_nom` of the dtype and device of `x`"):
         filt(x, torch.zeros(4, 2, dtype=torch.float32))
 
 
-def test_inference_mode_equals_no_grad():
-    filt = _filter()
+def test_inference_mode_equals_no_grad(assert_close, toys):
+    filt = _filter(toys)
     x, u = _states(16), torch.zeros(16, 2, dtype=f64)
     with torch.no_grad():
         ref, ref_info = filt(x, u)
@@ -94,13 +92,13 @@ def test_inference_mode_equals_no_grad():
     assert torch.equal(info.feasible, ref_info.feasible)
 
 
-def test_gp_parameters_do_not_force_a_graph():
+def test_gp_parameters_do_not_force_a_graph(toys):
     """GPyTorch's raw_lengthscale requires grad but the mean never reads it:
     a grad-mode call with plain inputs needs no graph (the compiled step
     applies); a learnable gain does need one."""
     gp = _gp()
     assert any(p.requires_grad for p in gp.parameters())
-    filt = _filter(gp)
+    filt = _filter(toys, gp)
     cbf = filt.constraint_modules[0]
     x = _states(4)
     assert torch.is_grad_enabled()
@@ -117,17 +115,17 @@ def test_gp_parameters_do_not_force_a_graph():
     assert learn.needs_graph(x.detach())
 
 
-def test_wrong_state_size_names_x():
-    filt = _filter()
+def test_wrong_state_size_names_x(toys):
+    filt = _filter(toys)
     with pytest.raises(ShapeError, match=r"`x`.*\(3, 5\)"):
         filt(torch.zeros(3, 5, dtype=f64), torch.zeros(3, 2, dtype=f64))
 
 
-def test_gp_on_another_input_size_names_the_gp():
+def test_gp_on_another_input_size_names_the_gp(toys):
     g = torch.Generator().manual_seed(0)
     X = torch.randn(30, 2, generator=g, dtype=f64)  # trained on p alone
     gp = tc.DisturbanceGP(X, 0.1 * X, noise_bound=0.01, rkhs_bound=1.0)
-    filt = _filter(gp)
+    filt = _filter(toys, gp)
     with pytest.raises(ShapeError, match="GP of GPPHOCBF takes inputs of size 2"):
         filt(_states(3), torch.zeros(3, 2, dtype=f64))
 
@@ -154,8 +152,8 @@ def test_second_order_without_D_says_to_define_D():
         filt(_states(2), torch.zeros(2, 2, dtype=f64))
 
 
-def test_infeasible_warning_points_at_the_caller_once_per_line():
-    filt = _filter(u_lim=0.01)
+def test_infeasible_warning_points_at_the_caller_once_per_line(toys):
+    filt = _filter(toys, u_lim=0.01)
     x, u = _states(8), torch.zeros(8, 2, dtype=f64)
     filt(x, u)
     with warnings.catch_warnings(record=True) as caught:
@@ -170,13 +168,13 @@ def test_infeasible_warning_points_at_the_caller_once_per_line():
     assert info.infeasible_fraction == float((~info.feasible).double().mean())
 
 
-def test_training_through_the_filter_sees_infeasibility_and_a_slack_gradient():
+def test_training_through_the_filter_sees_infeasibility_and_a_slack_gradient(toys):
     """Where the QP is infeasible the command is a box corner (no gradient in
     u_nom), but the slack is differentiable in the learnable gains: a loss on
     it moves them and lowers the infeasible fraction."""
     k1 = tc.Linear(5.0, learnable=True)
     k2 = tc.Linear(10.0, learnable=True)
-    sys = DoubleIntegrator2D()
+    sys = toys.DoubleIntegrator2D()
     h = tc.Barrier(lambda x: (x[..., :2] ** 2).sum(-1) - 0.5**2)
     cbf = tc.GPPHOCBF(h, sys, _gp(), alphas=(k1, k2), eta_bar=0.2)
     filt = tc.SafetyFilter([cbf], u_min=-0.3, u_max=0.3, warn_infeasible=False)
@@ -249,9 +247,9 @@ def test_unformable_rows_are_flagged():
     del filt
 
 
-def test_repaired_rows_reach_filter_info():
+def test_repaired_rows_reach_filter_info(toys):
     # a barrier whose value overflows the row: inf in b
-    sys = DoubleIntegrator2D()
+    sys = toys.DoubleIntegrator2D()
     h = tc.Barrier(lambda x: 1e200 * (x[..., :2] ** 2).sum(-1) - 1.0)
     cbf = tc.HOCBF(h, sys, alphas=(1e200, 1e200))
     filt = tc.SafetyFilter([cbf], u_min=-1.0, u_max=1.0)
@@ -270,8 +268,8 @@ def test_repaired_rows_reach_filter_info():
 
 
 @pytest.mark.slow
-def test_compiled_filter_in_grad_mode_takes_the_compiled_step():
-    filt = _filter()
+def test_compiled_filter_in_grad_mode_takes_the_compiled_step(assert_close, toys):
+    filt = _filter(toys)
     x, u = _states(8), torch.zeros(8, 2, dtype=f64)
     with torch.no_grad():
         ref, _ = filt(x, u)
@@ -291,8 +289,8 @@ def test_compiled_filter_in_grad_mode_takes_the_compiled_step():
 
 
 @pytest.mark.slow
-def test_exported_filter_raises_on_a_non_finite_state():
-    filt = _filter()
+def test_exported_filter_raises_on_a_non_finite_state(toys):
+    filt = _filter(toys)
     x, u = _states(4), torch.zeros(4, 2, dtype=f64)
     step = filt.export(x, u)
     out, info = step(x, u)

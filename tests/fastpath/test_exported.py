@@ -13,7 +13,6 @@ import warnings
 
 import pytest
 import torch
-from helpers import assert_close, pick_feasible_infeasible
 
 import torchcbf as tc
 from torchcbf.apps.benchmark import Arm7
@@ -56,7 +55,7 @@ def _arm_states(n, seed):
     return torch.cat([q, qd], -1), 5 * (q_des - q) + 2 * (qd_des - qd)
 
 
-def _assert_same_step(out, ref, msg=""):
+def _assert_same_step(assert_close, out, ref, msg=""):
     (u1, i1), (u0, i0) = out, ref
     assert_close(u1, u0, "tight", rel=True, msg=msg)
     assert torch.equal(i1.feasible, i0.feasible), msg
@@ -72,7 +71,7 @@ def _assert_same_step(out, ref, msg=""):
 
 
 @pytest.fixture(scope="module")
-def arm():
+def arm(pick_feasible_infeasible):
     """A tight box (some QPs infeasible), exported for a batch of 6."""
     x, u = _arm_states(256, seed=3)
     pick = pick_feasible_infeasible(_arm_filter(0.5, warn_infeasible=False), x, u, 3, 3)
@@ -81,7 +80,7 @@ def arm():
     return filt, exported, x, u, pick
 
 
-def test_exported_step_equals_filter(arm):
+def test_exported_step_equals_filter(arm, assert_close):
     filt, exported, x, u, pick = arm
     ref = _arm_filter(0.5, warn_infeasible=False)
     for shift in (0, 7, 50):  # other values, same shape
@@ -90,7 +89,9 @@ def test_exported_step_equals_filter(arm):
             expected = ref(x[idx], u[idx])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", InfeasibleQPWarning)
-            _assert_same_step(exported(x[idx], u[idx]), expected, f"shift {shift}")
+            _assert_same_step(
+                assert_close, exported(x[idx], u[idx]), expected, f"shift {shift}"
+            )
     # feasible and infeasible elements, the warning as the filter's
     with pytest.warns(InfeasibleQPWarning, match="info.infeasible_fraction"):
         u1, i1 = exported(x[pick], u[pick])
@@ -107,7 +108,7 @@ def test_exported_step_equals_filter(arm):
 
 
 @pytest.mark.slow
-def test_command_only_export_equals_filter(arm, tmp_path):
+def test_command_only_export_equals_filter(arm, tmp_path, assert_close):
     """``export(..., info=False)``: the library returns the command alone; the
     same command, warning and fallbacks as the filter."""
     filt, _, x, u, pick = arm
@@ -172,7 +173,7 @@ def test_exported_step_rejects_and_hands_back(arm):
 
 
 @pytest.mark.slow
-def test_exported_step_refuses_a_changed_filter(tmp_path):
+def test_exported_step_refuses_a_changed_filter(tmp_path, assert_close):
     x, u = _arm_states(4, seed=4)
     filt = _arm_filter(10.0)
     package = tmp_path / "step.pt2"
@@ -182,13 +183,13 @@ def test_exported_step_refuses_a_changed_filter(tmp_path):
     assert exported.chunk == 2 and exported.x_shape == (4, 14)
     expected = exported(x, u)
     with torch.no_grad():
-        _assert_same_step(expected, _arm_filter(10.0)(x, u))
+        _assert_same_step(assert_close, expected, _arm_filter(10.0)(x, u))
     # reloaded without compiling, for an identical filter
     twin = _arm_filter(10.0)
     loaded = tc.ExportedFilter.load(package, twin)
     assert loaded.filter is twin and loaded.x_shape == (4, 14)
     assert loaded.u_shape == (4, 7) and loaded.chunk == 2
-    _assert_same_step(loaded(x, u), expected)
+    _assert_same_step(assert_close, loaded(x, u), expected)
     with pytest.raises(ConfigurationError, match="`filt` differs"):
         tc.ExportedFilter.load(package, _arm_filter(9.0))
     with pytest.raises(ConfigurationError, match="not a file"):
@@ -236,7 +237,7 @@ def test_export_needs_one_row_method():
         filt.export(x, u, chunk=1)
 
 
-def test_compiled_autograd_chain_equals_eager():
+def test_compiled_autograd_chain_equals_eager(assert_close):
     """``filter.compile()`` of a barrier whose chain is built by autograd (no
     analytic terms): the whole step traces as one graph and equals eager."""
     x, u = _arm_states(8, seed=6)
@@ -253,18 +254,17 @@ def test_compiled_autograd_chain_equals_eager():
     with torch.no_grad():
         expected, out = eager(x, u), comp(x, u)
     assert calls == [1]
-    _assert_same_step(out, expected)
+    _assert_same_step(assert_close, out, expected)
     assert not torch._dynamo.config.trace_autograd_ops  # restored after the call
 
 
 @pytest.mark.slow
-def test_exported_gp_p_hocbf_panda_equals_filter():
+def test_exported_gp_p_hocbf_panda_equals_filter(
+    assert_close, pick_feasible_infeasible, toys
+):
     """The paper's filter on the Panda (a DisturbanceGP's mean, the analytic
     chain, the one-row QP), exported at batch 1, equals the filter's step state
     by state, on feasible and infeasible states; a NaN state raises."""
-    from barrier_toys import random_panda_states
-    from test_fast_chain import ETA, _barriers
-
     from torchcbf.apps.benchmark import panda_gp as _panda_gp
 
     panda = tc.robots.Panda()
@@ -272,11 +272,11 @@ def test_exported_gp_p_hocbf_panda_equals_filter():
     gp = _panda_gp(panda, 40, torch.Generator().manual_seed(8))
 
     def make():
-        sphere = _barriers(panda)["sphere"]
-        cbf = tc.GPPHOCBF(sphere, panda, gp, (5.0, 10.0), ETA)
+        sphere = toys.panda_barriers(panda)["sphere"]
+        cbf = tc.GPPHOCBF(sphere, panda, gp, (5.0, 10.0), toys.PANDA_ETA)
         return tc.SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
 
-    pool = random_panda_states(panda, 64, seed=22)
+    pool = toys.random_panda_states(panda, 64, seed=22)
     g = torch.Generator().manual_seed(5)
     u_pool = 0.9 * lim * torch.sign(torch.randn(64, 7, generator=g, dtype=F64))
     filt, ref = make(), make()
@@ -291,7 +291,7 @@ def test_exported_gp_p_hocbf_panda_equals_filter():
         with torch.no_grad():
             expected = ref(x, u)
         out = exported(x, u)
-        _assert_same_step(out, expected, f"state {i}")
+        _assert_same_step(assert_close, out, expected, f"state {i}")
         seen.add(bool(out[1].feasible))
     assert seen == {True, False}
     bad = xs[:1].clone()

@@ -4,23 +4,19 @@ states where the CBF row is active and the QP feasible."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
+import pytest
 import torch
 
 import torchcbf as tc
 from torchcbf.gp import DisturbanceGP
-
-sys.path.insert(0, str(Path(__file__).parent / "barriers"))
-from barrier_toys import DoubleIntegrator2D  # noqa: E402
 
 F64 = torch.float64
 CENTER = torch.tensor([1.0, 0.0], dtype=F64)
 RADIUS = 0.3
 
 
-def _filter():
+@pytest.fixture
+def filt(toys):
     """A disc obstacle for a planar double integrator, a GP of δ(x) = 0.3 sin(v)
     from 40 noisy samples, GP-P-HOCBF with ε(ψ) = exp(−2ψ)."""
     g = torch.Generator().manual_seed(0)
@@ -33,7 +29,7 @@ def _filter():
     )
     cbf = tc.GPPHOCBF(
         barrier,
-        DoubleIntegrator2D(),
+        toys.DoubleIntegrator2D(),
         gp,
         alphas=(1.0, 2.0),
         eta_bar=0.05,
@@ -56,8 +52,7 @@ def _states():
     return x, u_nom
 
 
-def test_row_active_and_feasible_at_the_test_states():
-    filt = _filter()
+def test_row_active_and_feasible_at_the_test_states(filt):
     x, u_nom = _states()
     with torch.no_grad():
         u, info = filt(x, u_nom)
@@ -70,8 +65,7 @@ def test_row_active_and_feasible_at_the_test_states():
     assert bool((gap.abs() <= 1e-9 * (1 + info.b.abs())).all())
 
 
-def test_gradcheck_filter_wrt_nominal_and_state():
-    filt = _filter()
+def test_gradcheck_filter_wrt_nominal_and_state(filt):
     x, u_nom = _states()
     x.requires_grad_(True)
     u_nom.requires_grad_(True)

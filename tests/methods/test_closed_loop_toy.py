@@ -12,7 +12,6 @@ from __future__ import annotations
 import itertools
 
 import torch
-from barrier_toys import DoubleIntegrator2D
 
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
@@ -89,7 +88,7 @@ def _rollout(method, x0):
     return torch.stack(hs), torch.stack(xs)
 
 
-def test_gpphocbf_safe_and_hocbf_violates():
+def test_gpphocbf_safe_and_hocbf_violates(toys):
     g = torch.Generator().manual_seed(3)
     X = BOX_LO + (BOX_HI - BOX_LO) * torch.rand(
         N_DATA, 4, generator=g, dtype=torch.float64
@@ -105,7 +104,7 @@ def test_gpphocbf_safe_and_hocbf_violates():
     grid = torch.tensor(list(itertools.product(*[a.tolist() for a in axes])))
     eta_bar = float(gp.error_bound(grid.double()).max())
 
-    sys = DoubleIntegrator2D()
+    sys = toys.DoubleIntegrator2D()
     x0 = torch.zeros(1, 4, dtype=torch.float64)
     alphas = (2.0, 4.0)
     h_nom, _ = _rollout(tm.HOCBF(_h, sys, alphas), x0)

@@ -2,15 +2,12 @@
 
 The Panda compiles build C++ for several graphs (minutes from a cold inductor
 cache on a slow machine): they run under ``-m slow``; the default run's compile
-test is ``test_export.py::test_compiled_autograd_chain_equals_eager``."""
+test is ``test_exported.py::test_compiled_autograd_chain_equals_eager``."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from barrier_toys import random_panda_states
-from helpers import assert_close, pick_feasible_infeasible
-from test_fast_chain import ETA, PandaGP, _barriers
 
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
@@ -24,16 +21,16 @@ def panda():
 
 
 @pytest.mark.slow
-def test_compiled_rows_equal_eager(panda):
-    x = random_panda_states(panda, 8, seed=21)
-    bars = _barriers(panda)
+def test_compiled_rows_equal_eager(panda, assert_close, toys):
+    x = toys.random_panda_states(panda, 8, seed=21)
+    bars = toys.panda_barriers(panda)
     eps = tb.BoundedExpEpsilon(1.0, 10.0, 0.1)
     methods = {
         "gp-p-hocbf s=1": tm.GPPHOCBF(
-            bars["sphere"], panda, PandaGP(), (5.0, 10.0), ETA
+            bars["sphere"], panda, toys.PandaGP(), (5.0, 10.0), toys.PANDA_ETA
         ),
         "gp-p-hocbf s=0": tm.GPPHOCBF(
-            bars["sphere"], panda, PandaGP(), (5.0, 10.0), ETA, eps, 0
+            bars["sphere"], panda, toys.PandaGP(), (5.0, 10.0), toys.PANDA_ETA, eps, 0
         ),
         "hocbf joint": tm.HOCBF(bars["joint"], panda, (5.0, 10.0)),
     }
@@ -47,8 +44,9 @@ def test_compiled_rows_equal_eager(panda):
             A1, b1, d1, _ = m.constraints(x.clone())
         assert_close(A1, A0, "tight", msg=name)
         assert_close(b1, b0, "tight", rel=True, msg=name)
-        for key in d0:
-            assert_close(d1[key], d0[key], "tight", rel=True, msg=f"{name} {key}")
+        for key in d0._fields:
+            a1, a0 = getattr(d1, key), getattr(d0, key)
+            assert_close(a1, a0, "tight", rel=True, msg=f"{name} {key}")
     # the checks still run around the compiled graph
     m = methods["gp-p-hocbf s=1"]
     bad = x.clone()
@@ -63,7 +61,9 @@ def test_compiled_rows_equal_eager(panda):
         def log_derivative(self, psi):
             return torch.full_like(psi, 30.0)
 
-    rising = tm.GPPHOCBF(bars["sphere"], panda, PandaGP(), (5.0, 10.0), 50.0, Growing())
+    rising = tm.GPPHOCBF(
+        bars["sphere"], panda, toys.PandaGP(), (5.0, 10.0), 50.0, Growing()
+    )
     rising._checked = True  # skip the eager first call: the compiled graph meets ε
     rising.compile(dynamic=False, options={"cpp_wrapper": False})
     with pytest.raises(ConfigurationError, match="`epsilon`"):
@@ -72,7 +72,9 @@ def test_compiled_rows_equal_eager(panda):
 
 
 @pytest.mark.slow
-def test_compiled_filter_equals_eager(panda):
+def test_compiled_filter_equals_eager(
+    panda, assert_close, pick_feasible_infeasible, toys
+):
     """``filter.compile()`` runs rows and the one-row QP as one graph: the step
     equals the eager one (command, feasibility, slack, active rows, rows,
     diagnostics) on feasible and infeasible elements; gradient calls, a NaN
@@ -82,14 +84,14 @@ def test_compiled_filter_equals_eager(panda):
 
     lim = 0.05 * panda.torque_limits  # tight: some states cannot be kept safe
 
-    def make(eps=None, eta=ETA):
-        sphere = _barriers(panda)["sphere"]
+    def make(eps=None, eta=toys.PANDA_ETA):
+        sphere = toys.panda_barriers(panda)["sphere"]
         args = () if eps is None else (eps,)
-        cbf = tm.GPPHOCBF(sphere, panda, PandaGP(), (5.0, 10.0), eta, *args)
+        cbf = tm.GPPHOCBF(sphere, panda, toys.PandaGP(), (5.0, 10.0), eta, *args)
         return SafetyFilter([cbf], u_min=-lim, u_max=lim, warn_infeasible=False)
 
     # two feasible and two infeasible states, each nominal cut by its row
-    pool = random_panda_states(panda, 64, seed=22)
+    pool = toys.random_panda_states(panda, 64, seed=22)
     g = torch.Generator().manual_seed(5)
     signs = torch.sign(torch.randn(64, 7, generator=g, dtype=torch.float64))
     u_pool = 0.9 * lim * signs

@@ -6,7 +6,6 @@ import warnings
 
 import pytest
 import torch
-from helpers import assert_close
 from torch import nn
 
 from torchcbf.errors import (
@@ -55,7 +54,7 @@ def _states(B, seed=0):
 
 
 @pytest.mark.parametrize("backend", ["exact", "qpth"])
-def test_filter_solution_and_info(backend):
+def test_filter_solution_and_info(backend, assert_close):
     filt = SafetyFilter(
         [WallCBF(0), WallCBF(3, gain=1.5)], u_min=-5.0, u_max=5.0, backend=backend
     )
@@ -78,7 +77,7 @@ def test_filter_solution_and_info(backend):
 
 
 @pytest.mark.parametrize("backend", ["exact", "qpth"])
-def test_filter_gradcheck(backend):
+def test_filter_gradcheck(backend, assert_close):
     wall = WallCBF(0)
     filt = SafetyFilter([wall], u_min=-5.0, u_max=5.0, backend=backend)
     x, u_nom = _states(5, seed=1)
@@ -120,7 +119,7 @@ def test_filter_gradcheck_qpth_full():
     )
 
 
-def test_filter_gradients_agree_between_backends():
+def test_filter_gradients_agree_between_backends(assert_close):
     x, u_nom = _states(16, seed=2)
     grads = []
     for backend in ("exact", "qpth"):
@@ -134,7 +133,7 @@ def test_filter_gradients_agree_between_backends():
         assert_close(gq, ge, 1e-4)
 
 
-def test_filter_infeasible_warns_and_reports():
+def test_filter_infeasible_warns_and_reports(assert_close):
     filt = SafetyFilter([WallCBF(0)], u_min=-0.1, u_max=0.1)
     x, u_nom = _states(8)
     x[:4, 7] = 3.0  # fast towards the wall: needs more braking than the box allows
@@ -183,7 +182,7 @@ def _one_row_problems(B, seed):
     return torch.zeros(B, 14, dtype=f64), u_nom, A, b
 
 
-def test_filter_one_row_equals_general_solve():
+def test_filter_one_row_equals_general_solve(assert_close):
     from torchcbf.qp.solve import solve_cbf_qp_with_report
 
     x, u_nom, A, b = _one_row_problems(300, 3)

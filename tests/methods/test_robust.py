@@ -1,0 +1,50 @@
+"""GP-RHOCBF and ISSf-HOCBF (torchcbf/methods/robust.py): the shared method
+case and the rows against closed forms on the double integrator."""
+
+from __future__ import annotations
+
+import pytest
+from integrators import ETA, K1, K2, C, h_lin, unshrunk_rows_case
+from method_cases import F64, ConstraintMethodCases, PlanarGP, disc
+
+import torchcbf.barriers as tb
+import torchcbf.methods as tm
+from torchcbf.classk import Linear
+
+
+class TestGPRHOCBF(ConstraintMethodCases):
+    @pytest.fixture
+    def make(self, toys):
+        def make(dtype=F64, h=disc):
+            alphas = (Linear(1.0, learnable=True), 2.0)
+            sys = toys.DoubleIntegrator2D()
+            return tm.GPRHOCBF(h, sys, PlanarGP(dtype), alphas, 0.3)
+
+        return make
+
+
+class TestISSfHOCBF(ConstraintMethodCases):
+    @pytest.fixture
+    def make(self, toys):
+        def make(dtype=F64, h=disc):
+            alphas = (1.0, Linear(2.0, learnable=True))
+            eps = tb.ExpEpsilon(0.5, 1.0, learnable=True)
+            sys = toys.DoubleIntegrator2D()
+            return tm.ISSfHOCBF(h, sys, PlanarGP(dtype), alphas, 0.3, eps)
+
+        return make
+
+
+def test_double_integrator_robust_rows(di, assert_close, toys):
+    sys, x, p, v, h, psi1, mu = di
+    gp = toys.StubGP()
+    lf = K1 * C * v
+    cases = {
+        tm.GPRHOCBF(h_lin, sys, gp, (K1, K2), ETA): -(
+            lf + C * mu - C * ETA + K2 * psi1
+        ),
+        tm.ISSfHOCBF(h_lin, sys, gp, (K1, K2), ETA, 0.6): -(
+            lf + C * mu - C**2 / 0.6 + K2 * psi1
+        ),
+    }
+    unshrunk_rows_case(cases, di, assert_close)
