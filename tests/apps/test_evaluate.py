@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from torchcbf.apps import evaluation as ev
-from torchcbf.apps.evaluation import study, workers
+from torchcbf.apps.evaluation import batches, study
 from torchcbf.apps.evaluation.results import method_result
 from torchcbf.errors import ConfigurationError
 from torchcbf.experiments import randomisation as rnd
@@ -67,7 +67,7 @@ def run(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         # the GP collections' loops and the methods' loops
         mp.setattr(rnd, "MujocoLoop", RecordingLoop)
-        mp.setattr(workers, "MujocoLoop", RecordingLoop)
+        mp.setattr(batches, "MujocoLoop", RecordingLoop)
         result = ev.run_evaluation(out, **FIXTURE_SETTINGS)
     return out, result, list(RecordingLoop.scales)
 

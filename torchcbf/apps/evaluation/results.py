@@ -17,7 +17,15 @@ import torch
 from torchcbf.experiments.episodes import FAULT_NAMES
 from torchcbf.experiments.franka import SOLVER_FLAGS, reference, true_disturbance
 
-__all__ = ["GP_CHECK_STRIDE", "Z95", "method_result", "wilson_interval"]
+__all__ = [
+    "GP_CHECK_STRIDE",
+    "PER_EPISODE_FIELDS",
+    "Z95",
+    "episode_measures",
+    "method_result",
+    "method_summary",
+    "wilson_interval",
+]
 
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 # States between two GP-bound checks along each episode (every 20 ms).
@@ -126,22 +134,24 @@ def _finite_or_none(v: float):
     return v if math.isfinite(v) else None
 
 
-def _safety_summary(track: _Track, checks: _BoundChecks, diverged) -> dict:
-    """Safety rates, with and without the GP bound held."""
-    safe = (track.min_h >= 0) & ~diverged
-    gp_held = checks.above_bar == 0
-    n = int(track.min_h.shape[0])
+def _safety_summary(m: dict) -> dict:
+    """Safety rates, with and without the GP bound held (``m``: the per-episode
+    tensors of :func:`_episode_tensors`)."""
+    min_h, diverged = m["min_h"], m["diverged"]
+    safe = (min_h >= 0) & ~diverged
+    gp_held = m["gp_error_above_eta_bar_states"] == 0
+    n = int(min_h.shape[0])
     k_safe = int(safe.sum())
     k_safe_held = int((safe & gp_held).sum())
     n_held = int(gp_held.sum())
-    unsafe = track.min_h < 0
+    unsafe = min_h < 0
     return {
         "episodes": n,
         "safe_episodes": k_safe,
         "safety_rate": k_safe / n,
         "safety_rate_ci95": list(wilson_interval(k_safe, n)),
-        "worst_min_h": float(track.min_h.min()),
-        "worst_min_h_star": _finite_or_none(float(track.h_star.min())),
+        "worst_min_h": float(min_h.min()),
+        "worst_min_h_star": _finite_or_none(float(m["min_h_star"].min())),
         "unsafe_episodes": int(unsafe.sum()),
         "unsafe_with_gp_bound_held": int((unsafe & gp_held).sum()),
         "unsafe_with_gp_bound_violated": int((unsafe & ~gp_held).sum()),
@@ -154,26 +164,30 @@ def _safety_summary(track: _Track, checks: _BoundChecks, diverged) -> dict:
 
 
 def _solver_flag_steps(log, valid) -> dict:
-    """Valid steps with each :data:`SOLVER_FLAGS` bit set, over all episodes."""
+    """Per episode, the valid steps with each :data:`SOLVER_FLAGS` bit set."""
     flags = log.extras["solver_flags"].to(torch.int64)
     return {
-        f"{name}_steps": int(((flags & bit) > 0)[valid].sum())
+        f"{name}_steps": (((flags & bit) > 0) & valid).sum(0).tolist()
         for name, bit in SOLVER_FLAGS.items()
     }
 
 
-def _gp_bound_summary(checks: _BoundChecks) -> dict:
-    total = max(int(checks.checked.sum()), 1)
+def _gp_bound_summary(m: dict) -> dict:
+    checked = int(m["gp_states_checked"].sum())
+    total = max(checked, 1)
+    violated = m["gp_bound_violated_states"]
+    above_bar = m["gp_error_above_eta_bar_states"]
+    outside = m["outside_gp_region_states"]
     return {
-        "gp_states_checked": int(checks.checked.sum()),
-        "gp_bound_violation_fraction": int(checks.above_eta.sum()) / total,
-        "gp_error_above_eta_bar_fraction": int(checks.above_bar.sum()) / total,
-        "outside_gp_region_fraction": int(checks.outside.sum()) / total,
-        "max_gp_error_over_eta": float(checks.max_ratio_eta.max()),
-        "max_gp_error_over_eta_bar": float(checks.max_ratio.max()),
-        "episodes_gp_bound_violated": int((checks.above_eta > 0).sum()),
-        "episodes_gp_error_above_eta_bar": int((checks.above_bar > 0).sum()),
-        "episodes_outside_gp_region": int((checks.outside > 0).sum()),
+        "gp_states_checked": checked,
+        "gp_bound_violation_fraction": int(violated.sum()) / total,
+        "gp_error_above_eta_bar_fraction": int(above_bar.sum()) / total,
+        "outside_gp_region_fraction": int(outside.sum()) / total,
+        "max_gp_error_over_eta": float(m["max_gp_error_over_eta"].max()),
+        "max_gp_error_over_eta_bar": float(m["max_gp_error_over_eta_bar"].max()),
+        "episodes_gp_bound_violated": int((violated > 0).sum()),
+        "episodes_gp_error_above_eta_bar": int((above_bar > 0).sum()),
+        "episodes_outside_gp_region": int((outside > 0).sum()),
     }
 
 
@@ -207,28 +221,101 @@ def _per_episode(track: _Track, checks: _BoundChecks, episodes, diverged) -> dic
     }
 
 
-def method_result(spec, scenario, panda, log, ctrl, episodes, gps, seconds) -> dict:
-    """Per-episode arrays and the per-method summary of one run."""
+#: The JSON's ``per_episode`` arrays (what :func:`_per_episode` writes).
+PER_EPISODE_FIELDS = (
+    "min_h",
+    "min_distance",
+    "infeasible_steps",
+    "disturbance_scale",
+    "gp_group",
+    "gp_training_scale",
+    "gp_states_checked",
+    "gp_bound_violated_states",
+    "gp_error_above_eta_bar_states",
+    "outside_gp_region_states",
+    "max_gp_error_over_eta",
+    "max_gp_error_over_eta_bar",
+    "diverged",
+)
+# The measures that only enter the summary (a sum, mean or min over episodes).
+_SUMMARY_ONLY = (
+    "tracking_rmse",
+    "min_h_star",
+    "valid_steps",
+    *(f"{name}_steps" for name in SOLVER_FLAGS),
+)
+_DTYPES = {
+    "diverged": torch.bool,
+    "gp_group": torch.int64,
+    "infeasible_steps": torch.int64,
+    "gp_states_checked": torch.int64,
+    "gp_bound_violated_states": torch.int64,
+    "gp_error_above_eta_bar_states": torch.int64,
+    "outside_gp_region_states": torch.int64,
+    "valid_steps": torch.int64,
+    **{f"{name}_steps": torch.int64 for name in SOLVER_FLAGS},
+}
+
+
+def episode_measures(scenario, panda, log, ctrl, episodes, gps) -> dict:
+    """Every per-episode number of one run, as plain lists (JSON-able): the
+    ``per_episode`` arrays of the results plus what the summary aggregates
+    (tracking RMSE, min ``h*``, valid and solver-flag steps), and ``faults``
+    (episode indices local to ``episodes``).
+
+    The summary is a function of these alone (:func:`method_summary`), so the
+    measures of disjoint batches of episodes, concatenated, summarise exactly
+    like one run over all of them (float64 lists round-trip exactly)."""
     valid = log.valid()  # (T, E)
     track = _track(scenario, log, episodes, valid)
     checks = _bound_checks(panda, log, episodes, gps, valid)
-    r = scenario.obstacle_radius
-    clearance = track.min_dist - r
-    infeasible = track.infeasible_steps
+    return {
+        **_per_episode(track, checks, episodes, log.diverged),
+        "tracking_rmse": track.rmse.tolist(),
+        "min_h_star": track.h_star.tolist(),
+        "valid_steps": valid.sum(0).tolist(),
+        **_solver_flag_steps(log, valid),
+        "faults": _faults(log, ctrl),
+    }
+
+
+def _episode_tensors(per: dict) -> dict:
+    return {
+        k: torch.tensor(per[k], dtype=_DTYPES.get(k, torch.float64))
+        for k in (*PER_EPISODE_FIELDS, *_SUMMARY_ONLY)
+    }
+
+
+def method_summary(
+    spec, scenario, measures: dict, seconds: float, filter_ms_per_step: float
+) -> dict:
+    """The per-method summary (and ``per_episode`` arrays) from the
+    :func:`episode_measures` of all episodes."""
+    m = _episode_tensors(measures)
+    clearance = m["min_distance"] - scenario.obstacle_radius
+    infeasible = m["infeasible_steps"]
+    valid_steps = int(m["valid_steps"].sum())
     return {
         "kind": spec.kind,
         "spec": dataclasses.asdict(spec),
-        **_safety_summary(track, checks, log.diverged),
-        "infeasible_step_rate": int(infeasible.sum()) / max(int(valid.sum()), 1),
+        **_safety_summary(m),
+        "infeasible_step_rate": int(infeasible.sum()) / max(valid_steps, 1),
         "episodes_with_infeasible_steps": int((infeasible > 0).sum()),
-        **_solver_flag_steps(log, valid),
+        **{f"{n}_steps": int(m[f"{n}_steps"].sum()) for n in SOLVER_FLAGS},
         "mean_clearance": float(clearance.mean()),
         "min_clearance": float(clearance.min()),
-        "mean_tracking_rmse": float(track.rmse.mean()),
-        **_gp_bound_summary(checks),
-        "diverged_episodes": int(log.diverged.sum()),
-        "faults": _faults(log, ctrl),
+        "mean_tracking_rmse": float(m["tracking_rmse"].mean()),
+        **_gp_bound_summary(m),
+        "diverged_episodes": int(m["diverged"].sum()),
+        "faults": list(measures["faults"]),
         "seconds": seconds,
-        "filter_ms_per_step": 1e3 * ctrl.filter_seconds / max(ctrl.step, 1),
-        "per_episode": _per_episode(track, checks, episodes, log.diverged),
+        "filter_ms_per_step": filter_ms_per_step,
+        "per_episode": {k: measures[k] for k in PER_EPISODE_FIELDS},
     }
+
+
+def method_result(spec, scenario, panda, log, ctrl, episodes, gps, seconds) -> dict:
+    """Per-episode arrays and the per-method summary of one run."""
+    measures = episode_measures(scenario, panda, log, ctrl, episodes, gps)
+    filter_ms = 1e3 * ctrl.filter_seconds / max(ctrl.step, 1)
+    return method_summary(spec, scenario, measures, seconds, filter_ms)

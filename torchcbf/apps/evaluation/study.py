@@ -1,6 +1,6 @@
 """``run_evaluation``: the Monte-Carlo study behind ``torchcbf evaluate``.
 
-Its stages: check the arguments (:class:`_Study`), fit one GP per group
+Its stages: check the arguments (:class:`Study`, :func:`checked_study`), fit one GP per group
 (:func:`~torchcbf.experiments.randomisation.fit_gps`), draw the episodes
 (:func:`~torchcbf.experiments.randomisation.draw_episodes`), run every method
 over all of them (:mod:`~torchcbf.apps.evaluation.workers`) and record the
@@ -51,7 +51,14 @@ from torchcbf.experiments.records import recorded_run, write_json
 from torchcbf.robots import Panda
 from torchcbf.sim.mujoco_loop import STEPPERS
 
-__all__ = ["run_evaluation"]
+__all__ = [
+    "Study",
+    "checked_study",
+    "gp_record",
+    "initial_result",
+    "record_method",
+    "run_evaluation",
+]
 
 _SCALE_MODE_MEANS = {
     "per-gp": "each episode runs at its GP group's training scale c_g",
@@ -68,8 +75,16 @@ def _positive_int(value, name: str) -> int:
 
 
 @dataclass(frozen=True)
-class _Study:
-    """The checked settings of one evaluation (see :func:`run_evaluation`)."""
+class Study:
+    """The checked settings of one evaluation (see :func:`run_evaluation`;
+    built by :func:`checked_study`).
+
+    Example:
+        >>> from torchcbf.apps.evaluation.study import checked_study
+        >>> s = checked_study(episodes=8, gp_seeds=2, methods="hocbf", chunk=3)
+        >>> s.episodes, [m.label for m in s.specs], s.chunk, s.gp_scales().tolist()
+        (8, ['hocbf'], 3, [0.1, 0.3])
+    """
 
     episodes: int
     gp_seeds: int
@@ -83,6 +98,8 @@ class _Study:
     progress: bool
     scenario: FrankaScenario
     randomisation: Randomisation
+    chunk: int | None = None
+    cache_dir: Path | None = None
 
     @property
     def explore_horizon(self) -> float:
@@ -116,22 +133,24 @@ def _check_counts(episodes, gp_seeds, variations, horizon, fault_episodes):
     return episodes, gp_seeds, variations, faults
 
 
-def _checked_study(
+def checked_study(
     *,
-    episodes,
-    gp_seeds,
-    variations,
-    horizon,
-    fault_episodes,
-    stepper,
-    methods,
-    params,
-    workers,
-    seed,
-    progress,
-    scenario,
-    randomisation,
-) -> _Study:
+    episodes=1000,
+    gp_seeds=4,
+    variations=COLLECTION_VARIATIONS,
+    horizon=3.0,
+    fault_episodes=(),
+    stepper="auto",
+    methods=None,
+    params=None,
+    workers=1,
+    seed=0,
+    progress=False,
+    scenario=None,
+    randomisation=None,
+    chunk=None,
+    cache_dir=None,
+) -> Study:
     """The arguments of :func:`run_evaluation` checked, the defaults filled in."""
     episodes, gp_seeds, variations, faults = _check_counts(
         episodes, gp_seeds, variations, horizon, fault_episodes
@@ -141,7 +160,9 @@ def _checked_study(
             f"expected `stepper` one of {STEPPERS}, got {stepper!r}"
         )
     specs = method_specs(methods, params)
-    return _Study(
+    if chunk is not None:
+        chunk = _positive_int(chunk, "chunk")
+    return Study(
         episodes=episodes,
         gp_seeds=gp_seeds,
         variations=variations,
@@ -154,14 +175,16 @@ def _checked_study(
         progress=progress,
         scenario=FrankaScenario() if scenario is None else scenario,
         randomisation=Randomisation() if randomisation is None else randomisation,
+        chunk=chunk,
+        cache_dir=None if cache_dir is None else Path(cache_dir),
     )
 
 
-def _settings(study: _Study) -> dict:
+def _settings(study: Study) -> dict:
     """The ``settings`` of the results (``dt`` and ``stepper``: filled in by
     the first method's run)."""
     mode = study.randomisation.scale_mode
-    return {
+    settings = {
         "episodes": study.episodes,
         "methods": [s.label for s in study.specs],
         "seed": study.seed,
@@ -189,9 +212,17 @@ def _settings(study: _Study) -> dict:
         "gp_bound_violation_means": "||mu(x) - delta(x)|| > eta(x) at a checked "
         "state (the lemma's pointwise bound)",
     }
+    if study.chunk is not None:  # the default (one batch per method) as before
+        settings["chunk"] = study.chunk
+        settings["chunk_means"] = (
+            "each method's episodes run per GP group in batches of at most "
+            "`chunk` (results are bit-reproducible for the same seed and chunk)"
+        )
+    return settings
 
 
-def _initial_result(study: _Study) -> dict:
+def initial_result(study: Study) -> dict:
+    """The result before any stage ran (``status`` ``"running"``)."""
     from torchcbf.experiments.reproduce import machine_info
 
     return {
@@ -204,7 +235,7 @@ def _initial_result(study: _Study) -> dict:
     }
 
 
-def _fit_study_gps(study: _Study, panda: Panda, out: Path, result: dict) -> list:
+def _fit_study_gps(study: Study, panda: Panda, out: Path, result: dict) -> list:
     """The groups' GPs (their collections cached in ``out``), timed."""
     t0 = time.perf_counter()
     models = fit_gps(
@@ -217,14 +248,15 @@ def _fit_study_gps(study: _Study, panda: Panda, out: Path, result: dict) -> list
         variations=study.variations,
         stepper=study.stepper,
         progress=study.progress,
-        cache_dir=out,
+        cache_dir=out if study.cache_dir is None else study.cache_dir,
     )
     result["timings"]["gp_seconds"] = time.perf_counter() - t0
     result["timings"]["gp_transitions_cached"] = all(m.cached for m in models)
     return models
 
 
-def _gp_record(model, episodes, g: int) -> dict:
+def gp_record(model, episodes, g: int) -> dict:
+    """``result["gps"][g]``: group ``g``'s GP (a :class:`GPModel`)."""
     return {
         "seed": model.seed,
         "disturbance_scale": model.scale,
@@ -238,13 +270,20 @@ def _gp_record(model, episodes, g: int) -> dict:
     }
 
 
-def _method_runs(study: _Study, panda: Panda, shared: tuple):
+def _method_runs(study: Study, panda: Panda, shared: tuple):
     """``(index, (summary, dt, stepper))`` per method as the runs finish."""
     if study.workers > 1:
-        return methods_in_workers(study.specs, study.workers, shared, study.progress)
+        return methods_in_workers(
+            study.specs, study.workers, shared, study.progress, study.chunk
+        )
     bar = progress_bar(study.specs, study.progress, desc="methods")
     return (
-        (i, evaluate_method(panda, spec, shared, progress=study.progress))
+        (
+            i,
+            evaluate_method(
+                panda, spec, shared, progress=study.progress, chunk=study.chunk
+            ),
+        )
         for i, spec in enumerate(bar)
     )
 
@@ -253,17 +292,23 @@ def _run_methods(study, panda, models, eps, result, out: Path, start: float) -> 
     """Every method over the episodes; the results rewritten after each."""
     gps = [(m.gp, m.eta_bar) for m in models]
     shared = (study.scenario, gps, eps, study.faults, study.horizon, study.stepper)
-    specs = study.specs
     done: dict[int, dict] = {}
     for i, (summary, dt, used) in _method_runs(study, panda, shared):
         done[i] = summary
-        result["settings"]["dt"] = dt
-        result["settings"]["stepper"] = used
-        # in the methods' order, whichever finished first
-        result["methods"] = {specs[j].label: done[j] for j in sorted(done)}
-        result["timings"]["total_seconds"] = time.perf_counter() - start
-        write_json(out / "evaluation.json", result)
-        min_h_figure(result["methods"], out / "min_h.png")
+        record_method(study, result, done, dt, used, out, start)
+
+
+def record_method(study, result, done: dict, dt, stepper, out: Path, start) -> None:
+    """A method finished: ``done`` (method index -> summary) into ``result``,
+    in the methods' order whichever finished first; ``evaluation.json`` and
+    ``min_h.png`` rewritten."""
+    specs = study.specs
+    result["settings"]["dt"] = dt
+    result["settings"]["stepper"] = stepper
+    result["methods"] = {specs[j].label: done[j] for j in sorted(done)}
+    result["timings"]["total_seconds"] = time.perf_counter() - start
+    write_json(out / "evaluation.json", result)
+    min_h_figure(result["methods"], out / "min_h.png")
 
 
 def run_evaluation(
@@ -282,6 +327,8 @@ def run_evaluation(
     stepper: str = "auto",
     workers: int = 1,
     params: str | Path | None = None,
+    chunk: int | None = None,
+    cache_dir: str | Path | None = None,
 ) -> dict:
     """Monte-Carlo evaluation; writes ``evaluation.json`` and ``min_h.png``.
 
@@ -317,6 +364,12 @@ def run_evaluation(
             are the same either way.
         params: the ``tuned.pt`` of ``torchcbf tune``, for the method
             ``gp-p-hocbf-tuned``.
+        chunk: ``None`` (default): each method runs all episodes as one batch;
+            an int: per GP group in batches of at most ``chunk`` episodes (the
+            unit the Ray run distributes,
+            :mod:`~torchcbf.apps.evaluation.batches`). Results are
+            bit-reproducible for the same seed and ``chunk``.
+        cache_dir: where the GP collections are cached (default ``out_dir``).
 
     Returns:
         The result dict that was written.
@@ -325,7 +378,7 @@ def run_evaluation(
         ConfigurationError: bad counts, unknown method or stepper, unwritable
             ``out_dir``, ``fault_episodes`` out of range.
     """
-    study = _checked_study(
+    study = checked_study(
         episodes=episodes,
         gp_seeds=gp_seeds,
         variations=collection_variations,
@@ -339,11 +392,13 @@ def run_evaluation(
         progress=progress,
         scenario=scenario,
         randomisation=randomisation,
+        chunk=chunk,
+        cache_dir=cache_dir,
     )
     out = ensure_writable_dir(out_dir, "out_dir")
     json_path = out / "evaluation.json"
     start = time.perf_counter()
-    result = _initial_result(study)
+    result = initial_result(study)
     with recorded_run(json_path, result, start):
         torch.manual_seed(seed)
         panda = Panda()
@@ -355,7 +410,7 @@ def run_evaluation(
             study.randomisation,
             seed=seed,
         )
-        result["gps"].extend(_gp_record(m, eps, g) for g, m in enumerate(models))
+        result["gps"].extend(gp_record(m, eps, g) for g, m in enumerate(models))
         write_json(json_path, result)
         _run_methods(study, panda, models, eps, result, out, start)
     return result

@@ -4,15 +4,12 @@ in spawned worker processes (the numbers are the same either way)."""
 from __future__ import annotations
 
 import os
-import time
 
 import torch
 
-from torchcbf.apps.evaluation.results import method_result
+from torchcbf.apps.evaluation.batches import merge_batches, plan_batches, run_batch
 from torchcbf.experiments.config import MethodSpec
-from torchcbf.experiments.episodes import EvaluationController, quiet_divergence
 from torchcbf.robots import Panda
-from torchcbf.sim import MujocoLoop
 
 __all__ = ["evaluate_method", "methods_in_workers"]
 
@@ -24,28 +21,27 @@ def evaluate_method(
     *,
     progress: bool,
     threads: int | None = None,
+    chunk: int | None = None,
 ) -> tuple[dict, float, str]:
     """One method over all episodes: ``(summary, dt, stepper used)``;
-    ``shared``: ``(scenario, gps, episodes, fault_episodes, horizon, stepper)``."""
-    scenario, gps, eps, faults, horizon, stepper = shared
-    t0 = time.perf_counter()
-    ctrl = EvaluationController(
-        panda, scenario, spec, gps, eps, fault_episodes=faults, fault_time=horizon / 2
-    )
-    loop = MujocoLoop(
-        panda, len(eps), disturbance_scale=eps.scale, stepper=stepper, threads=threads
-    )
-    with torch.no_grad(), quiet_divergence():
-        log = loop.run(ctrl, horizon, q0=eps.q0, progress=progress)
-    seconds = time.perf_counter() - t0
-    summary = method_result(spec, scenario, panda, log, ctrl, eps, gps, seconds)
-    return summary, loop.dt, loop.stepper
+    ``shared``: ``(scenario, gps, episodes, fault_episodes, horizon, stepper)``.
+
+    The method's batches (:func:`~torchcbf.apps.evaluation.batches.plan_batches`
+    with ``chunk``; one over all episodes by default) run one after another."""
+    scenario, eps = shared[0], shared[2]
+    # method index 0: the batches of this one method
+    batches = plan_batches(1, eps.group, chunk)
+    parts = [
+        run_batch(panda, spec, shared, b, progress=progress, threads=threads)
+        for b in batches
+    ]
+    return merge_batches(spec, scenario, parts, len(eps))
 
 
 _WORKER: dict = {}
 
 
-def _init_worker(shared: tuple, threads: int) -> None:
+def _init_worker(shared: tuple, threads: int, chunk: int | None) -> None:
     """A worker process: its own robot, the GPs and episodes (``shared``, as
     :func:`evaluate_method`'s), one torch thread; Ctrl-C is the parent's to
     handle (it terminates the workers)."""
@@ -53,7 +49,7 @@ def _init_worker(shared: tuple, threads: int) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
-    _WORKER.update(panda=Panda(), args=shared, threads=threads)
+    _WORKER.update(panda=Panda(), args=shared, threads=threads, chunk=chunk)
 
 
 def _worker_method(job: tuple[int, MethodSpec]):
@@ -64,11 +60,12 @@ def _worker_method(job: tuple[int, MethodSpec]):
         _WORKER["args"],
         progress=False,
         threads=_WORKER["threads"],
+        chunk=_WORKER["chunk"],
     )
     return i, out
 
 
-def methods_in_workers(specs, workers, shared, progress):
+def methods_in_workers(specs, workers, shared, progress, chunk=None):
     """Yield ``(index, (summary, dt, stepper))`` per method as worker processes
     finish them (spawned: no state shared with this process)."""
     import multiprocessing
@@ -78,7 +75,7 @@ def methods_in_workers(specs, workers, shared, progress):
     ctx = multiprocessing.get_context("spawn")
     cpus = os.cpu_count() or 1
     threads = max(1, cpus // workers)
-    pool = ctx.Pool(workers, _init_worker, (shared, threads))
+    pool = ctx.Pool(workers, _init_worker, (shared, threads, chunk))
     bar = tqdm(total=len(specs), disable=not progress, desc="methods")
     try:
         it = pool.imap_unordered(_worker_method, list(enumerate(specs)))
