@@ -42,51 +42,49 @@ def _body_name(model: mujoco.MjModel, body: int) -> str:
     return model.body(body).name or f"<body {body}>"
 
 
-def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
-    """Read the serial hinge chain of ``model`` and lump jointless bodies.
-
-    Returns numpy arrays (float64) describing each link ``k`` (the body of
-    hinge ``k`` plus every jointless body welded to it): its fixed pose in the
-    parent link at ``q_k = 0`` (``R0``, ``p0``), joint axis and anchor in the
-    link frame, mass, COM and inertia about the COM in link axes, armature
-    and gravity. Link 0's "parent link" is the world: its fixed pose passes
-    through any bodies welded to the world.
-    """
-    if model.nq != model.nv:
-        raise ModelError(
-            f"expected a chain of hinge joints (nq == nv), got nq={model.nq}, "
-            f"nv={model.nv}"
-        )
+def _check_joints(model: mujoco.MjModel) -> None:
+    """Refuse every joint but a hinge, naming the joint and its type."""
     hinge = int(mujoco.mjtJoint.mjJNT_HINGE)
     for j in range(model.njnt):
         jtype = int(model.jnt_type[j])
-        if jtype != hinge:
-            raise ModelError(
-                f"joint {model.joint(j).name or j!r} is a "
-                f"{_JOINT_TYPE_NAMES.get(jtype, jtype)} joint; only hinge joints "
-                "are supported"
-            )
-    nv = model.nv
-    if nv == 0:
+        if jtype == hinge:
+            continue
+        kind = _JOINT_TYPE_NAMES.get(jtype, str(jtype))
+        why = {
+            "free": "a floating base is not a fixed-base arm",
+            "ball": "it has three rotational degrees of freedom",
+            "slide": "a prismatic joint is not a hinge",
+        }.get(kind, "unknown joint type")
+        raise ModelError(
+            f"joint {model.joint(j).name or j!r} is a {kind} joint ({why}); only "
+            f"a serial chain of hinge joints is supported (one angle per joint, "
+            f"nq == nv; this model has nq={model.nq}, nv={model.nv})"
+        )
+    if model.nv == 0:
         raise ModelError("the model has no joints")
-    if not np.array_equal(model.jnt_dofadr, np.arange(nv)):
+    if not np.array_equal(model.jnt_dofadr, np.arange(model.nv)):
         raise ModelError("expected joint k to own degree of freedom k")
 
-    # link[b]: index of the link body b is welded to (-1: the world);
-    # pose[b]: pose of body b's frame in that link's frame (at q = 0 for the
-    # jointed body itself, i.e. before its own joint rotation).
+
+def _link_poses(model: mujoco.MjModel) -> dict[str, np.ndarray]:
+    """Which link every body is welded to and its pose in that link's frame.
+
+    ``link[b]``: the link (joint index) body ``b`` moves with, ``-1`` for the
+    fixed base; ``pose_R[b]``, ``pose_p[b]``: body ``b``'s frame in that link's
+    frame (for a jointed body, the identity: its frame is the link frame).
+    ``fixed_R[k]``, ``fixed_p[k]``: link ``k``'s frame in link ``k - 1``'s at
+    ``q_k = 0``. Refuses a body with several joints and a kinematic tree.
+    """
+    nv = model.nv
     link = np.full(model.nbody, -1, dtype=int)
     pose_R = [np.eye(3)] * model.nbody
     pose_p = [np.zeros(3)] * model.nbody
     joint_body = np.full(nv, -1, dtype=int)
-    fixed_R = np.zeros((nv, 3, 3))
-    fixed_p = np.zeros((nv, 3))
+    fixed_R, fixed_p = np.zeros((nv, 3, 3)), np.zeros((nv, 3))
     for b in range(1, model.nbody):
         parent = int(model.body_parentid[b])
-        local_R = _quat_to_mat(model.body_quat[b])
-        local_p = np.asarray(model.body_pos[b], dtype=np.float64)
-        R = pose_R[parent] @ local_R
-        p = pose_R[parent] @ local_p + pose_p[parent]
+        R = pose_R[parent] @ _quat_to_mat(model.body_quat[b])
+        p = pose_R[parent] @ np.asarray(model.body_pos[b], np.float64) + pose_p[parent]
         njnt = int(model.body_jntnum[b])
         if njnt > 1:
             raise ModelError(
@@ -97,16 +95,47 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
             continue
         k = int(model.body_jntadr[b])
         if link[parent] != k - 1:
-            raise ModelError(
-                f"joint {model.joint(k).name or k!r} does not continue a serial chain "
-                f"(its parent link is {link[parent]}, expected {k - 1})"
-            )
+            _refuse_tree(model, joint_body, link[parent], b)
         joint_body[k] = b
         fixed_R[k], fixed_p[k] = R, p
         link[b], pose_R[b], pose_p[b] = k, np.eye(3), np.zeros(3)
+    return {
+        "link": link,
+        "pose_R": pose_R,
+        "pose_p": pose_p,
+        "joint_body": joint_body,
+        "fixed_R": fixed_R,
+        "fixed_p": fixed_p,
+    }
 
-    # Lump every body's inertia into its link (bodies welded to the world are
-    # part of the fixed base and never enter the joint-space dynamics).
+
+def _refuse_tree(model, joint_body: np.ndarray, parent_link: int, body: int) -> None:
+    """Raise for a jointed ``body`` that does not continue the chain: MuJoCo
+    numbers joints depth first, so in a serial chain joint ``k``'s parent link
+    is ``k - 1``; otherwise the parent link already has a jointed child."""
+    parent = (
+        "the world"
+        if parent_link < 0
+        else repr(_body_name(model, int(joint_body[parent_link])))
+    )
+    siblings = [
+        _body_name(model, int(b))
+        for k, b in enumerate(joint_body)
+        if b >= 0 and (k == 0 if parent_link < 0 else k == parent_link + 1)
+    ]
+    raise ModelError(
+        f"the model is a kinematic tree, not a serial chain: {parent} carries "
+        f"jointed child bodies {siblings} and {_body_name(model, body)!r}; only "
+        "a serial chain of hinge joints is supported"
+    )
+
+
+def _lumped_inertia(model: mujoco.MjModel, poses: dict) -> dict[str, np.ndarray]:
+    """Every body's inertia lumped into its link (bodies welded to the world
+    are the fixed base and never enter the joint-space dynamics): mass, COM and
+    inertia about the COM, in link axes."""
+    nv = model.nv
+    link, pose_R, pose_p = poses["link"], poses["pose_R"], poses["pose_p"]
     mass = np.zeros(nv)
     first_moment = np.zeros((nv, 3))
     inertia_origin = np.zeros((nv, 3, 3))  # about the link origin, link axes
@@ -130,26 +159,43 @@ def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
             for k in range(nv)
         ]
     )
+    return {"mass": mass, "com": com, "inertia_com": inertia_com}
 
+
+def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
+    """Read the serial hinge chain of ``model`` and lump jointless bodies.
+
+    Returns numpy arrays (float64) describing each link ``k`` (the body of
+    hinge ``k`` plus every jointless body welded to it): its fixed pose in the
+    parent link at ``q_k = 0`` (``R0``, ``p0``), joint axis and anchor in the
+    link frame, mass, COM and inertia about the COM in link axes, armature
+    and gravity. Link 0's "parent link" is the world: its fixed pose passes
+    through any bodies welded to the world.
+
+    Raises:
+        ModelError: a free, ball or slide joint, a body with several joints, a
+            kinematic tree (a link with two jointed child bodies), no joints.
+    """
+    _check_joints(model)
+    poses = _link_poses(model)
+    inertia = _lumped_inertia(model, poses)
     gravity = np.asarray(model.opt.gravity, dtype=np.float64).copy()
     if model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_GRAVITY):
         gravity[:] = 0.0
     axis = np.asarray(model.jnt_axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
     return {
-        "fixed_R": fixed_R,
-        "fixed_p": fixed_p,
+        "fixed_R": poses["fixed_R"],
+        "fixed_p": poses["fixed_p"],
         "axis": axis,
         "anchor": np.asarray(model.jnt_pos, dtype=np.float64),
-        "mass": mass,
-        "com": com,
-        "inertia_com": inertia_com,
+        **inertia,
         "armature": np.asarray(model.dof_armature, dtype=np.float64),
         "gravity": gravity,
-        "joint_body": joint_body,
-        "body_link": link,
-        "body_R": np.stack(pose_R),
-        "body_p": np.stack(pose_p),
+        "joint_body": poses["joint_body"],
+        "body_link": poses["link"],
+        "body_R": np.stack(poses["pose_R"]),
+        "body_p": np.stack(poses["pose_p"]),
     }
 
 
@@ -220,11 +266,22 @@ class SiteTerms(NamedTuple):
 
 
 class DynamicsTerms(NamedTuple):
-    """``M(q)``, ``C(q, q') q' + G(q)`` and a site's kinematics from one pass."""
+    """``M(q)``, ``C(q, q') q' + G(q)`` and site kinematics from one pass.
+
+    Attributes:
+        mass_matrix: `(..., nv, nv)`.
+        bias: `(..., nv)`.
+        site: one site's :class:`SiteTerms` (``None`` when not asked for).
+        points: a :class:`LinkPoints` set's :class:`SiteTerms`, batched over
+            its ``K`` points: ``p`` `(..., K, 3)`, ``J`` `(..., K, nv, 3)`,
+            ``v`` `(..., K, 3)`, ``dv_dq`` `(..., K, nv, 3)` (``None`` when not
+            asked for).
+    """
 
     mass_matrix: torch.Tensor
     bias: torch.Tensor
     site: SiteTerms | None
+    points: SiteTerms | None = None
 
 
 # Internally every per-link quantity is laid out batch-last: a vector field of
@@ -532,9 +589,11 @@ class RigidBodyDynamics(nn.Module):
         q: torch.Tensor,
         qd: torch.Tensor,
         site: tuple[int, torch.Tensor] | None = None,
+        points: LinkPoints | None = None,
     ) -> DynamicsTerms:
         """``M``, ``C q' + G`` and, for ``site = (link, offset)``, the site's
-        :class:`SiteTerms`, all from one forward-kinematics pass.
+        :class:`SiteTerms` (and for ``points`` those of every point, batched),
+        all from one forward-kinematics pass.
 
         The site terms are analytic: with ``J_k = z_k × (p − o_k)`` (joint axis
         ``z_k`` through ``o_k``), ``∂J_j/∂q_k = z_k × J_j`` for ``k ≤ j`` and
@@ -545,9 +604,12 @@ class RigidBodyDynamics(nn.Module):
             q, qd: `(..., nv)` joint angles and velocities (broadcast).
             site: the site's link index and its `(3,)` offset in that link's
                 frame (e.g. ``SitePosition.link``, ``SitePosition.offset``).
+            points: a :class:`LinkPoints` of this model: its ``K`` points'
+                terms come batched over the points (no loop per point).
 
         Returns:
-            :class:`DynamicsTerms` (``site`` ``None`` when not asked for).
+            :class:`DynamicsTerms` (``site``, ``points`` ``None`` when not
+            asked for).
         """
         q, qd = torch.broadcast_tensors(q, qd)
         batch = q.shape[:-1]
@@ -556,27 +618,148 @@ class RigidBodyDynamics(nn.Module):
         sp, (R, p) = self._spatial(qT, c)
         M = _batch_first(self._mass_matrix(*sp, c), batch)
         bias = _batch_first(self._bias(*sp, qdT, c), batch)
-        if site is None:
+        if site is None and points is None:
             return DynamicsTerms(M, bias, None)
-        link, offset = site
         z, v = sp[0], sp[1]
-        offset = offset.to(dtype=q.dtype, device=q.device)[:, None]
+        w_before = _link_sum(c, "_before", z * qdT[:, None])  # Σ_{j<k} z_j q'_j
+        site_terms = point_terms = None
+        if site is not None:
+            link, offset = site
+            site_terms = self._site_terms(z, v, R, p, qdT, w_before, c, link, offset)
+            site_terms = SiteTerms(*(_batch_first(t, batch) for t in site_terms))
+        if points is not None:
+            ps, J, vs, dv_dq = self._point_terms(z, v, R, p, qdT, w_before, c, points)
+            # (nv, K, 3, B) -> (..., K, nv, 3): a point's rows follow the joints
+            J, dv_dq = J.transpose(0, 1), dv_dq.transpose(0, 1)
+            point_terms = SiteTerms(
+                *(_batch_first(t, batch) for t in (ps, J, vs, dv_dq))
+            )
+        return DynamicsTerms(M, bias, site_terms, point_terms)
+
+    def _site_terms(self, z, v, R, p, qdT, w_before, c, link: int, offset):
+        """One site's batch-last ``(p (3, B), J (nv, 3, B), v (3, B),
+        dv_dq (nv, 3, B))``."""
+        offset = offset.to(dtype=qdT.dtype, device=qdT.device)[:, None]
         ps = p[link] + _matvec(R[link], offset)  # (3, B)
         J = v + _cross(z, ps.unsqueeze(0))
         if link + 1 < self.nv:
             J = torch.cat([J[: link + 1], torch.zeros_like(J[link + 1 :])], 0)
         Jqd = J * qdT[:, None]
-        vs = Jqd.sum(0)
         after = _link_sum(c, "_suffix", Jqd)  # Σ_{j≥k} J_j q'_j
-        w_before = _link_sum(c, "_before", z * qdT[:, None])  # Σ_{j<k} z_j q'_j
         dv_dq = _cross(z, after) + _cross(w_before, J)
-        site_terms = SiteTerms(
-            _batch_first(ps, batch),
-            _batch_first(J, batch),
-            _batch_first(vs, batch),
-            _batch_first(dv_dq, batch),
+        return ps, J, Jqd.sum(0), dv_dq
+
+    def _point_terms(self, z, v, R, p, qdT, w_before, c, points: LinkPoints):
+        """The ``K`` points' batch-last ``(p (K, 3, B), J (nv, K, 3, B),
+        v (K, 3, B), dv_dq (nv, K, 3, B))``: the single-site formulas with a
+        point dimension after the joints, so every step is one kernel for all
+        points."""
+        if points.nv != self.nv:
+            raise ModelError(
+                f"`points` were built for a model with {points.nv} joints, this "
+                f"one has {self.nv}"
+            )
+        links = points.links.to(device=qdT.device)
+        offsets = points.offsets.to(dtype=qdT.dtype, device=qdT.device)[..., None]
+        ps = p.index_select(0, links) + _matvec(R.index_select(0, links), offsets)
+        J = v.unsqueeze(1) + _cross(z.unsqueeze(1), ps.unsqueeze(0))  # (nv, K, 3, B)
+        # rows of the joints after a point's link are zero
+        J = torch.where(points.mask.to(device=qdT.device), J, 0.0)
+        Jqd = J * qdT[:, None, None]
+        after = _link_sum(c, "_suffix", Jqd)  # Σ_{j≥k} J_j q'_j, per point
+        dv_dq = _cross(z.unsqueeze(1), after) + _cross(w_before.unsqueeze(1), J)
+        return ps, J, Jqd.sum(0), dv_dq
+
+
+class LinkPoints(nn.Module):
+    """``K`` points fixed to the links of a serial hinge chain, for the batched
+    point terms of :meth:`RigidBodyDynamics.terms`.
+
+    A point is a site name, or ``(body, (x, y, z))``: an offset in the frame
+    of that body (its name, or its id for a body without one). Bodies without a joint count as part of the link they are
+    welded to.
+
+    Args:
+        model: a compiled MuJoCo model (see :class:`RigidBodyDynamics`).
+        points: the point specifications, in order.
+
+    Attributes:
+        names: the points' names (the site name, or ``"body@x,y,z"``).
+        links: `(K,)` int64 buffer, the link each point is fixed to.
+        offsets: `(K, 3)` float64 buffer, each point in its link's frame.
+        mask: `(nv, K, 1, 1)` bool buffer, joint ``j`` moves point ``k``.
+
+    Raises:
+        ModelError: an unknown site or body, a malformed specification, or a
+            point on a body welded to the world (it never moves).
+
+    Example:
+        >>> import mujoco
+        >>> from torchcbf.dynamics.rigid_body import LinkPoints
+        >>> model = mujoco.MjModel.from_xml_string(
+        ...     '<mujoco><worldbody><body name="arm"><joint axis="0 1 0"/>'
+        ...     '<geom size="0.01" pos="0.5 0 0" mass="2"/><site name="tip" pos="0.5 0 0"/>'
+        ...     '</body></worldbody></mujoco>')
+        >>> pts = LinkPoints(model, ["tip", ("arm", (0.25, 0.0, 0.0))])
+        >>> pts.names, pts.links.tolist(), pts.offsets.tolist()
+        (('tip', 'arm@0.25,0,0'), [0, 0], [[0.5, 0.0, 0.0], [0.25, 0.0, 0.0]])
+    """
+
+    def __init__(self, model: mujoco.MjModel, points) -> None:
+        super().__init__()
+        data = _chain_from_model(model)
+        resolved = [_resolve_point(model, data, spec) for spec in points]
+        self.nv = int(model.nv)
+        self.names = tuple(r[0] for r in resolved)
+        links = np.array([r[1] for r in resolved], dtype=np.int64)
+        offsets = np.array([r[2] for r in resolved], dtype=np.float64).reshape(-1, 3)
+        mask = np.arange(self.nv)[:, None] <= links[None, :]
+        self.register_buffer("links", torch.as_tensor(links))
+        self.register_buffer("offsets", torch.as_tensor(offsets))
+        self.register_buffer("mask", torch.as_tensor(mask[..., None, None]))
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def _resolve_point(
+    model: mujoco.MjModel, data: dict, spec
+) -> tuple[str, int, np.ndarray]:
+    """``(name, link, offset in the link frame)`` of one point specification."""
+    if isinstance(spec, str):
+        sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, spec)
+        if sid < 0:
+            names = [model.site(i).name for i in range(model.nsite)]
+            raise ModelError(f"point {spec!r} is not a site of the model: {names}")
+        name, body = spec, int(model.site_bodyid[sid])
+        local = np.asarray(model.site_pos[sid], dtype=np.float64)
+    else:
+        try:
+            body_name, offset = spec
+            local = np.asarray(offset, dtype=np.float64).reshape(3)
+        except (TypeError, ValueError) as e:
+            raise ModelError(
+                f"expected a point as a site name or (body name, (x, y, z)), got "
+                f"{spec!r}"
+            ) from e
+        if isinstance(body_name, (int, np.integer)):  # a body without a name
+            body = int(body_name) if 0 <= int(body_name) < model.nbody else -1
+        else:
+            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, str(body_name))
+        if body < 0:
+            names = [model.body(i).name for i in range(model.nbody)]
+            raise ModelError(
+                f"point body {body_name!r} is not a body of the model: {names}"
+            )
+        name = f"{body_name}@" + ",".join(f"{x:g}" for x in local)
+    link = int(data["body_link"][body])
+    if link < 0:
+        raise ModelError(
+            f"point {name!r} is on body {_body_name(model, body)!r}, which is welded "
+            "to the world: it never moves"
         )
-        return DynamicsTerms(M, bias, site_terms)
+    offset = data["body_R"][body] @ local + data["body_p"][body]
+    return name, link, offset
 
 
 class SitePosition(nn.Module):
@@ -607,6 +790,10 @@ class SitePosition(nn.Module):
         sid = names.index(site)
         body = int(model.site_bodyid[sid])
         link = int(data["body_link"][body])
+        if link < 0:
+            raise ModelError(
+                f"`site` {site!r} is on a body welded to the world: it never moves"
+            )
         R_b, p_b = data["body_R"][body], data["body_p"][body]
         r = R_b @ np.asarray(model.site_pos[sid], dtype=np.float64) + p_b
         self.site = site
