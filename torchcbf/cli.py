@@ -1,4 +1,4 @@
-"""Command line: ``torchcbf reproduce | evaluate | tune | benchmark``.
+"""Command line: ``torchcbf reproduce | evaluate | sweep | tune | benchmark``.
 
 The sub-commands reach the experiment pipeline, the tuning and the
 applications (:mod:`torchcbf.apps`). Printing help, the version or an argument
@@ -171,6 +171,7 @@ def _add_evaluate(sub) -> None:
     )
     _add_evaluate_randomisation(ev)
     _add_evaluate_running(ev)
+    _add_ray(ev)
 
 
 def _add_evaluate_randomisation(ev: argparse.ArgumentParser) -> None:
@@ -223,6 +224,89 @@ def _add_evaluate_running(ev: argparse.ArgumentParser) -> None:
     )
     ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
     _add_no_progress(ev)
+
+
+def _add_ray(parser: argparse.ArgumentParser) -> None:
+    """Where the work runs (``--ray``) and how it is cut into tasks."""
+    parser.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=None,
+        help="run on a Ray cluster: 'local' starts one on this machine's CPUs, "
+        "'auto' or HOST:PORT connects to a running one (`ray start --head`); "
+        'needs pip install -e ".[ray]". GP collections, fits and the method '
+        "batches become Ray tasks; finished batches are written to --out/batches "
+        "as they land (see docs/distributed.md)",
+    )
+    parser.add_argument(
+        "--chunk",
+        type=_positive_int,
+        default=None,
+        help="episodes per batch: each method's episodes run per GP group in "
+        "batches of at most this many (one task each with --ray; default: all "
+        "episodes of a method in one batch). Results are bit-reproducible for the "
+        "same seed and --chunk, locally or on Ray",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="with --ray: reuse the finished batches an interrupted run of the "
+        "same settings left in --out/batches",
+    )
+    parser.add_argument(
+        "--ship-code",
+        action="store_true",
+        help="with --ray: ship this checkout's torchcbf source to the workers "
+        "(they still need its dependencies installed)",
+    )
+
+
+def _add_sweep(sub) -> None:
+    sw = sub.add_parser(
+        "sweep",
+        formatter_class=_HelpFormatter,
+        help="a grid over filter parameters and scenario settings, each cell an evaluation",
+        description="Evaluate every cell of --grid (as `torchcbf evaluate` does, the "
+        "GP collection cache in --out shared by the cells) and write sweep.json, "
+        "sweep.md (one table: cell x method) and sweep.png, with each cell's "
+        "evaluation in --out/cells/cellNN. Grid: 'name=v1,v2;name=v1,v2', names "
+        "from the GP-P-HOCBF filter parameters (lam, eps_min, epsilon, "
+        "shrink_order), the randomisation (center_std, q0_std, scale_mode) and "
+        "the scalar scenario settings (torque_scale, eps0, kp, kd, "
+        "obstacle_radius, ...).",
+    )
+    _add_out(sw)
+    sw.add_argument(
+        "--grid", required=True, help="e.g. 'lam=0,50,100;eps_min=0.05,0.1'"
+    )
+    sw.add_argument(
+        "--episodes",
+        type=_positive_int,
+        default=200,
+        help="episodes per cell and method (default 200)",
+    )
+    sw.add_argument(
+        "--methods",
+        type=_method_names,
+        default=None,
+        help="methods of every cell (default gp-p-hocbf-bounded); the grid's filter "
+        "parameters apply to the gp-p-hocbf ones",
+    )
+    sw.add_argument(
+        "--horizon", type=_positive_float, default=3.0, help="seconds per episode"
+    )
+    sw.add_argument(
+        "--gp-seeds", type=_positive_int, default=4, help="GP groups (default 4)"
+    )
+    sw.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="local run: processes per cell (default one per core)",
+    )
+    sw.add_argument("--seed", type=int, default=0, help="seed of every cell")
+    _add_ray(sw)
+    _add_no_progress(sw)
 
 
 def _add_tune(sub) -> None:
@@ -301,7 +385,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--version", action="version", version=f"torchcbf {__version__}"
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_reproduce, _add_evaluate, _add_tune, _add_benchmark):
+    for add in (_add_reproduce, _add_evaluate, _add_sweep, _add_tune, _add_benchmark):
         add(sub)
     return parser
 
@@ -330,14 +414,27 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _check_ray_flags(args) -> None:
+    if args.ray is None and (args.resume or args.ship_code):
+        raise ConfigurationError("--resume and --ship-code need --ray")
+
+
 def _evaluate(args) -> int:
     from torchcbf.apps.evaluation import run_evaluation, summary_table
     from torchcbf.experiments.randomisation import Randomisation
     from torchcbf.experiments.reproduce import torch_threads
 
+    _check_ray_flags(args)
+    run, backend = run_evaluation, {}
+    if args.ray is not None:  # the Ray code (and ray) only when asked for
+        from torchcbf.apps.distributed import run_ray_evaluation
+
+        run = run_ray_evaluation
+        backend = dict(address=args.ray, resume=args.resume, ship_code=args.ship_code)
     with torch_threads(1):
-        result = run_evaluation(
+        result = run(
             args.out,
+            **backend,
             episodes=args.episodes,
             methods=args.methods,
             seed=args.seed,
@@ -349,11 +446,41 @@ def _evaluate(args) -> int:
             stepper=args.stepper,
             workers=args.workers or (os.cpu_count() or 1),
             params=args.params,
+            chunk=args.chunk,
         )
     if result["settings"]["scale_mode"] == "independent":
         print("STRESS TEST: episode scales independent of the GPs' training scales")
     print(summary_table(result))
     print(f"wrote {args.out / 'evaluation.json'} and {args.out / 'min_h.png'}")
+    return 0
+
+
+def _sweep(args) -> int:
+    from torchcbf.apps.sweep import parse_grid, run_sweep
+    from torchcbf.experiments.reproduce import torch_threads
+
+    _check_ray_flags(args)
+    grid = parse_grid(args.grid)  # a bad grid fails before anything runs
+    with torch_threads(1):
+        summary = run_sweep(
+            args.out,
+            grid,
+            methods=args.methods,
+            episodes=args.episodes,
+            seed=args.seed,
+            horizon=args.horizon,
+            gp_seeds=args.gp_seeds,
+            workers=args.workers or (os.cpu_count() or 1),
+            chunk=args.chunk,
+            ray=False if args.ray is None else args.ray,
+            resume=args.resume,
+            ship_code=args.ship_code,
+            progress=not args.no_progress,
+        )
+    print((args.out / "sweep.md").read_text(), end="")
+    print(
+        f"wrote {args.out / 'sweep.json'}, sweep.md, sweep.png ({len(summary['cells'])} cells)"
+    )
     return 0
 
 
@@ -402,6 +529,8 @@ def main(argv: list[str] | None = None) -> int:
             return _reproduce(args)
         if args.command == "evaluate":
             return _evaluate(args)
+        if args.command == "sweep":
+            return _sweep(args)
         if args.command == "tune":
             return _tune(args)
         if args.command == "benchmark":
