@@ -1,11 +1,13 @@
-"""Exact dual solver for CBF-QPs with a few rows and a box.
+"""Exact solver for CBF-QPs with a box: one row by its breakpoint root,
+several rows by the dual active-set method of :mod:`torchcbf.qp.many_rows`.
 
 For one row, ``u(ν) = clip(u_nom + ν a, lb, ub)`` and ``φ(ν) = aᵀu(ν) − b`` is
 piecewise linear and nondecreasing on ``ν ≥ 0``: sorting its ``2s`` breakpoints
-gives the root exactly. For ``r`` rows, dual coordinate ascent (each step the
-one-row root) finds the active set, a primal-dual active-set step and a KKT
-certificate make it exact. The answer is then recomputed by the closed form on
-that active set, so autograd gives the exact gradients.
+gives the root exactly. For ``r > 1`` rows (2 and 3 included: measured as fast
+as the dual coordinate ascent this module used before, and faster from 5 rows
+on) the active-set method finds the active set. Either way the answer is then
+recomputed by the closed form on that active set, so autograd gives the exact
+gradients, and certified by its KKT residual.
 """
 
 from __future__ import annotations
@@ -13,10 +15,7 @@ from __future__ import annotations
 import torch
 
 from torchcbf.qp import _common as C
-
-_SWEEPS_PER_ROUND = 5
-_MAX_ROUNDS = 16
-_PDAS_STEPS = 3
+from torchcbf.qp import many_rows
 
 
 @torch.no_grad()
@@ -47,60 +46,25 @@ def row_root(c, a, b, lb, ub) -> torch.Tensor:
 
 
 @torch.no_grad()
-def _coordinate_sweeps(z_nom, A, b, lb, ub, nu, sweeps):
-    """Dual coordinate ascent: each row's multiplier set to its one-row root."""
-    nu = nu.clone()
-    for _ in range(sweeps):
-        for i in range(A.shape[1]):
-            a = A[:, i]
-            c = z_nom + C.rmatvec(A, nu) - a * nu[:, i : i + 1]
-            nu[:, i] = row_root(c, a, b[:, i], lb, ub)
-    return nu
-
-
-@torch.no_grad()
 def find_active_set(z_nom, A, b, lb, ub, tol):
-    """Active set ``(rows, free, at_upper, ν)`` and a certified mask, `N`.
-
-    One row: the breakpoint root. Several rows: rounds of coordinate sweeps,
-    each followed by primal-dual active-set steps, until every element is
-    certified or the rounds run out.
-    """
-    N, r, _ = A.shape
-    if r == 1:
-        nu = row_root(z_nom, A[:, 0], b[:, 0], lb, ub).unsqueeze(-1)
-        rows, free, at_upper = C.sets_from_dual(z_nom, A, b, lb, ub, nu)
-        z, nu_cf, ok = C.closed_form(z_nom, A, b, lb, ub, rows, free, at_upper, nu)
-        good = C.certify(z, nu_cf, ok, z_nom, A, b, lb, ub, tol)
-        return (rows, free, at_upper, nu), good
-    nu = A.new_zeros(N, r)
-    best = list(C.sets_from_dual(z_nom, A, b, lb, ub, nu) + (nu,))
-    good = torch.zeros(N, dtype=torch.bool, device=A.device)
-    pend = torch.arange(N, device=A.device)  # uncertified elements still iterated
-    for _ in range(_MAX_ROUNDS):
-        p = (z_nom[pend], A[pend], b[pend], lb[pend], ub[pend])
-        nu_p = _coordinate_sweeps(*p, nu[pend], _SWEEPS_PER_ROUND)
-        nu[pend] = nu_p
-        cand = nu_p
-        done = torch.zeros(pend.numel(), dtype=torch.bool, device=A.device)
-        for _ in range(_PDAS_STEPS):
-            sets = C.sets_from_dual(*p, cand)
-            z, nu_cf, ok = C.closed_form(*p, *sets, cand)
-            new = C.certify(z, nu_cf, ok, *p, tol[pend]) & ~done
-            if bool(new.any()):
-                for k, v in enumerate((*sets, cand)):
-                    best[k][pend[new]] = v[new]
-                done |= new
-            cand = torch.where(ok.unsqueeze(-1), nu_cf, cand)
-        good[pend[done]] = True
-        pend = pend[~done]
-        if not pend.numel():
-            break
-    return tuple(best), good
+    """One row's active set ``(rows, free, at_upper, ν)`` (the breakpoint
+    root) and a certified mask, `N`."""
+    nu = row_root(z_nom, A[:, 0], b[:, 0], lb, ub).unsqueeze(-1)
+    rows, free, at_upper = C.sets_from_dual(z_nom, A, b, lb, ub, nu)
+    z, nu_cf, ok = C.closed_form(z_nom, A, b, lb, ub, rows, free, at_upper, nu)
+    good = C.certify(z, nu_cf, ok, z_nom, A, b, lb, ub, tol)
+    return (rows, free, at_upper, nu), good
 
 
 def solve_plain(z_nom, A, b, lb, ub, tol):
-    """Exact solution of feasible problems, differentiable; ``(z, certified)``."""
+    """Exact solution of feasible problems, differentiable; ``(z, certified)``.
+
+    ``tol`` `N` is the certificate's KKT tolerance (``KKT_TOL`` x scale).
+    """
+    if A.shape[1] > 1:
+        scale = tol / C.KKT_TOL
+        z, _, good, _ = many_rows.solve_hard(z_nom, A, b, lb, ub, scale)
+        return z, good
     (rows, free, at_upper, nu), good = find_active_set(
         z_nom.detach(), A.detach(), b.detach(), lb.detach(), ub.detach(), tol
     )
@@ -113,11 +77,12 @@ def solve_exact(u_nom, A, b, lb, ub, *, rho: float, fallback=None) -> C.FlatResu
 
     Feasibility: one row in closed form (``max_box aᵀu ≥ b``); several rows
     from the hard solve's certificate, else a Farkas certificate read off the
-    relaxed solution. Infeasible elements get the relaxed solution. Elements
-    the dual method cannot certify, and infeasible ones with several rows, go
-    to ``fallback(u_nom, A, b, lb, ub, rho=rho) -> FlatResult`` (checked qpth,
-    passed in by :mod:`torchcbf.qp.solve`, which holds the policy) and are
-    marked in the result's ``fallback``; without one they stay uncertified.
+    relaxed solution (:func:`~torchcbf.qp.many_rows.solve_many_rows`).
+    Infeasible elements get the relaxed solution. Elements neither certificate
+    settles go to ``fallback(u_nom, A, b, lb, ub, rho=rho) -> FlatResult``
+    (checked qpth, passed in by :mod:`torchcbf.qp.solve`, which holds the
+    policy) and are marked in the result's ``fallback``; without one they stay
+    uncertified.
     """
     N, r, s = A.shape
     tol = C.KKT_TOL * C.problem_scale(u_nom, A, b, lb, ub)
@@ -148,20 +113,14 @@ def solve_exact(u_nom, A, b, lb, ub, *, rho: float, fallback=None) -> C.FlatResu
         feasible = ~row_infeasible
         stats["n_infeasible"] = int(row_infeasible.sum())
     else:
-        # several rows: a certified hard solve proves feasibility; the rest
-        # (infeasible or uncertified) are decided and solved by checked qpth
-        hard = torch.nonzero(~row_infeasible).squeeze(-1)
-        rest = row_infeasible.clone()
-        if hard.numel():
-            i = (hard,)
-            z, good = solve_plain(u_nom[i], A[i], b[i], lb[i], ub[i], tol[i])
-            u = u.index_put(i, z)
-            rest[hard[~good]] = True
-            stats["n_uncertified"] = int((~good).sum())
-        idx = torch.nonzero(rest).squeeze(-1)
-        if idx.numel() and fallback is None:
-            reliable[idx] = False
-        elif idx.numel():
+        # several rows: the active-set solver proves feasibility (certified
+        # hard solution) or infeasibility (Farkas certificate, certified
+        # relaxed solution); the rest goes to the fallback (checked qpth)
+        sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=rho)
+        u, feasible, reliable = sol.u, sol.feasible.clone(), sol.certified.clone()
+        idx = torch.nonzero(~sol.certified).squeeze(-1)
+        stats["n_uncertified"] = int(idx.numel())
+        if idx.numel() and fallback is not None:
             i = (idx,)
             sub = fallback(u_nom[i], A[i], b[i], lb[i], ub[i], rho=rho)
             u = u.index_put(i, sub.u)

@@ -29,7 +29,9 @@ from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.qpth_backend import solve_qpth
 
 BACKENDS = ("auto", "exact", "qpth")
-EXACT_MAX_ROWS = 3  # "auto" uses the exact solver up to this many rows
+# "auto" uses the exact solver up to this many rows (the active-set solver of
+# qp/many_rows.py is tested against Clarabel up to 64 rows), else qpth
+EXACT_MAX_ROWS = 64
 _F64 = torch.float64
 
 
@@ -212,10 +214,10 @@ def solve_cbf_qp(
         A: `... x r x s` rows of ``A u ≥ b``.
         b: `... x r`.
         u_min, u_max: floats, `s` or `... x s` tensors (finite).
-        backend: ``"exact"`` (dual breakpoint / active-set solver, exact and
-            fast for few rows; uncertified elements go to qpth), ``"qpth"``
-            (interior point, KKT-checked), or ``"auto"`` (exact for
-            ``r ≤ 3``, else qpth).
+        backend: ``"exact"`` (one-row breakpoint root, else a dual active-set
+            method; exact, certified per element; uncertified elements go
+            to qpth), ``"qpth"`` (interior point, KKT-checked), or ``"auto"``
+            (exact for ``r ≤ EXACT_MAX_ROWS`` = 64, else qpth).
         slack_penalty: ``ρ > 0`` of the relaxed problem.
 
     Returns:

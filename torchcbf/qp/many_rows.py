@@ -1,0 +1,475 @@
+"""Exact QP for many rows and a box: a dual active-set method in fixed shapes.
+
+Problem (per element): ``min ½‖z − z_nom‖²  s.t.  A z ≥ b,  lb ≤ z ≤ ub`` with
+``A`` `r x n`. The ``m = r + 2n`` constraints (rows, lower and upper bounds)
+are handled alike, as ``n_kᵀz ≥ c_k``. The method is Goldfarb and Idnani's
+dual active-set method for the identity Hessian: start at the clipped nominal
+(the violated bounds in the working set), then add the most violated constraint,
+dropping working constraints whose multiplier would turn negative, until none
+is violated. Every working set is linearly independent, so at most ``n`` of
+them sit in ``n`` slots; the inverse of their Gram matrix is kept by rank-one
+updates (no factorisation in the loop), and a fixed number of iterations with
+masks (no data-dependent Python branch) keeps it traceable by ``torch.compile``
+and ``torch.export``.
+
+The relaxed problem ``min ½‖z − z_nom‖² + ½ρ‖σ‖²  s.t.  A z ≥ b − σ`` is the
+same method on ``(z, √ρ σ)``: its rows gain a unit slack direction of their own,
+which adds ``q = 1/ρ`` to their Gram diagonal and makes them always independent
+(so its working set can exceed ``n``: it gets ``n + r`` slots; with a large
+``ρ`` many rows end up violated by a hair at once).
+
+The answer is then recomputed by the closed form on the final working set
+(a small solve, the only step autograd sees), and certified by its KKT
+residual. Infeasibility is proven by a Farkas certificate read off the relaxed
+solution, feasibility by a certified hard solution.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from torchcbf.qp import _common as C
+
+# Selection threshold: a constraint whose normalised violation is below
+# ``-SELECT_TOL * scale`` enters; far under the certificate's KKT_TOL, so a
+# finished element certifies.
+SELECT_TOL = 1e-12
+# A normal whose part orthogonal to the working set has squared norm below
+# ``INDEP_TOL`` of its own is taken as dependent (GI's ``z = 0`` case).
+INDEP_TOL = 1e-10
+# Dual direction entries below this fraction of the largest count as zero in
+# the ratio test (rounding noise must not block an infeasibility verdict).
+RATIO_TOL = 1e-11
+# Reciprocal condition estimate of the final Gram matrix below which the
+# closed form is refused (``ok`` False).
+COND_TOL = 1e-13
+# Iterations between two exact recomputations of the working set's inverse
+# Gram matrix (see :func:`_refresh`).
+REFRESH_EVERY = 4
+
+
+def default_iterations(n: int, r: int) -> int:
+    """Iteration cap of the active-set loop for ``n`` unknowns and ``r`` rows.
+
+    Each iteration adds or drops one constraint; a solution has at most ``n``
+    working constraints, and in practice few drops (measured on the random
+    families of tests/qp/test_many_rows.py: at most ``n + 8`` iterations for
+    ``n = 7, r = 42``). The cap leaves room for the drops of harder cases.
+    """
+    return 3 * n + 12 + min(r, 4 * n)
+
+
+class _Constraints(NamedTuple):
+    """All constraints ``n_kᵀz ≥ c_k`` of a flat batch: ``normals`` `N x m x n`
+    (rows, then ``e_j``, then ``−e_j``), ``rhs`` `N x m`, ``inv_norms`` `N x r`
+    (1 for a zero row), the problem's ``A``, ``b``, ``lb``, ``ub`` and ``q``
+    (``1/ρ`` on the rows of the relaxed problem, else 0)."""
+
+    normals: torch.Tensor
+    rhs: torch.Tensor
+    inv_norms: torch.Tensor
+    A: torch.Tensor
+    b: torch.Tensor
+    lb: torch.Tensor
+    ub: torch.Tensor
+    q: float
+
+
+class _State(NamedTuple):
+    """The active-set loop's state (``K`` slots).
+
+    ``z`` `N x n`; ``idx`` `N x K` constraint of each slot, ``act`` `N x K`
+    bool, ``lam`` `N x K` multipliers, ``H`` `N x K x K` inverse Gram matrix of
+    the working set (zero outside it), ``W`` `N x n x K` working normals;
+    ``p`` `N` the constraint being added, ``lam_p`` its multiplier so far,
+    ``has_p``; ``done``, ``infeasible``, ``overflow`` (no free slot) `N` bool.
+    """
+
+    z: torch.Tensor
+    idx: torch.Tensor
+    act: torch.Tensor
+    lam: torch.Tensor
+    H: torch.Tensor
+    W: torch.Tensor
+    p: torch.Tensor
+    lam_p: torch.Tensor
+    has_p: torch.Tensor
+    done: torch.Tensor
+    infeasible: torch.Tensor
+    overflow: torch.Tensor
+
+
+def _constraints(A, b, lb, ub, q_rows: float) -> _Constraints:
+    """Rows, lower and upper bounds as one list of constraints."""
+    N, r, n = A.shape
+    eye = torch.eye(n, dtype=A.dtype, device=A.device).expand(N, n, n)
+    normals = torch.cat([A, eye, -eye], 1)
+    rhs = torch.cat([b, lb, -ub], 1)
+    row_norm = A.detach().norm(dim=-1)
+    inv = torch.where(row_norm > 0, 1.0 / torch.where(row_norm > 0, row_norm, 1.0), 1.0)
+    return _Constraints(normals, rhs, inv, A, b, lb, ub, float(q_rows))
+
+
+def _q_of(cons: _Constraints, k: torch.Tensor) -> torch.Tensor | float:
+    """The self term ``q`` of constraints ``k`` (0 for bounds)."""
+    if cons.q == 0.0:
+        return 0.0
+    return (k < cons.b.shape[-1]).to(cons.rhs.dtype) * cons.q
+
+
+def _initial_state(z_nom, lb, ub, r: int, K: int) -> _State:
+    """The clipped nominal: slot ``j < n`` holds coordinate ``j``'s violated
+    bound (multiplier its distance to the nominal), the others are empty."""
+    N, n = z_nom.shape
+    low, high = z_nom < lb, z_nom > ub
+    j = torch.arange(n, device=z_nom.device)
+    idx_box = torch.where(high, r + n + j, r + j)
+    lam_box = torch.where(high, z_nom - ub, lb - z_nom).clamp(min=0.0)
+    act_box = low | high
+    pad = K - n
+    idx = torch.cat([idx_box, idx_box.new_zeros(N, pad)], 1)
+    act = torch.cat([act_box, act_box.new_zeros(N, pad)], 1)
+    lam = torch.cat([lam_box * act_box, lam_box.new_zeros(N, pad)], 1)
+    af = act.to(z_nom.dtype)
+    H = torch.diag_embed(af)  # unit normals: the Gram matrix is the identity
+    sign = torch.where(high, -1.0, 1.0).to(z_nom.dtype)
+    W = torch.diag_embed(sign * act_box)
+    W = torch.cat([W, W.new_zeros(N, n, pad)], 2)
+    z = C.clip(z_nom, lb, ub)
+    zeros_b = torch.zeros(N, dtype=torch.bool, device=z.device)
+    return _State(
+        z,
+        idx,
+        act,
+        lam,
+        H,
+        W,
+        idx.new_zeros(N),
+        z.new_zeros(N),
+        zeros_b,
+        zeros_b,
+        zeros_b,
+        zeros_b,
+    )
+
+
+def _pick(cons: _Constraints, st: _State, tol):
+    """The constraint to add: the pending one, else the most violated one
+    (normalised); elements with none violated are done."""
+    N, m = cons.rhs.shape
+    in_w = torch.zeros(N, m, dtype=st.z.dtype, device=st.z.device)
+    in_w = in_w.scatter_add(1, st.idx, st.act.to(st.z.dtype)) > 0
+    z = st.z
+    rows = (C.matvec(cons.A, z) - cons.b) * cons.inv_norms
+    viol = torch.cat([rows, z - cons.lb, cons.ub - z], 1)
+    score = torch.where(in_w, torch.full_like(viol, torch.inf), viol)
+    best, p_new = score.min(-1)
+    start = ~st.has_p & ~st.done & (best < -tol)
+    done = st.done | (~st.has_p & ~start)
+    p = torch.where(st.has_p, st.p, p_new)
+    return p, st.has_p | start, done
+
+
+def _directions(cons: _Constraints, st: _State, p):
+    """GI's primal direction ``d`` (part of ``n_p`` orthogonal to the working
+    set), dual direction ``r`` and ``δ = d·n_p + q_p``, plus ``n_p``, ``c_p``."""
+    n = st.z.shape[-1]
+    n_p = cons.normals.gather(1, p.view(-1, 1, 1).expand(-1, 1, n)).squeeze(1)
+    c_p = cons.rhs.gather(1, p.view(-1, 1)).squeeze(1)
+    q_p = _q_of(cons, p)
+    w = (st.W * n_p.unsqueeze(-1)).sum(-2)  # Wᵀ n_p, N x K
+    r = (st.H @ w.unsqueeze(-1)).squeeze(-1)
+    d = n_p - (st.W @ r.unsqueeze(-1)).squeeze(-1)
+    delta = (d * n_p).sum(-1) + q_p
+    return n_p, c_p, q_p, r, d, delta
+
+
+def _step(cons: _Constraints, st: _State, tol) -> _State:
+    """One GI iteration: a step towards meeting constraint ``p``, ending in
+    adding it (full step) or dropping a working constraint (partial step)."""
+    p, has_p, done = _pick(cons, st, tol)
+    live = has_p & ~done
+    n_p, c_p, q_p, r, d, delta = _directions(cons, st, p)
+    viol_p = (n_p * st.z).sum(-1) + q_p * st.lam_p - c_p
+    indep = delta > INDEP_TOL * ((n_p * n_p).sum(-1) + q_p)
+    inf = torch.full_like(delta, torch.inf)
+    t2 = torch.where(indep, -viol_p / torch.where(indep, delta, 1.0), inf)
+    big = r.abs().amax(-1, keepdim=True)
+    pos = st.act & (r > RATIO_TOL * big)
+    ratio = torch.where(pos, st.lam / torch.where(pos, r, 1.0), torch.inf)
+    t1, l = ratio.min(-1)
+    infeasible = live & ~indep & ~pos.any(-1)
+    move = live & ~infeasible
+    t = torch.where(move, torch.minimum(t1, t2).clamp(min=0.0), 0.0)
+    z = st.z + (t * indep).unsqueeze(-1) * d
+    lam = torch.where(st.act, st.lam - t.unsqueeze(-1) * r, st.lam)
+    lam_p = st.lam_p + t
+    add = move & (t2 <= t1)
+    drop = move & ~add
+    st = st._replace(z=z, lam=lam, lam_p=lam_p, p=p, has_p=has_p, done=done)
+    st = _add(st, add, n_p, r, delta)
+    st = _drop(st, drop, l)
+    return st._replace(done=st.done | infeasible, infeasible=st.infeasible | infeasible)
+
+
+def _add(st: _State, add, n_p, r, delta) -> _State:
+    """Constraint ``p`` enters the first free slot (inverse Gram matrix by the
+    bordering formula ``H + (r − e_j)(r − e_j)ᵀ/δ``)."""
+    free = ~st.act
+    has_free = free.any(-1)
+    j = free.to(torch.int8).argmax(-1)
+    overflow = add & ~has_free
+    add = add & has_free
+    e = torch.nn.functional.one_hot(j, st.act.shape[-1]).to(torch.bool) & add[:, None]
+    ef = e.to(st.z.dtype)
+    v = r - ef
+    scale = torch.where(add, 1.0 / torch.where(add, delta, 1.0), 0.0)
+    H = st.H + scale[:, None, None] * v.unsqueeze(-1) * v.unsqueeze(-2)
+    return st._replace(
+        idx=torch.where(e, st.p.unsqueeze(-1), st.idx),
+        act=st.act | e,
+        lam=torch.where(e, st.lam_p.unsqueeze(-1), st.lam),
+        H=H,
+        W=torch.where(e.unsqueeze(-2), n_p.unsqueeze(-1), st.W),
+        lam_p=torch.where(add, 0.0, st.lam_p),
+        has_p=st.has_p & ~add & ~overflow,
+        done=st.done | overflow,
+        overflow=st.overflow | overflow,
+    )
+
+
+def _drop(st: _State, drop, l) -> _State:
+    """Working constraint ``l`` leaves (``H − h hᵀ/h_l``, ``h`` its column)."""
+    K = st.act.shape[-1]
+    e = torch.nn.functional.one_hot(l, K).to(torch.bool) & drop[:, None]
+    ef = e.to(st.z.dtype)
+    h = (st.H * ef.unsqueeze(-2)).sum(-1)
+    hl = (h * ef).sum(-1)
+    scale = torch.where(drop, 1.0 / torch.where(drop, hl, 1.0), 0.0)
+    H = st.H - scale[:, None, None] * h.unsqueeze(-1) * h.unsqueeze(-2)
+    keep = (~e).to(st.z.dtype)
+    H = H * keep.unsqueeze(-1) * keep.unsqueeze(-2)
+    return st._replace(
+        act=st.act & ~e,
+        lam=torch.where(e, 0.0, st.lam),
+        H=H,
+        W=st.W * keep.unsqueeze(-2),
+    )
+
+
+@torch.no_grad()
+def active_set(z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol):
+    """Run the active-set loop; the final :class:`_State` (no gradient).
+
+    ``q_rows`` 0 for the hard problem, ``1/ρ`` for the relaxed one; ``slots``
+    defaults to ``n`` (hard) or ``n + r`` (relaxed), enough for any answer;
+    ``iters`` to :func:`default_iterations`. ``tol`` `N` is the selection
+    threshold. Outside ``torch.compile`` the loop stops once every element is
+    done (one host read per iteration).
+    """
+    N, r, n = A.shape
+    if slots is None:
+        slots = n if q_rows == 0.0 else n + r
+    if iters is None:
+        iters = default_iterations(n, r) + (slots - n)
+    cons = _constraints(A, b, lb, ub, q_rows)
+    st = _initial_state(z_nom, lb, ub, r, slots)
+    eager = not torch.compiler.is_compiling()
+    for k in range(iters):
+        st = _step(cons, st, tol)
+        if (k + 1) % REFRESH_EVERY == 0:
+            st = _refresh(cons, st, z_nom)
+        if eager and bool(st.done.all()):
+            break
+    return st, cons
+
+
+def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
+    """Recompute ``H``, ``λ`` and ``z`` from the working set (a Cholesky
+    factorisation): the rank-one updates lose accuracy on ill-conditioned
+    working sets (nearly parallel rows; the relaxed problem's ``q = 1/ρ``),
+    by up to the condition number per drop. Elements whose Gram matrix is not
+    numerically positive definite keep their state (and fail the final
+    certificate if it was wrong)."""
+    n, K = st.W.shape[-2:]
+    af = st.act.to(st.z.dtype)
+    q_w = _q_of(cons, st.idx) * af
+    M = st.W.transpose(-1, -2) @ st.W + torch.diag_embed(q_w + (1.0 - af))
+    L, info = torch.linalg.cholesky_ex(M)
+    ok = info == 0
+    H = torch.cholesky_inverse(L) * af.unsqueeze(-1) * af.unsqueeze(-2)
+    # the point of the working set plus the pending constraint's share so far
+    n_p = cons.normals.gather(1, st.p.view(-1, 1, 1).expand(-1, 1, n)).squeeze(1)
+    base = z_nom + (st.lam_p * st.has_p).unsqueeze(-1) * n_p
+    c_w = cons.rhs.gather(1, st.idx) * af
+    lam = (H @ (c_w - (st.W * base.unsqueeze(-1)).sum(-2)).unsqueeze(-1)).squeeze(-1)
+    z = base + (st.W @ lam.unsqueeze(-1)).squeeze(-1)
+    keep = ~ok | st.done
+    return st._replace(
+        z=torch.where(keep.unsqueeze(-1), st.z, z),
+        lam=torch.where(keep.unsqueeze(-1), st.lam, lam),
+        H=torch.where(keep[:, None, None], st.H, H),
+    )
+
+
+def closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
+    """Solution and row multipliers on a working set, differentiably.
+
+    ``λ = M⁻¹ (c_W − N_Wᵀ z_nom)`` with ``M = N_WᵀN_W + q I_rows`` and
+    ``z = z_nom + N_W λ`` (the projection onto the working constraints), clipped
+    to the box (a hair outside by rounding; ``where`` keeps the gradient).
+    Elements whose ``M`` is singular get the identity (``ok`` False), so that no
+    NaN enters the graph.
+
+    Returns:
+        ``(z `N x n`, ν `N x r` row multipliers, ok `N` bool)``.
+    """
+    N, r, n = A.shape
+    cons = _constraints(A, b, lb, ub, q_rows)
+    K = idx.shape[-1]
+    Wt = cons.normals.gather(1, idx.unsqueeze(-1).expand(N, K, n))  # N x K x n
+    af = act.to(A.dtype)
+    Wt = Wt * af.unsqueeze(-1)
+    c_w = cons.rhs.gather(1, idx) * af
+    q_w = _q_of(cons, idx) * af
+    M = Wt @ Wt.transpose(-1, -2) + torch.diag_embed(q_w + (1.0 - af))
+    with torch.no_grad():
+        L, info = torch.linalg.cholesky_ex(M)
+        dg = L.diagonal(dim1=-2, dim2=-1) ** 2
+        ok = (info == 0) & (dg.amin(-1) > COND_TOL * dg.amax(-1))
+    eye = torch.eye(K, dtype=A.dtype, device=A.device)
+    M = torch.where(ok[:, None, None], M, eye)
+    rhs = c_w - C.matvec(Wt, z_nom) * af
+    lam = torch.linalg.solve(M, rhs)
+    z = z_nom + C.rmatvec(Wt, lam)
+    z = torch.where(z > ub, ub, torch.where(z < lb, lb, z))
+    rows = act & (idx < r)
+    nu = torch.zeros(N, r + 1, dtype=A.dtype, device=A.device)
+    nu = nu.scatter_add(1, torch.where(rows, idx, r), lam * rows)
+    return z, nu[:, :r], ok
+
+
+class ManyRowSolution(NamedTuple):
+    """Result of :func:`solve_many_rows` on a flat batch of ``N`` problems.
+
+    Attributes:
+        u: `N x s` minimiser (of the relaxed problem where infeasible).
+        feasible: `N` bool; False only where a Farkas certificate (or a row
+            the box cannot meet) proves the problem infeasible.
+        slack: `N` largest row slack ``maxᵢ σᵢ`` (0 where feasible).
+        certified: `N` bool, the answer's KKT residual is within tolerance
+            (hard problem where feasible, relaxed one where infeasible) and
+            the verdict is proven.
+        nu: `N x r` row multipliers (of the relaxed problem where infeasible).
+
+    Example:
+        Two rows ``u_0 ≥ 1`` and ``u_0 + u_1 ≥ 2.5`` in ``|u_i| ≤ 2``:
+
+        >>> import torch
+        >>> from torchcbf.qp.many_rows import solve_many_rows
+        >>> A = torch.tensor([[[1.0, 0.0], [1.0, 1.0]]], dtype=torch.float64)
+        >>> b = torch.tensor([[1.0, 2.5]], dtype=torch.float64)
+        >>> u_nom = torch.zeros(1, 2, dtype=torch.float64)
+        >>> lb, ub = -2 * torch.ones(1, 2, dtype=torch.float64), 2 * torch.ones(1, 2, dtype=torch.float64)
+        >>> sol = solve_many_rows(u_nom, A, b, lb, ub, rho=1e6)
+        >>> sol.u.tolist(), sol.feasible.tolist(), sol.certified.tolist()
+        ([[1.25, 1.25]], [True], [True])
+    """
+
+    u: torch.Tensor
+    feasible: torch.Tensor
+    slack: torch.Tensor
+    certified: torch.Tensor
+    nu: torch.Tensor
+
+
+def solve_hard(z_nom, A, b, lb, ub, scale, iters=None):
+    """The hard problem: ``(z, ν, certified, infeasible_seen)``, `N` masks.
+
+    ``z`` is differentiable (closed form on the working set found with no
+    gradient); ``infeasible_seen`` is the loop's own verdict (a dual ray),
+    which the caller confirms with a Farkas certificate.
+    """
+    st, _ = active_set(
+        z_nom.detach(),
+        A.detach(),
+        b.detach(),
+        lb.detach(),
+        ub.detach(),
+        iters=iters,
+        tol=SELECT_TOL * scale,
+    )
+    z, nu, ok = closed_form(z_nom, A, b, lb, ub, st.idx, st.act)
+    finished = st.done & ~st.infeasible & ~st.overflow
+    good = finished & C.certify(z, nu, ok, z_nom, A, b, lb, ub, C.KKT_TOL * scale)
+    return z, nu, good, st.infeasible
+
+
+def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None):
+    """The relaxed problem: ``(u, ν, σ, certified)`` with ``σ = ν/ρ``.
+
+    Its KKT conditions are those of the hard problem with ``b − σ`` for ``b``
+    (``σ`` fixed), which is how it is certified.
+    """
+    q = 1.0 / rho
+    st, _ = active_set(
+        u_nom.detach(),
+        A.detach(),
+        b.detach(),
+        lb.detach(),
+        ub.detach(),
+        q_rows=q,
+        iters=iters,
+        tol=SELECT_TOL * scale,
+    )
+    u, nu, ok = closed_form(u_nom, A, b, lb, ub, st.idx, st.act, q)
+    sigma = nu * q
+    finished = st.done & ~st.overflow
+    b_eff = b.detach() - sigma.detach()
+    good = finished & C.certify(u, nu, ok, u_nom, A, b_eff, lb, ub, C.KKT_TOL * scale)
+    return u, nu, sigma, good
+
+
+def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
+    """Exact QP (hard, or relaxed where infeasible) on a flat batch, any ``r``.
+
+    ``u_nom``, ``lb``, ``ub`` `N x s`, ``A`` `N x r x s`, ``b`` `N x r`, float64.
+    Differentiable through the closed form on the active set. Under
+    ``torch.compile`` / ``torch.export`` every element runs both problems in
+    fixed shapes; eagerly the relaxed one runs only where the hard one is not
+    certified. Feasibility: a certified hard solution proves it; a Farkas
+    certificate read off the relaxed solution (``σ``), or a row the box cannot
+    meet, proves infeasibility. Elements with neither are ``certified=False``
+    (the caller's fallback decides them).
+
+    Returns:
+        :class:`ManyRowSolution`.
+    """
+    with torch.no_grad():
+        scale = C.problem_scale(u_nom, A, b, lb, ub)
+        feas_tol = C.FEAS_TOL * scale
+        row_bad = ((b - C.box_max(A, lb, ub)) > feas_tol.unsqueeze(-1)).any(-1)
+    z, nu, good, seen = solve_hard(u_nom, A, b, lb, ub, scale, iters)
+    good = good & ~row_bad
+    if torch.compiler.is_compiling():
+        ur, nur, sigma, good_r = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, iters)
+    else:
+        # eagerly, only the uncertified elements (few) need the relaxed problem
+        rest = torch.nonzero(~good).squeeze(-1)
+        i = (rest,)
+        sub = solve_relaxed(u_nom[i], A[i], b[i], lb[i], ub[i], rho, scale[i], iters)
+        ur = z.index_put(i, sub[0])
+        nur = nu.index_put(i, sub[1])
+        sigma = torch.zeros_like(nu).index_put(i, sub[2])
+        good_r = torch.zeros_like(good).index_put(i, sub[3])
+    with torch.no_grad():
+        margin = C.farkas_margin(sigma.detach(), A.detach(), b, lb, ub)
+        proven = ~good & good_r & (row_bad | (margin > feas_tol))
+        feasible = ~proven & ~(~good & seen)
+    u = torch.where(feasible.unsqueeze(-1), z, ur)
+    nu = torch.where(feasible.unsqueeze(-1), nu, nur)
+    slack = torch.where(feasible, 0.0, sigma.amax(-1)).to(u.dtype)
+    certified = good | proven
+    return ManyRowSolution(u, feasible, slack, certified, nu)
