@@ -246,8 +246,10 @@ def _torque_limits(model: mujoco.MjModel) -> np.ndarray:
         if model.actuator_forcelimited[a]:
             lo, hi = model.actuator_forcerange[a]
             limits[dof] = min(limits[dof], abs(lo), abs(hi))
+    # joint-side actuator force ranges (MuJoCo >= 3.0)
+    joint_limited = getattr(model, "jnt_actfrclimited", np.zeros(model.njnt))
     for j in range(model.njnt):
-        if getattr(model, "jnt_actfrclimited", np.zeros(model.njnt))[j]:
+        if joint_limited[j]:
             lo, hi = model.jnt_actfrcrange[j]
             dof = int(model.jnt_dofadr[j])
             limits[dof] = min(limits[dof], abs(lo), abs(hi))
