@@ -41,6 +41,7 @@ _NAMES: dict[str, str] = {
     "method_from_name": "torchcbf.methods",
     "ClassK": "torchcbf.classk",
     "ConstraintMethod": "torchcbf.methods",
+    "Controller": "torchcbf.controller",
     "ConstraintRows": "torchcbf.rows",
     "Linear": "torchcbf.classk",
     "ExportedFilter": "torchcbf.fastpath",
@@ -61,6 +62,7 @@ _SUBMODULES = frozenset(
     {
         "barriers",
         "classk",
+        "controller",
         "dynamics",
         "errors",
         "experiments",

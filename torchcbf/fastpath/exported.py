@@ -27,27 +27,34 @@ from torchcbf.fastpath.compiled import tracing_autograd
 from torchcbf.info import FilterStep, step_info
 from torchcbf.rows import ConstraintRows, RowChecks, RowDiagnostics
 
-__all__ = ["ExportedFilter", "export_filter", "fingerprint"]
+__all__ = [
+    "ExportedController",
+    "ExportedFilter",
+    "export_controller",
+    "export_filter",
+    "fingerprint",
+]
 
 _RERUN = 1  # flag bit: non-finite input or QP check, or an ε check failed
 _REPORT = 2  # flag bit: some element infeasible, uncertified or with a repaired row
 
 
 class _Step(nn.Module):
-    """The filter's step (:meth:`SafetyFilter.step
-    <torchcbf.SafetyFilter.step>`) as flat tensors, its checks folded into
-    ``stats`` = ``[flag, infeasible, uncertified, repaired, largest slack]``
-    (float64; the middle three are counts of elements)."""
+    """The step of ``owner`` (:meth:`SafetyFilter.step
+    <torchcbf.SafetyFilter.step>`, or :meth:`Controller.step
+    <torchcbf.Controller.step>` with its nominal) as flat tensors, its checks
+    folded into ``stats`` = ``[flag, infeasible, uncertified, repaired, largest
+    slack]`` (float64; the middle three are counts of elements)."""
 
-    def __init__(self, filt, box, info: bool) -> None:
+    def __init__(self, owner, box, info: bool) -> None:
         super().__init__()
-        self.filt = filt
+        self.owner = owner
         self.box = box
         self.info = info
 
-    def forward(self, x: torch.Tensor, u_nom: torch.Tensor):
-        step = self.filt.step(x, u_nom, self.box)
-        finite = torch.isfinite(x).all() & torch.isfinite(u_nom).all()
+    def forward(self, *args: torch.Tensor):
+        step = self.owner.step(*args, box=self.box)
+        finite = torch.stack([torch.isfinite(a).all() for a in args]).all()
         rerun = ~(finite & torch.isfinite(step.check).all())
         if step.rows.checks.gamma_violated is not None:
             rerun = rerun | step.rows.checks.gamma_violated.any()
@@ -98,21 +105,23 @@ def _tensors(module: nn.Module) -> list:
     return out
 
 
-def fingerprint(filt) -> str:
-    """SHA-256 of what an exported step bakes in from ``filt``: its classes,
-    backend, slack penalty, and every parameter and buffer (name, dtype,
-    shape, values). Tensors that are neither (e.g. captured by a barrier's
-    closure) are not covered."""
+def fingerprint(filt, owner: nn.Module | None = None) -> str:
+    """SHA-256 of what an exported step bakes in: ``filt``'s backend and slack
+    penalty, and the classes and every parameter and buffer (name, dtype,
+    shape, values) of ``owner`` (the exported module: ``filt`` itself, or the
+    controller holding it). Tensors that are neither (e.g. captured by a
+    barrier's closure, or a nominal's plain attributes) are not covered."""
+    owner = filt if owner is None else owner
     digest = hashlib.sha256()
     parts = [
         torch.__version__,
         filt.backend,
         repr(float(filt.slack_penalty)),
-        *(type(m).__qualname__ for m in filt.modules()),
+        *(type(m).__qualname__ for m in owner.modules()),
     ]
     for part in parts:
         digest.update(part.encode() + b"\0")
-    named = [*filt.named_parameters(), *filt.named_buffers()]
+    named = [*owner.named_parameters(), *owner.named_buffers()]
     for name, t in sorted(named, key=lambda item: item[0]):
         shape = tuple(t.shape)
         t = t.detach().cpu().contiguous().reshape(-1)
@@ -390,15 +399,27 @@ def export_filter(
     if chunk is not None:  # the library is built for one chunk
         x, u_nom = x[:chunk].contiguous(), u_nom[:chunk].contiguous()
     _, _, box = filt.bounds(u_nom.dtype, u_nom.shape[-1])
-    step = _Step(filt, box, bool(info))
-    configs = dict(inductor_configs or {})
-    configs["aot_inductor.metadata"] = {
-        **configs.get("aot_inductor.metadata", {}),
+    metadata = {
         "torchcbf_fingerprint": fingerprint(filt),
         "torchcbf_x_shape": _shape_text(full_x),
         "torchcbf_u_shape": _shape_text(full_u),
         "torchcbf_chunk": str(chunk or 0),
         "torchcbf_info": "1" if info else "0",
+    }
+    step = _Step(filt, box, bool(info))
+    runner, kept = _aot_package(
+        step, (x, u_nom), metadata, package_path, inductor_configs
+    )
+    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)
+
+
+def _aot_package(step, args, metadata, package_path, inductor_configs):
+    """``torch.export`` of ``step`` at ``args`` and AOTInductor: ``(runner,
+    kept path or None)``."""
+    configs = dict(inductor_configs or {})
+    configs["aot_inductor.metadata"] = {
+        **configs.get("aot_inductor.metadata", {}),
+        **metadata,
     }
     with torch.no_grad(), tracing_autograd(), warnings.catch_warnings():
         # torch's own deprecation notices from inside export / AOTInductor
@@ -408,7 +429,7 @@ def export_filter(
         warnings.filterwarnings(
             "ignore", message=".*torch.jit.*deprecated.*", category=DeprecationWarning
         )
-        program = torch.export.export(step, (x, u_nom), strict=True)
+        program = torch.export.export(step, tuple(args), strict=True)
         with contextlib.ExitStack() as scratch:
             if package_path is None:  # none kept: built in a temporary directory
                 tmp = scratch.enter_context(tempfile.TemporaryDirectory())
@@ -420,4 +441,162 @@ def export_filter(
             )
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
-    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)
+    return runner, kept
+
+
+class ExportedController:
+    """A :class:`~torchcbf.Controller` compiled ahead of time as one library:
+    the nominal, the shared kinematics pass, the GP mean and the filter, for
+    one shape of each input (float64, CPU). Built by
+    :meth:`Controller.export <torchcbf.Controller.export>`.
+
+    ``exported(x, *inputs)`` returns ``u`` (built with ``info=False``) or
+    ``(u, FilterInfo)``, equal to the controller's no-grad step. Inputs of
+    another shape, dtype or device raise, and so does a call after a parameter
+    or buffer of the controller changed; a call whose inputs or QP checks are
+    not finite, or whose ε check fails, is redone by the controller's eager
+    step, which raises the precise error.
+
+    Attributes:
+        controller: the controller it was exported from.
+        shapes: the shapes of ``(x, *inputs)`` it takes.
+        info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
+
+    Example:
+        >>> import torch
+        >>> import torchcbf as tc
+        >>> from torchcbf.systems import DoubleIntegrator
+        >>> h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)
+        >>> filt = tc.SafetyFilter(
+        ...     [tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))], u_min=-5.0, u_max=5.0)
+        >>> controller = tc.Controller(lambda x, p: 4.0 * (p - x[..., :1]), filt)
+        >>> x, p = torch.tensor([[0.5, 1.0]], dtype=torch.float64), torch.ones(1, 1, dtype=torch.float64)
+        >>> exported = controller.export(x, p)  # doctest: +SKIP
+        >>> exported(x, p).tolist()  # doctest: +SKIP
+        [[-2.0]]
+    """
+
+    def __init__(self, controller, shapes, runner, package_path=None, info=False):
+        self.controller = controller
+        self.shapes = tuple(tuple(s) for s in shapes)
+        self.info = bool(info)
+        self.package_path = package_path
+        self._run = runner.loader.run
+        self._tensors = _tensors(controller)
+
+    def _check_inputs(self, args) -> None:
+        if len(args) != len(self.shapes):
+            raise TypeError(
+                f"this exported controller takes {len(self.shapes)} tensors "
+                f"(x and {len(self.shapes) - 1} inputs), got {len(args)}"
+            )
+        for k, (value, shape) in enumerate(zip(args, self.shapes, strict=True)):
+            name = "x" if k == 0 else f"inputs[{k - 1}]"
+            check_tensor(value, name)
+            if tuple(value.shape) != shape:
+                raise ShapeError(
+                    f"this exported controller takes `{name}` of shape {shape}, "
+                    f"got {tuple(value.shape)}; export again for another shape"
+                )
+            _require_float64_cpu(value, name, "this exported controller")
+            if value.requires_grad and torch.is_grad_enabled():
+                raise ConfigurationError(
+                    f"`{name}` requires grad, but an exported controller keeps no "
+                    f"graph; call the controller for gradients"
+                )
+
+    def _fast_inputs_ok(self, args) -> bool:
+        grad = torch.is_grad_enabled()
+        return len(args) == len(self.shapes) and all(
+            type(a) is torch.Tensor
+            and a.shape == s
+            and a.dtype == torch.float64
+            and a.is_cpu
+            and not (grad and a.requires_grad)
+            for a, s in zip(args, self.shapes, strict=True)
+        )
+
+    def __call__(self, x: torch.Tensor, *inputs: torch.Tensor):
+        """The command (``info=False``) or ``(u, FilterInfo)`` at ``x``.
+
+        Raises:
+            ShapeError, TypeError: an input of another shape, dtype, device
+                or count than exported for.
+            ConfigurationError: gradients asked for, or the controller changed
+                since the export.
+            NonFiniteError: (from the controller) NaN/inf in an input.
+        """
+        args = (x, *inputs)
+        if not self._fast_inputs_ok(args):
+            self._check_inputs(args)  # raises, naming the argument
+        for store, name, t, version in self._tensors:
+            if store.get(name) is not t or t._version != version:
+                raise ConfigurationError(
+                    f"the controller's tensor `{name}` was modified or replaced "
+                    f"after export(); call export() again"
+                )
+        *out, stats = self._run(
+            [a if a.is_contiguous() else a.contiguous() for a in args]
+        )
+        code = int(stats[0])
+        if code & _RERUN:
+            with torch.no_grad():
+                u, info = self.controller.eager_forward(x, *inputs)
+            return (u, info) if self.info else u
+        filt = self.controller.filter
+        if not self.info:
+            if code & _REPORT:
+                n_infeasible, n_uncertified, n_repaired = stats[1:4].tolist()
+                filt.warn_about(
+                    n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0
+                )
+            return out[0]
+        info = step_info(_unflatten(out[0], out[1:]), "exported")
+        if code & _REPORT:
+            filt.report(info)
+        return out[0], info
+
+
+def export_controller(
+    controller, x, inputs, *, info=False, package_path=None, inductor_configs=None
+) -> ExportedController:
+    """Export and AOT-compile ``controller``'s no-grad step at the shapes of
+    ``x`` and ``inputs``; see :meth:`Controller.export
+    <torchcbf.Controller.export>`."""
+    filt = controller.filter
+    if not filt.step_compilable():
+        raise ConfigurationError(
+            "export() needs a filter of one constraint method with rows "
+            "(e.g. GPPHOCBF, HOCBF), the 'exact' or 'auto' backend and a finite "
+            "`slack_penalty`"
+        )
+    args = []
+    for k, value in enumerate((x, *inputs)):
+        name = "x" if k == 0 else f"inputs[{k - 1}]"
+        check_tensor(value, name)
+        _require_float64_cpu(value, name, "export()")
+        args.append(value.detach().contiguous())
+    if args[0].dim() < 2:
+        raise ShapeError(
+            f"expected `x` of shape (B, n) with a batch dimension, got "
+            f"{tuple(args[0].shape)}"
+        )
+    c = filt.constraint_modules[0]
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)  # only an example
+        u, _ = controller.eager_forward(*args)  # checks, validates the method
+        applies = c.hot_path_applies(args[0])
+    if not applies:
+        raise ConfigurationError(
+            f"the rows of {type(c).__name__} at `x` need a graph or validation; "
+            f"export() needs its no-grad step"
+        )
+    _, _, box = filt.bounds(u.dtype, u.shape[-1])
+    metadata = {
+        "torchcbf_fingerprint": fingerprint(filt, controller),
+        "torchcbf_shapes": ";".join(_shape_text(a.shape) for a in args),
+        "torchcbf_info": "1" if info else "0",
+    }
+    step = _Step(controller, box, bool(info))
+    runner, kept = _aot_package(step, args, metadata, package_path, inductor_configs)
+    return ExportedController(controller, [a.shape for a in args], runner, kept, info)

@@ -100,9 +100,13 @@ class GPPHOCBF(ConstraintMethod):
         """``∂γ/∂ψ ≥ 1`` per state, as tensors (raised by
         :meth:`raise_failed_checks` after the rows, so that a compiled graph
         can compute it too); nothing to check when built with
-        ``validate=False`` or when ε never increases."""
+        ``validate=False`` or, eagerly, when ε never increases."""
         # ∂γ/∂ψ = K ε r with r = d log ε/dψ; only r > 0 can reach 1
-        if not self.validate or self.epsilon.never_increases():
+        if not self.validate:
+            return RowChecks()
+        # never_increases() reads parameter values: a traced graph computes
+        # the check instead (its outputs are fixed, the values are not)
+        if not torch.compiler.is_compiling() and self.epsilon.never_increases():
             return RowChecks()
         with torch.no_grad():
             r = dlog_eps.detach()

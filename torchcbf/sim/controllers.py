@@ -121,9 +121,12 @@ class ComputedTorquePD:
 
     def acceleration(self, t, x: torch.Tensor) -> torch.Tensor:
         """Commanded acceleration ``q''_d - K_p e - K_d e' - δ̂(x)``: `(..., nq)`."""
+        return self.acceleration_to(x, *self.reference(t))
+
+    def acceleration_to(self, x, q_d, qd_d, qdd_d) -> torch.Tensor:
+        """:meth:`acceleration` for a reference given as tensors."""
         check_last_dim(x, 2 * self.nq, "x")
         q, qd = x[..., : self.nq], x[..., self.nq :]
-        q_d, qd_d, qdd_d = self.reference(t)
         kp, kd = self.kp.to(x), self.kd.to(x)
         a = qdd_d.to(x) - kp * (q - q_d.to(x)) - kd * (qd - qd_d.to(x))
         if self._delta_hat is not None:
@@ -136,6 +139,14 @@ class ComputedTorquePD:
             a = a - delta.to(x)
         return a
 
+    def torque(self, x, q_d, qd_d, qdd_d) -> torch.Tensor:
+        """The torque toward a reference given as tensors ``(q_d, q'_d, q''_d)``
+        (each broadcastable to `(..., nq)`): a pure function of its inputs,
+        which a :class:`~torchcbf.Controller` compiles with the filter."""
+        a = self.acceleration_to(x, q_d, qd_d, qdd_d)
+        M, bias = self._mass_matrix_and_bias(x)
+        return (M.to(x) @ a.unsqueeze(-1)).squeeze(-1) + bias.to(x)
+
     def __call__(self, t, x: torch.Tensor) -> torch.Tensor:
         """Torque ``u = M(q) a + C q' + G`` for states ``x`` `(..., 2 nq)`.
 
@@ -146,6 +157,4 @@ class ComputedTorquePD:
         Returns:
             `(..., nq)` joint torques.
         """
-        a = self.acceleration(t, x)
-        M, bias = self._mass_matrix_and_bias(x)
-        return (M.to(x) @ a.unsqueeze(-1)).squeeze(-1) + bias.to(x)
+        return self.torque(x, *self.reference(t))

@@ -85,6 +85,8 @@ def shared_terms(system, x: torch.Tensor):
     """The kinematics pass ``system`` already made at this very ``x``, to reuse
     instead of recomputing it; ``None`` when the system keeps none
     (:class:`SharedPassSystem`) or has none for ``x``."""
+    if torch.compiler.is_compiling():
+        return None  # a traced graph keeps no Python-side cache (tensor versions)
     if isinstance(system, SharedPassSystem):
         return system.cached_terms(x)
     return None
