@@ -96,6 +96,8 @@ class Panda(Manipulator):
         )
 
     def _check_model(self, model, mjcf) -> None:
+        # before the general checks: a file that is no 7-joint arm is named as
+        # such (the Panda's defaults, e.g. the sim's PANDA_Q0, assume 7 joints)
         if model.nv != self.nq:
             raise ModelError(
                 f"expected a model with {self.nq} joints at `mjcf_path` {str(mjcf)!r}, "
