@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from torchcbf.experiments.config import FrankaScenario  # noqa: E402
 from torchcbf.experiments.randomisation import Randomisation  # noqa: E402
+from torchcbf.experiments.reproduce import machine_info  # noqa: E402
 from torchcbf.robots import Panda  # noqa: E402
 from torchcbf.tuning import (  # noqa: E402
     NominalMLP,
@@ -75,6 +76,7 @@ def run(settings: dict, out: Path) -> dict:
         "eta_bar": float(gps[0][1]),
         "losses": [float(v) for v in losses],
         "evaluation": ev,
+        "versions_and_machine": machine_info(),
         "timings": {
             "gp_seconds": t1 - t0,
             "training_seconds": t2 - t1,

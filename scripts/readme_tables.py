@@ -37,8 +37,17 @@ BENCHMARK = Path("benchmarks/latest.json")
 TUNING = Path("results/tuning/tune.json")
 TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
 TORQUE_STUDY = Path("results/torque0.3/metrics.json")
+POLICY = Path("results/policy/policy.json")
 # every committed JSON a README table is rendered from
-SOURCES = (METRICS, EVALUATION, BENCHMARK, TUNING, TUNING_EVALUATION, TORQUE_STUDY)
+SOURCES = (
+    METRICS,
+    EVALUATION,
+    BENCHMARK,
+    TUNING,
+    TUNING_EVALUATION,
+    TORQUE_STUDY,
+    POLICY,
+)
 
 _BLOCK = re.compile(
     r"(<!-- begin: (?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- end: (?P=name) -->)",
@@ -239,6 +248,45 @@ def render_tuning(path: Path) -> str:
         f"{r['timings']['total_seconds'] / 60:.1f} min in all "
         f"({r['timings']['gp_seconds']:.0f} s for the GPs) on "
         f"{machine['cores']} cores of a {machine['cpu']}.",
+    ]
+    return "\n".join(lines)
+
+
+def render_policy(path: Path) -> str:
+    """The policy trained through the filter, in MuJoCo
+    (results/policy/policy.json, ``scripts/policy_study.py``)."""
+    r = json.loads(path.read_text())
+    ev, st = r["evaluation"], r["settings"]
+    lines = [
+        "| through the same filter | min distance margin (mm) | min h (m²) "
+        "| h < 0 steps | infeasible steps | diverged | tracking RMSE (rad) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, label in (
+        ("policy", "MLP policy"),
+        ("nominal", "computed-torque nominal"),
+    ):
+        m = ev[name]
+        lines.append(
+            f"| {label} | {m['min_distance_margin'] * 1e3:.1f} | {m['min_h']:.2e} "
+            f"| {m['violation_steps']} | {m['infeasible_steps']} | {m['diverged']} "
+            f"| {m['tracking_rmse']:.3f} |"
+        )
+    gap = ev["policy_vs_nominal_rmse"]
+    machine = r["versions_and_machine"]
+    lines += [
+        "",
+        f"{st['episodes']} MuJoCo episodes ({ev['steps']} steps at "
+        f"{ev['dt'] * 1e3:g} ms) on seeds not used in training; the policy's "
+        f"joint trajectory differs from the nominal's by {min(gap):.3f}–"
+        f"{max(gap):.3f} rad RMSE per episode. Training: {st['scenarios']} "
+        f"scenarios, {st['dagger'] + 1} passes of {st['iterations']} Adam steps "
+        f"with {st['dagger']} DAgger rounds between them ({r['labelled_states']} "
+        f"labelled states; imitation loss "
+        f"{r['losses'][0]:.3g} → {r['losses'][-1]:.3g}); "
+        f"{r['timings']['total_seconds'] / 60:.0f} min in all on "
+        f"{machine['cores']} cores of a {machine['cpu']} (shared with other "
+        f"jobs during the run).",
     ]
     return "\n".join(lines)
 
@@ -488,6 +536,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "tuning": render_tuning(root / TUNING),
         "tuning-evaluation": render_evaluation(root / TUNING_EVALUATION),
         "torque-study": render_torque_study(root / TORQUE_STUDY),
+        "policy": render_policy(root / POLICY),
         "perf-panda": render_perf_panda(bench),
         "perf-qp": render_perf_qp(bench),
         "perf-closed-loop": render_perf_closed_loop(bench),
