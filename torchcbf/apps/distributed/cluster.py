@@ -20,7 +20,7 @@ def require_ray():
 
     Example:
         >>> from torchcbf.apps.distributed import require_ray
-        >>> require_ray().__name__
+        >>> require_ray().__name__  # doctest: +SKIP
         'ray'
     """
     try:

@@ -165,7 +165,9 @@ def _start_batches(run: _Run, models, ray, *, resume, batch_fn, max_retries):
     pending = {}
     for b in run.batches:
         if not run.store.has(b):
-            ref = task.remote(study.specs[b.method], shared_ref, b, study.seed, batch_fn)
+            ref = task.remote(
+                study.specs[b.method], shared_ref, b, study.seed, batch_fn
+            )
             pending[ref] = b
     for m in range(len(study.specs)):
         _maybe_finish_method(run, m)  # a resumed method may be complete already
@@ -271,7 +273,12 @@ def evaluate_studies(
             models = ray.get(fits)
             _save_collections(to_save, ray)
             started = _start_batches(
-                run, models, ray, resume=resume, batch_fn=batch_fn, max_retries=max_retries
+                run,
+                models,
+                ray,
+                resume=resume,
+                batch_fn=batch_fn,
+                max_retries=max_retries,
             )
             pending.update({ref: (run, b) for ref, b in started.items()})
         _collect(runs, pending, ray, progress)

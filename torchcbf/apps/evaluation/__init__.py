@@ -34,6 +34,8 @@ freezes it, and reported (``diverged``); the others continue.
 
 Modules: :mod:`~torchcbf.apps.evaluation.study` (``run_evaluation``, its
 stages), :mod:`~torchcbf.apps.evaluation.specs` (method names to specs),
+:mod:`~torchcbf.apps.evaluation.batches` (a method's episodes as batches: the
+unit the local and the Ray run share),
 :mod:`~torchcbf.apps.evaluation.workers` (one method's run, worker processes),
 :mod:`~torchcbf.apps.evaluation.results` (the per-method summary),
 :mod:`~torchcbf.apps.evaluation.report` (table and figure).
