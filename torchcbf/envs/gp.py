@@ -109,7 +109,8 @@ def sampled_gp(
     ``δ(x)`` at ``config.disturbance_scale`` plus uniform noise in
     ``±noise_bound``; ``B`` estimated from the data as the scenario does;
     ``η̄`` the largest ``η(x)`` over the tube of ``region_radius`` around the
-    samples. For examples and tests: it needs no simulation.
+    samples. For examples and tests: it needs no simulation. Memoised per
+    process (the same object for the same arguments).
 
     Example:
         >>> from torchcbf.envs import sampled_gp
@@ -118,6 +119,13 @@ def sampled_gp(
         (50, 0.2, True)
     """
     config = FrankaScenario() if config is None else config
+    key = ("sampled", config, n_points, q_std, qd_std, seed)
+    if key not in _MEMO:
+        _MEMO[key] = _sampled_gp(config, n_points, q_std, qd_std, seed)
+    return _MEMO[key]
+
+
+def _sampled_gp(config, n_points, q_std, qd_std, seed) -> GPModel:
     panda = Panda()
     gen = torch.Generator().manual_seed(int(seed))
     f64 = torch.float64

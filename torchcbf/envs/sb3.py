@@ -216,11 +216,12 @@ def _mean(values) -> float | None:
     return float(np.mean(values)) if len(values) else None
 
 
-def plot_returns(runs: dict, path=None, window: int = 20):
-    """Episode return against training steps (moving mean over ``window``
-    episodes; ``x``: the episodes that ended in a collision), one line per
-    run of ``runs`` (name -> :func:`train_ppo` result). Saved to ``path``
-    when given. Returns the figure.
+def plot_returns(runs: dict, path=None, bins: int = 12):
+    """Episode returns against training steps, one colour per run of ``runs``
+    (name -> :func:`train_ppo` result): every episode as a dot (``x``: it
+    ended in a collision) and the mean return of the episodes that ended in
+    each of ``bins`` equal step ranges as a line. Saved to ``path`` when
+    given. Returns the figure.
 
     Example:
         >>> from torchcbf.envs.sb3 import plot_returns
@@ -233,20 +234,30 @@ def plot_returns(runs: dict, path=None, window: int = 20):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    for name, run in runs.items():
-        log = np.asarray(run["episode_log"], dtype=float).reshape(-1, 3)
+    logs = {
+        n: np.asarray(r["episode_log"], float).reshape(-1, 3) for n, r in runs.items()
+    }
+    top = max([log[:, 0].max() for log in logs.values() if len(log)], default=1.0)
+    edges = np.linspace(0.0, top, bins + 1)
+    for name, log in logs.items():
+        run = runs[name]
+        label = f"{name} ({run['collisions']} collisions / {run['episodes']} episodes)"
         if not len(log):
             continue
-        k = min(window, len(log))
-        smooth = np.convolve(log[:, 1], np.ones(k) / k, mode="valid")
-        label = f"{name} ({run['collisions']} collisions / {run['episodes']} episodes)"
-        (line,) = ax.plot(log[k - 1 :, 0], smooth, label=label)
+        which = np.clip(np.searchsorted(edges, log[:, 0], side="left") - 1, 0, bins - 1)
+        full = [b for b in range(bins) if (which == b).any()]
+        means = [log[which == b, 1].mean() for b in full]
+        centres = [(edges[b] + edges[b + 1]) / 2 for b in full]
+        (line,) = ax.plot(centres, means, "-o", label=label)
         hit = log[:, 2] > 0
-        ax.plot(log[hit, 0], log[hit, 1], "x", color=line.get_color(), alpha=0.4)
+        colour = line.get_color()
+        ax.plot(log[~hit, 0], log[~hit, 1], ".", color=colour, alpha=0.3)
+        ax.plot(log[hit, 0], log[hit, 1], "x", color=colour, alpha=0.5)
     ax.set_xlabel("environment steps (control periods)")
     ax.set_ylabel("episode return")
     ax.set_title("PPO on the Panda-obstacle task (x: episode ended by a collision)")
-    ax.legend(fontsize=8)
+    if ax.lines:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=120)
