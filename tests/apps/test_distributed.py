@@ -183,6 +183,32 @@ def test_grid_syntax_and_cells():
         Cell({"lam": 1.0}).apply(specs[:1], SCENARIO, ev.Randomisation())
 
 
+def test_command_line_checks_before_running(tmp_path, capsys):
+    """A bad grid or a Ray-only flag without --ray: exit 2 before any work
+    (no directory of results, no cluster)."""
+    from torchcbf.cli import build_parser, main
+
+    out = tmp_path / "out"
+    assert main(["sweep", "--out", str(out), "--grid", "lamda=1"]) == 2
+    assert "unknown name 'lamda'" in capsys.readouterr().err
+    assert main(["evaluate", "--out", str(out), "--resume"]) == 2
+    assert "need --ray" in capsys.readouterr().err
+    assert not list(out.iterdir())
+    args = build_parser().parse_args(
+        ["evaluate", "--out", str(out), "--ray", "local", "--chunk", "125"]
+    )
+    assert (args.ray, args.chunk, args.resume) == ("local", 125, False)
+    args = build_parser().parse_args(
+        ["sweep", "--out", str(out), "--grid", "lam=0,50", "--episodes", "10"]
+    )
+    assert (args.grid, args.episodes, args.ray, args.chunk) == (
+        "lam=0,50",
+        10,
+        None,
+        None,
+    )
+
+
 # -------------------------------------------------------------- Ray cluster
 @pytest.fixture(scope="module")
 def ray_cluster():
