@@ -7,19 +7,26 @@ tests/barriers/barrier_toys.py. Code used by one directory only stays a
 module next to its tests (tests/qp/problems.py, tests/methods/method_cases.py).
 """
 
-import sys
+import importlib.util
 from pathlib import Path
 
 import pytest
 import torch
 
-# Still needed by the test modules that import ``helpers`` directly (tests/apps,
-# tests/tuning, tests/sim, tests/experiments, tests/test_input_validation.py);
-# drop it once they take the fixtures below.
-sys.path.insert(0, str(Path(__file__).parent))
 
-import helpers  # noqa: E402
-from barriers import barrier_toys  # noqa: E402
+def _load(name: str, relative: str):
+    """A module of shared test code, loaded from its file (no ``sys.path``
+    entry: the tests reach it through the fixtures below)."""
+    spec = importlib.util.spec_from_file_location(
+        name, Path(__file__).parent / relative
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+helpers = _load("torchcbf_test_helpers", "helpers.py")
+barrier_toys = _load("torchcbf_test_barrier_toys", "barriers/barrier_toys.py")
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 from arm2 import Arm2
-from helpers import assert_close
 
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.robots import Panda
@@ -25,7 +24,7 @@ OBSTACLE = (0.295, 0.038, 0.458)
 
 
 # ------------------------------------------------------------------ reference
-def test_quintic_boundary_values_and_hold():
+def test_quintic_boundary_values_and_hold(assert_close):
     ref = QuinticReference()
     q0, qf = torch.tensor(PANDA_Q0, dtype=torch.float64), ref.q_final
     for t, q_expect in ((0.0, q0), (4.0, qf), (-1.0, q0), (7.5, qf)):
@@ -36,7 +35,7 @@ def test_quintic_boundary_values_and_hold():
     assert_close(qf, q0 + 1.5 * (torch.tensor(PANDA_Q_MID, dtype=torch.float64) - q0))
 
 
-def test_quintic_passes_target_at_two_thirds():
+def test_quintic_passes_target_at_two_thirds(assert_close):
     ref = QuinticReference()
     lo, hi = 0.0, 4.0  # bisection for s(t) = 2/3 (s is increasing)
     for _ in range(60):
@@ -46,7 +45,7 @@ def test_quintic_passes_target_at_two_thirds():
     assert_close(ref(lo)[0], torch.tensor(PANDA_Q_MID, dtype=torch.float64), 1e-9)
 
 
-def test_quintic_derivatives_match_autograd():
+def test_quintic_derivatives_match_autograd(assert_close):
     ref = QuinticReference(duration=2.5, overshoot=1.2)
     t = torch.linspace(0.01, 2.49, 17, dtype=torch.float64, requires_grad=True)
     s, ds, dds = ref.phase(t)
@@ -60,7 +59,7 @@ def test_quintic_derivatives_match_autograd():
     assert_close(qd, ds.detach()[:, None] * delta, "exact")
 
 
-def test_quintic_batched_reference():
+def test_quintic_batched_reference(assert_close):
     q0 = torch.tensor(PANDA_Q0, dtype=torch.float64) + 0.01 * torch.randn(4, 7)
     ref = QuinticReference(q0=q0)
     q, qd, qdd = ref(1.3)
@@ -117,7 +116,7 @@ class PerfectDisturbance:
         return -self.scale[:, None] * torch.from_numpy(out)
 
 
-def test_computed_torque_formula_on_arm2(seed):
+def test_computed_torque_formula_on_arm2(seed, assert_close):
     robot = Arm2()
     q0 = torch.tensor([0.2, -0.3], dtype=torch.float64)
     ref = QuinticReference(q0, torch.tensor([0.8, 0.4]), 1.0, overshoot=1.0)
@@ -182,7 +181,7 @@ def test_panda_reference_passes_obstacle(panda):
     assert dist[k] < 1e-3 and abs(t[k].item() - 2.364) < 0.01
 
 
-def test_panda_closed_loop_tracking(panda):
+def test_panda_closed_loop_tracking(panda, assert_close):
     """Env 0: no disturbance; env 1: 0.2 (C q' + G), uncompensated; env 2:
     the same disturbance with the perfect acceleration-level model. 2.5 s of
     the 4 s reference: past the obstacle (t ≈ 2.36 s), which is what the

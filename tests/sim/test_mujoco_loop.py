@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 from arm2 import Arm2, arm2_model
-from helpers import assert_close
 
 from torchcbf.errors import ConfigurationError, ModelError, NumericalWarning, ShapeError
 from torchcbf.robots import Panda
@@ -58,7 +57,7 @@ def manual_run(model, q0, qd0, controller, n_steps, scale):
     return np.array(xs)
 
 
-def test_log_shapes_and_times():
+def test_log_shapes_and_times(assert_close):
     robot = Arm2()
     loop = MujocoLoop(robot, n_envs=3)
 
@@ -92,7 +91,7 @@ def test_log_shapes_and_times():
     assert_close(x_next[:-3], x[3:], "exact")
 
 
-def test_ee_is_site_position_of_logged_state():
+def test_ee_is_site_position_of_logged_state(assert_close):
     robot = Arm2()
     log = MujocoLoop(robot, n_envs=3).run(sine_controller, 0.02, q0=Q0, progress=False)
     d = mujoco.MjData(robot.model)
@@ -105,7 +104,7 @@ def test_ee_is_site_position_of_logged_state():
 
 
 @pytest.mark.parametrize("integrator", ["Euler", "implicitfast", "RK4"])
-def test_disturbance_matches_manual_mj_step(integrator):
+def test_disturbance_matches_manual_mj_step(integrator, assert_close):
     model = arm2_model(integrator=integrator)
     scales = torch.tensor([0.0, 0.2, -0.5], dtype=torch.float64)
     qd0 = torch.tensor([0.5, -1.0], dtype=torch.float64)
@@ -122,7 +121,7 @@ def test_disturbance_matches_manual_mj_step(integrator):
     assert (log_off.states()[-1, 2] - log.states()[-1, 2]).abs().max() > 1e-4
 
 
-def test_disturbance_is_minus_scale_bias_one_step():
+def test_disturbance_is_minus_scale_bias_one_step(assert_close):
     """After one step, qfrc_applied == -0.2 qfrc_bias(x_0) and x_1 equals mj_step's."""
     model = arm2_model()
     loop = MujocoLoop(Arm2(model), n_envs=1, disturbance_scale=0.2)
@@ -141,7 +140,7 @@ def test_disturbance_is_minus_scale_bias_one_step():
     assert_close(log.final_qd[0], d.qvel, "exact")
 
 
-def test_clipping_logged():
+def test_clipping_logged(assert_close):
     robot = Arm2()
     loop = MujocoLoop(robot, n_envs=3)
 
@@ -169,7 +168,7 @@ def test_dt_override_copies_model():
 
 
 @pytest.mark.parametrize("stepper", STEPPERS)
-def test_nan_controller_marks_only_that_env(stepper):
+def test_nan_controller_marks_only_that_env(stepper, assert_close):
     robot = Arm2Rollout()
 
     def ctrl(t, x, bad_env=None):
@@ -204,7 +203,9 @@ def test_nan_controller_marks_only_that_env(stepper):
 
 @pytest.mark.parametrize("stepper", STEPPERS)
 @pytest.mark.parametrize("torque", [1e9, 1e12])  # bad qacc; bad ctrl
-def test_unstable_state_marks_env_diverged(torque, stepper, tmp_path, monkeypatch):
+def test_unstable_state_marks_env_diverged(
+    torque, stepper, tmp_path, monkeypatch, assert_close
+):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT on its warnings
     model = arm2_model(limits=("", ""))  # no ctrl limits: a huge torque blows up
 
@@ -225,7 +226,7 @@ def test_unstable_state_marks_env_diverged(torque, stepper, tmp_path, monkeypatc
     assert (log.u_applied[k:, 2] == 0).all()
 
 
-def test_progress_bar_on_and_off(capsys):
+def test_progress_bar_on_and_off(capsys, assert_close):
     loop = MujocoLoop(Arm2(), n_envs=2)
     a = loop.run(sine_controller, 0.4, q0=Q0[:2], progress=True)
     b = loop.run(sine_controller, 0.4, q0=Q0[:2], progress=False)
@@ -316,7 +317,7 @@ def panda_pd(panda, target):
     return ctrl
 
 
-def test_rollout_equals_loop_panda():
+def test_rollout_equals_loop_panda(assert_close):
     """Panda, 300 steps, per-env disturbance scales, clipping, one env pressed
     into a joint limit: the rollout stepper (torch bias and kinematics) agrees
     with the per-environment loop (MuJoCo's qfrc_bias and site_xpos) to 1e-10."""
@@ -341,7 +342,7 @@ def test_rollout_equals_loop_panda():
     assert torch.equal(a.clipped, b.clipped)
 
 
-def test_rollout_data_hold_final_state():
+def test_rollout_data_hold_final_state(assert_close):
     model = arm2_model()
     loop = MujocoLoop(Arm2Rollout(model), n_envs=3, stepper="rollout")
     log = loop.run(sine_controller, 0.02, q0=Q0, progress=False)
@@ -376,7 +377,7 @@ def test_stepper_selection():
         MujocoLoop(Arm2(), threads=0)
 
 
-def test_rollout_shares_controller_pass_panda():
+def test_rollout_shares_controller_pass_panda(assert_close):
     """A controller that makes the Panda's kinematics pass on the state tensor it
     is given: the rollout stepper takes the disturbance bias and the logged
     end-effector positions from that pass (also after one environment is

@@ -4,10 +4,10 @@ tracks a straight reference through a disc obstacle, GP-P-HOCBF in the loop."""
 from __future__ import annotations
 
 import torch
-from barriers.barrier_toys import DoubleIntegrator2D
 
 from torchcbf import Barrier, SafetyFilter
 from torchcbf.methods import GPPHOCBF
+from torchcbf.systems import DoubleIntegrator
 
 CENTER = torch.tensor([0.0, 0.0], dtype=torch.float64)
 RADIUS = 0.3
@@ -63,7 +63,7 @@ class ToyModel:
 def toy_filter(params, eta_bar: float, u_max: float = 20.0) -> SafetyFilter:
     cbf = GPPHOCBF(
         disc_barrier(),
-        DoubleIntegrator2D(),
+        DoubleIntegrator(dim=2),
         ZeroGP(),
         tuple(params.alphas),
         eta_bar,
