@@ -16,10 +16,11 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
 # torch first, pinned to the CPU build; the project's `torch>=2.4` is then satisfied.
+# The optional extras [rl] (torchcbf.envs) and [ray] are installed too: CI tests them.
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,rl,ray]"
 	touch $@
 
 setup: $(VENV)/.installed

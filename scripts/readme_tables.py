@@ -38,6 +38,7 @@ TUNING = Path("results/tuning/tune.json")
 TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
 TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
+SAFE_RL = Path("results/safe_rl/safe_rl.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
     METRICS,
@@ -47,6 +48,7 @@ SOURCES = (
     TUNING_EVALUATION,
     TORQUE_STUDY,
     POLICY,
+    SAFE_RL,
 )
 
 _BLOCK = re.compile(
@@ -287,6 +289,40 @@ def render_policy(path: Path) -> str:
         f"{r['timings']['total_seconds'] / 60:.0f} min in all on "
         f"{machine['cores']} cores of a {machine['cpu']} (shared with other "
         f"jobs during the run).",
+    ]
+    return "\n".join(lines)
+
+
+def render_safe_rl(path: Path) -> str:
+    """PPO with and without the safety-filter wrapper
+    (results/safe_rl/safe_rl.json, ``scripts/train_ppo.py``)."""
+    r = json.loads(path.read_text())
+    st, runs, m = r["settings"], r["runs"], r["machine"]
+    lines = [
+        "| PPO run | env-steps | episodes | collisions | mean return, first / last 10 % "
+        "of episodes | wall time (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, label in (
+        ("with_filter", "with SafetyFilterWrapper"),
+        ("without_filter", "without"),
+    ):
+        run = runs[key]
+        lines.append(
+            f"| {label} | {run['env_steps']} | {run['episodes']} | {run['collisions']} "
+            f"| {run['mean_return_first_10pct']:.0f} / {run['mean_return_last_10pct']:.0f} "
+            f"| {run['wall_seconds']:.0f} |"
+        )
+    lines += [
+        "",
+        f"Stable-Baselines3 PPO ({st['policy']}, {st['n_envs']} environments, "
+        f"n_steps {st['n_steps']}, batch {st['batch_size']}, {st['n_epochs']} epochs, "
+        f"seed {st['seed']}); actions are a residual of up to "
+        f"{st['residual_scale'] * 100:.0f} % of the torque limits on the "
+        f"computed-torque nominal, held for {st['frame_skip']} MuJoCo steps of "
+        f"1 ms; filter {r['filter']} (η̄ = {r['gp']['eta_bar']:.2f}). "
+        f"On {m['cpus']} cores ({m['platform']}, load average "
+        f"{m['load_average_at_end'][0]:.1f} at the end of the run).",
     ]
     return "\n".join(lines)
 
@@ -537,6 +573,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "tuning-evaluation": render_evaluation(root / TUNING_EVALUATION),
         "torque-study": render_torque_study(root / TORQUE_STUDY),
         "policy": render_policy(root / POLICY),
+        "safe-rl": render_safe_rl(root / SAFE_RL),
         "perf-panda": render_perf_panda(bench),
         "perf-qp": render_perf_qp(bench),
         "perf-closed-loop": render_perf_closed_loop(bench),

@@ -32,9 +32,9 @@ import torchcbf
 
 OPTIONFLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 # Top-level modules that are not torchcbf's own but that a torchcbf module may
-# import only when an optional extra is installed. Empty today: every import in
-# the package is a core dependency.
-OPTIONAL_EXTRAS: frozenset[str] = frozenset()
+# import only when an optional extra is installed ([rl]: torchcbf.envs; [ray]:
+# the Ray backend of the evaluation). `make setup` installs both.
+OPTIONAL_EXTRAS: frozenset[str] = frozenset({"gymnasium", "stable_baselines3", "ray"})
 # Never imported: running them is running the program.
 NOT_IMPORTED = {"__main__"}
 

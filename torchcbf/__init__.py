@@ -64,6 +64,7 @@ _SUBMODULES = frozenset(
         "classk",
         "controller",
         "dynamics",
+        "envs",
         "errors",
         "experiments",
         "fastpath",
