@@ -8,6 +8,7 @@ module next to its tests (tests/qp/problems.py, tests/methods/method_cases.py).
 """
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,6 +22,9 @@ def _load(name: str, relative: str):
         name, Path(__file__).parent / relative
     )
     module = importlib.util.module_from_spec(spec)
+    # registered under its name: dynamo (compile/export tests) and pickling
+    # look a function's module up in sys.modules
+    sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
 
