@@ -17,6 +17,7 @@ __all__ = [
     "ConstraintRows",
     "RowChecks",
     "RowDiagnostics",
+    "NamedRowDiagnostics",
     "normalise_rows",
     "normalise_rows_flagged",
     "as_constraint_rows",
@@ -33,6 +34,9 @@ class RowDiagnostics(NamedTuple):
         h: `(...,)` ``h = ψ_0``.
         h_star: `(...,)` the shrunk barrier ``h − γ_1(h)`` (GP-P-HOCBF) or ``h``.
 
+    A vector barrier's rows come with :class:`NamedRowDiagnostics` instead
+    (the same tensors with a row axis, and the rows' names).
+
     Example:
         >>> import torch
         >>> from torchcbf.rows import RowDiagnostics
@@ -46,6 +50,39 @@ class RowDiagnostics(NamedTuple):
     psi_star: torch.Tensor
     h: torch.Tensor
     h_star: torch.Tensor
+
+    @property
+    def row_names(self) -> None:
+        """One unnamed row (see :class:`NamedRowDiagnostics`)."""
+        return None
+
+
+class NamedRowDiagnostics(NamedTuple):
+    """:class:`RowDiagnostics` of a vector barrier's ``K`` rows (e.g.
+    :class:`~torchcbf.barriers.CellBarrier`), with the rows' names.
+
+    A type of its own, so that code walking ``RowDiagnostics._fields`` (all
+    tensors) keeps working.
+
+    Attributes:
+        psi, psi_star: `(..., K, m)`.
+        h, h_star: `(..., K)`.
+        row_names: the ``K`` row names, in the rows' order.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.rows import NamedRowDiagnostics
+        >>> psi = torch.tensor([[[0.5, -0.2], [0.25, 0.3]]])  # one state, K = 2
+        >>> d = NamedRowDiagnostics(psi, psi, psi[..., 0], psi[..., 0], ("a|ball", "q0_max"))
+        >>> dict(zip(d.row_names, d.h[0].tolist()))
+        {'a|ball': 0.5, 'q0_max': 0.25}
+    """
+
+    psi: torch.Tensor
+    psi_star: torch.Tensor
+    h: torch.Tensor
+    h_star: torch.Tensor
+    row_names: tuple[str, ...] = ()
 
 
 class RowChecks(NamedTuple):

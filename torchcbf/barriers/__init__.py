@@ -2,6 +2,7 @@
 them are in :mod:`torchcbf.methods`)."""
 
 from torchcbf.barriers.barrier import Barrier, as_barrier
+from torchcbf.barriers.cell import CellBarrier
 from torchcbf.barriers.chain import (
     ChainResult,
     ChainShrink,
@@ -24,6 +25,7 @@ __all__ = [
     "Barrier",
     "as_barrier",
     "SphereBarrier",
+    "CellBarrier",
     "JointLimitBarrier",
     "joint_limit_barriers",
     "ChainResult",

@@ -20,6 +20,11 @@ and the barrier ``analytic_terms`` (``h``, ``∇_q h`` and ``∂ḣ/∂q`` with
 ``ḣ = ∇_q h·q'``), then with ``ψ*_1 = F(h, ḣ)``:
 ``a_q = F_h ∇_q h + F_ḣ ∂ḣ/∂q``, ``a_q' = F_ḣ ∇_q h``. Unshrunk, ``F = ḣ + α_1(h)``;
 shrunk at order 0, ``F = (1 − γ'(h)) ḣ + α_1(h − γ(h))``.
+
+Vector barriers (``h.num_rows = K``, e.g. :class:`~torchcbf.barriers.CellBarrier`):
+``h`` `(..., K)`, one chain per row, on the analytic path only (the autograd
+paths differentiate a sum and would mix the rows); every output gains a row
+axis before its last (``psi`` `(..., K, m)`, ``lie_g`` `(..., K, s)`).
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ __all__ = [
     "analytic_chain_applies",
     "check_fast_structure",
     "fast_chain_applies",
+    "barrier_rows",
     "hocbf_chain",
     "resolve_chain_path",
 ]
@@ -77,6 +83,10 @@ class ChainShrink(NamedTuple):
 
 class ChainResult(NamedTuple):
     """Chain values at a batch of states ``x`` `(..., n)`.
+
+    A vector barrier of ``K`` rows (:func:`barrier_rows`) gives every
+    attribute a row axis before its last (``psi`` `(..., K, m)`, ``phi``
+    `(..., K)`, ``lie_g`` `(..., K, s)`).
 
     Attributes:
         psi: `(..., m)` original ``ψ_0..ψ_{m-1}``.
@@ -191,6 +201,20 @@ def analytic_chain_applies(
 CHAIN_PATHS = ("auto", "generic", "second-order", "analytic")
 
 
+def barrier_rows(h) -> int | None:
+    """``K`` for a vector barrier (one that declares ``num_rows``: ``h(x)``
+    `(..., K)`), ``None`` for a scalar one."""
+    k = getattr(h, "num_rows", None)
+    if k is None:
+        return None
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ConfigurationError(
+            f"barrier `{getattr(h, 'name', h)}` declares num_rows={k!r}; "
+            f"expected a positive int (or no num_rows for a scalar barrier)"
+        )
+    return k
+
+
 def resolve_chain_path(h, system, m: int, path: str = "auto") -> str:
     """The chain's path for ``h`` on ``system`` at relative degree ``m``, decided
     once (a constraint method does it at construction):
@@ -210,6 +234,8 @@ def resolve_chain_path(h, system, m: int, path: str = "auto") -> str:
         raise ConfigurationError(
             f"unknown chain path `chain`={path!r}; choose one of {CHAIN_PATHS}"
         )
+    if barrier_rows(h) is not None:
+        return _resolve_vector_path(h, system, m, path)
     allowed = ["generic"]
     if fast_chain_applies(h, system, m):
         allowed.append("second-order")
@@ -226,6 +252,35 @@ def resolve_chain_path(h, system, m: int, path: str = "auto") -> str:
             f"this system"
         )
     return path
+
+
+def _resolve_vector_path(h, system, m: int, path: str) -> str:
+    """A vector barrier's path: ``"analytic"`` or a :class:`ConfigurationError`."""
+    if path in ("auto", "analytic") and analytic_chain_applies(h, system, m):
+        return "analytic"
+    why = (
+        "the autograd paths are for scalar barriers"
+        if path in ("generic", "second-order")
+        else "the analytic path does not apply here (it needs m = 2, "
+        "h.position_only, a SecondOrderSystem with nq and the barrier's "
+        "analytic_terms for this system)"
+    )
+    raise ConfigurationError(
+        f"barrier `{getattr(h, 'name', h)}` is vector-valued ({barrier_rows(h)} "
+        f"rows) and needs chain path 'analytic' (asked: {path!r}): {why}"
+    )
+
+
+def _check_vector_terms(h, psi0, dh, dhd, nq: int) -> None:
+    """The analytic terms of a vector barrier have its ``K`` rows."""
+    k = barrier_rows(h)
+    if psi0.shape[-1:] != (k,) or dh.shape[-2:] != (k, nq) or dhd.shape != dh.shape:
+        raise ConfigurationError(
+            f"barrier `{getattr(h, 'name', h)}` declares {k} rows but its "
+            f"analytic_terms gave h {tuple(psi0.shape)}, ∇h {tuple(dh.shape)}, "
+            f"∂ḣ/∂q {tuple(dhd.shape)}; expected (..., {k}), (..., {k}, {nq}) "
+            f"twice (were the robot's points changed after it was built?)"
+        )
 
 
 def _derivative(fn, s: torch.Tensor, create_graph: bool) -> torch.Tensor:
@@ -259,6 +314,10 @@ def _analytic_chain(
         if terms is None or create_graph:
             terms = system.second_order_terms(xx)
         psi0, dh, dhd = h.analytic_terms(terms, q, qd)
+        vector = barrier_rows(h) is not None
+        if vector:  # one row per barrier row: q' and the drift gain a row axis
+            _check_vector_terms(h, psi0, dh, dhd, nq)
+            qd = qd.unsqueeze(-2)
         hd = (dh * qd).sum(-1)
         alpha = alphas[0]
         psi1 = hd + alpha(psi0)
@@ -274,21 +333,26 @@ def _analytic_chain(
             F_h = alpha.derivative(star0) * (1.0 - g1) - g2 * hd
             a_qd = (1.0 - g1).unsqueeze(-1) * dh
             a_q = F_h.unsqueeze(-1) * dh + (1.0 - g1).unsqueeze(-1) * dhd
+        acc = terms.acc.to(x.dtype)
         out = _second_order_result(
             (psi0, psi1, star0, star1),
             a_q,
             a_qd,
             qd,
-            terms.acc.to(x.dtype),
+            acc.unsqueeze(-2) if vector else acc,
             terms.B.to(x.dtype),
             disturbance,
+            vector,
         )
     return out
 
 
-def _second_order_result(chain, a_q, a_qd, qd, acc, B, disturbance) -> ChainResult:
+def _second_order_result(
+    chain, a_q, a_qd, qd, acc, B, disturbance, vector=False
+) -> ChainResult:
     """The rows of ``ψ*_1`` for ``x = [q, q']``, ``f = [q'; acc]``, ``g = [0; B]``:
-    ``L_f = a_q·q' + a_q'·acc``, ``L_g = a_q' B``, ``a_D = a_q'``."""
+    ``L_f = a_q·q' + a_q'·acc``, ``L_g = a_q' B``, ``a_D = a_q'`` (``vector``:
+    ``a_q``, ``a_q'`` `(..., K, nq)`, ``qd`` and ``acc`` `(..., 1, nq)`)."""
     psi0, psi1, star0, star1 = chain
     return ChainResult(
         torch.stack([psi0, psi1], -1),
@@ -296,7 +360,7 @@ def _second_order_result(chain, a_q, a_qd, qd, acc, B, disturbance) -> ChainResu
         star1,
         torch.cat([a_q, a_qd], -1),
         (a_q * qd).sum(-1) + (a_qd * acc).sum(-1),
-        _row_times(a_qd, B),
+        a_qd @ B if vector else _row_times(a_qd, B),
         a_qd if disturbance else None,
     )
 
@@ -428,16 +492,28 @@ def hocbf_chain(
     Returns:
         :class:`ChainResult`.
 
+    A vector barrier (:func:`barrier_rows`) takes the analytic path, with
+    ``check`` too: its relative degree 2 follows from the structure that
+    :func:`check_fast_structure` tests (a constraint method runs it on its
+    validated calls).
+
     Raises:
         RelativeDegreeError: control or disturbance enters below order ``m``.
+        ConfigurationError: a vector barrier on another path than the analytic
+            one, or with a shrink above order 0.
     """
     m = len(alphas)
-    s = None if shrink is None else shrink.order
-    if path == "auto":
-        path = resolve_chain_path(h, system, m)
+    vector = barrier_rows(h) is not None
+    if path == "auto" or (vector and path != "analytic"):
+        path = resolve_chain_path(h, system, m, path)
     if shrink is not None and shrink.order != 0:
+        if vector:
+            raise ConfigurationError(
+                f"barrier `{name}` is vector-valued: its chain shrinks at order 0 "
+                f"only (asked: order {shrink.order})"
+            )
         path = "generic"  # the cheaper paths shrink at order 0 only
-    if path != "generic" and not check:
+    if path != "generic" and (vector or not check):
         if path == "analytic":
             out = _analytic_chain(
                 h, system, alphas, x, shrink, disturbance, create_graph, terms
@@ -449,6 +525,18 @@ def hocbf_chain(
         if not create_graph:
             out = ChainResult(*(None if t is None else t.detach() for t in out))
         return out
+    return _generic_chain(
+        h, system, alphas, x, shrink, disturbance, create_graph, check, name
+    )
+
+
+def _generic_chain(
+    h, system, alphas, x, shrink, disturbance, create_graph, check, name
+) -> ChainResult:
+    """The generic path of :func:`hocbf_chain`: autograd over ``h``, ``f``,
+    ``g`` and ``D`` (the reference, and the relative-degree checks)."""
+    m = len(alphas)
+    s = None if shrink is None else shrink.order
     with torch.enable_grad():
         xg = (
             x if (create_graph and x.requires_grad) else x.detach().requires_grad_(True)

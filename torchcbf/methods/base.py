@@ -17,6 +17,7 @@ from torch import nn
 from torchcbf._validation import check_finite, check_last_dim, check_tensor
 from torchcbf.barriers.barrier import as_barrier
 from torchcbf.barriers.chain import (
+    barrier_rows,
     check_fast_structure,
     hocbf_chain,
     resolve_chain_path,
@@ -26,6 +27,7 @@ from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.fastpath.compiled import compile_fn
 from torchcbf.rows import (
     ConstraintRows,
+    NamedRowDiagnostics,
     RowChecks,
     RowDiagnostics,
     normalise_rows_flagged,
@@ -53,6 +55,18 @@ def check_eta_bar(eta_bar) -> torch.Tensor:
     return t
 
 
+def _checks_per_element(checks: RowChecks) -> RowChecks:
+    """A vector barrier's per-row checks `(..., K)` reduced to `(...,)`."""
+    repaired, bad, slope = checks
+    if slope is not None:  # the worst violating row's slope
+        slope = slope.masked_fill(~bad, float("-inf")).amax(-1)
+    return RowChecks(
+        None if repaired is None else repaired.any(-1),
+        None if bad is None else bad.any(-1),
+        slope,
+    )
+
+
 class ConstraintMethod(nn.Module):
     """Shared machinery of the methods: the chain, validation, normalisation.
 
@@ -62,7 +76,10 @@ class ConstraintMethod(nn.Module):
         alphas: ``α_1..α_m`` (numbers become :class:`~torchcbf.classk.Linear`);
             ``m = len(alphas)`` is the relative degree.
         validate: check the relative degree on the first call (and ``∂γ/∂ψ < 1``
-            on every call for GP-P-HOCBF); ``False`` for hot loops.
+            on every call for GP-P-HOCBF); ``False`` for hot loops. A barrier
+            with a ``check_start(x)`` (:class:`~torchcbf.barriers.CellBarrier`:
+            no obstacle may hold a point of the arm) has it run on that first
+            validated call too.
         chain: the chain's path, ``"auto"`` (the cheapest the declarations
             allow), ``"generic"`` (autograd over everything, the reference),
             ``"second-order"`` (``m = 2``, ``h.position_only``,
@@ -72,8 +89,15 @@ class ConstraintMethod(nn.Module):
             (:func:`~torchcbf.barriers.chain.resolve_chain_path`), the
             declarations tested on the first validated call.
 
+    A vector barrier (``h.num_rows = K``, e.g.
+    :class:`~torchcbf.barriers.CellBarrier`) gives ``K`` rows, one per
+    barrier row, on the analytic path: every term of a method's row (ε, γ,
+    the robust terms, the normalisation) is applied per row.
+
     Attributes:
         chain_path: the resolved path.
+        num_rows: ``K`` for a vector barrier, ``None`` for a scalar one (one row).
+        row_names: the ``K`` row names of a vector barrier, else ``None``.
 
     Raises:
         ConfigurationError: bad ``alphas`` or a length that contradicts
@@ -120,6 +144,15 @@ class ConstraintMethod(nn.Module):
                 f"{len(self.alphas)} were given in `alphas` (one per order, α_1..α_m)"
             )
         self.validate = bool(validate)
+        self.num_rows = barrier_rows(self.h)
+        self.row_names = (
+            None if self.num_rows is None else tuple(map(str, self.h.row_names))
+        )
+        if self.row_names is not None and len(self.row_names) != self.num_rows:
+            raise ConfigurationError(
+                f"barrier `{self.h.name}` declares {self.num_rows} rows but "
+                f"{len(self.row_names)} row_names"
+            )
         self.chain_path = resolve_chain_path(
             self.h, system, self.relative_degree, chain
         )
@@ -216,6 +249,14 @@ class ConstraintMethod(nn.Module):
             terms=terms,
         )
 
+    def _per_row(self, t: torch.Tensor) -> torch.Tensor:
+        """A per-element `(...,)` tensor (e.g. η̄) broadcast over the rows of a
+        vector barrier (`(..., 1)`); unchanged for a scalar barrier or a
+        scalar ``t``."""
+        if self.num_rows is None or t.dim() == 0:
+            return t
+        return t.unsqueeze(-1)
+
     def _mean(self, x, graph, grad_D):
         d = getattr(self.gp, "input_dim", None)
         if isinstance(d, int) and d != x.shape[-1]:
@@ -231,21 +272,27 @@ class ConstraintMethod(nn.Module):
         else:
             with torch.no_grad():
                 mu = self.gp.mean(x.detach())
-        if tuple(mu.shape) != tuple(grad_D.shape):
+        want = tuple(grad_D.shape)
+        if self.num_rows is not None:  # grad_D (..., K, p): one mean per state
+            want = want[:-2] + want[-1:]
+        if tuple(mu.shape) != want:
             raise ShapeError(
-                f"expected `gp.mean(x)` of shape {tuple(grad_D.shape)} "
+                f"expected `gp.mean(x)` of shape {want} "
                 f"(..., p with p = D(x).shape[-1]), got {tuple(mu.shape)}"
             )
         return mu.to(grad_D.dtype)
 
     def _drift(self, chain, x, graph):
         mu = self._mean(x, graph, chain.grad_D)
+        if self.num_rows is not None:
+            mu = mu.unsqueeze(-2)
         return chain.lie_f + (chain.grad_D * mu).sum(-1)
 
     def _rows(self, x, graph, check, terms=None) -> ConstraintRows:
         """The method's one row before normalisation: ``A`` `(..., s)`, ``b``
-        `(...,)`, the diagnostics (not yet detached) and the checks computed
-        with it (see :meth:`_raw_rows`)."""
+        `(...,)` (a vector barrier: ``K`` rows, `(..., K, s)`, `(..., K)`),
+        the diagnostics (not yet detached) and the checks computed with it
+        (see :meth:`_raw_rows`)."""
         raise NotImplementedError
 
     @staticmethod
@@ -254,15 +301,21 @@ class ConstraintMethod(nn.Module):
         diagnostics = RowDiagnostics(psi, psi_star, psi[..., 0], h_star)
         return ConstraintRows(A, b, diagnostics, checks or RowChecks())
 
-    @staticmethod
-    def _finish(raw: ConstraintRows) -> ConstraintRows:
-        """Normalised rows of shape `(..., 1, s)`, `(..., 1)`, diagnostics
-        detached, ``rows_repaired`` recorded."""
+    def _finish(self, raw: ConstraintRows) -> ConstraintRows:
+        """Normalised rows of shape `(..., 1, s)`, `(..., 1)` (a vector
+        barrier: `(..., K, s)`, `(..., K)`, each row normalised on its own,
+        the row names in the diagnostics), diagnostics detached, the checks
+        per element (``rows_repaired``: some row of the element)."""
         A, b, repaired = normalise_rows_flagged(raw.A, raw.b)
         d = raw.diagnostics
-        diagnostics = RowDiagnostics(*(t.detach() for t in d))
+        detached = (d.psi, d.psi_star, d.h, d.h_star)
+        diagnostics = RowDiagnostics(*(t.detach() for t in detached))
         checks = raw.checks._replace(rows_repaired=repaired)
-        return ConstraintRows(A.unsqueeze(-2), b.unsqueeze(-1), diagnostics, checks)
+        if self.num_rows is None:
+            return ConstraintRows(A.unsqueeze(-2), b.unsqueeze(-1), diagnostics, checks)
+        diagnostics = NamedRowDiagnostics(*diagnostics, self.row_names)
+        checks = _checks_per_element(checks)
+        return ConstraintRows(A, b, diagnostics, checks)
 
     def raise_failed_checks(self, checks: RowChecks) -> None:
         """Raise what the checks computed with the rows found (the compiled
@@ -314,7 +367,9 @@ class ConstraintMethod(nn.Module):
             :class:`~torchcbf.rows.ConstraintRows`: ``A`` `(..., 1, s)`,
             ``b`` `(..., 1)` (unit-norm rows, finite), the detached diagnostics
             (``psi``, ``psi_star``, ``h``, ``h_star``) and the checks
-            (``rows_repaired``).
+            (``rows_repaired``); a vector barrier of ``K`` rows: ``A``
+            `(..., K, s)`, ``b`` `(..., K)`, ``psi`` `(..., K, m)`, ``h``
+            `(..., K)`, ``row_names`` set.
 
         Raises:
             ShapeError: ``x`` is not `(..., n)`.
@@ -338,12 +393,19 @@ class ConstraintMethod(nn.Module):
     def _eager_rows(self, x: torch.Tensor, validate: bool | None) -> ConstraintRows:
         self._check_call(x)
         check = self._validation_due(validate)
+        if check and not self._checked:
+            start = getattr(self.h, "check_start", None)
+            if callable(start):  # e.g. CellBarrier: no obstacle holds the arm
+                start(x)
         if check:
             self.system.ensure_validated(x)
             if self.chain_path != "generic":
                 check_fast_structure(self.h, self.system, x, self.h.name)
         raw = self._rows(x, self.needs_graph(x), bool(check))
-        self.raise_failed_checks(raw.checks)
+        if self.num_rows is not None:
+            self.raise_failed_checks(_checks_per_element(raw.checks))
+        else:
+            self.raise_failed_checks(raw.checks)
         if check:
             self._checked = True
         return self._finish(raw)

@@ -124,13 +124,13 @@ class GPPHOCBF(ConstraintMethod):
         )
 
     def _h_star(self, psi0):
-        K0 = self.shrink_gain(0, psi0)
+        K0 = self._per_row(self.shrink_gain(0, psi0))
         return psi0 - K0 * self.epsilon.value(psi0)
 
     def _rows(self, x, graph, check, terms=None):
         m, s = self.relative_degree, self.shrink_order
         km = self.alphas[-1].gain(x)
-        K = self.shrink_gain(s, x)
+        K = self._per_row(self.shrink_gain(s, x))  # γ per row of a vector h
         eps = self.epsilon
         if s == m - 1:
             c = self._chain(x, graph, check, terms=terms)

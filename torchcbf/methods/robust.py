@@ -51,7 +51,8 @@ class GPRHOCBF(ConstraintMethod):
 
     def _rows(self, x, graph, check, terms=None):
         c = self._chain(x, graph, check, terms=terms)
-        robust = torch.linalg.vector_norm(c.grad_D, dim=-1) * self.eta_bar.to(x.dtype)
+        eta = self._per_row(self.eta_bar.to(x.dtype))  # per row of a vector h
+        robust = torch.linalg.vector_norm(c.grad_D, dim=-1) * eta
         b = -(self._drift(c, x, graph) - robust + self.alphas[-1](c.phi))
         return self._raw_rows(c.lie_g, b, c.psi, c.psi_star, c.psi[..., 0])
 
