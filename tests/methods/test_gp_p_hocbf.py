@@ -50,6 +50,22 @@ class TestGPPHOCBF(ConstraintMethodCases):
 
         return make
 
+    @pytest.mark.slow
+    def test_exported_filter_equals_eager(self, make, assert_close, request):
+        if request.node.callspec.id.startswith("s0"):
+            # Known: AOTInductor fails on the generic chain with the s = 0
+            # shrink ("data is not allocated yet" while compiling the exported
+            # program); compile() of the same method passes. strict: a torch
+            # or torchcbf change that fixes it makes this test fail until the
+            # marker is removed.
+            request.applymarker(
+                pytest.mark.xfail(
+                    strict=True,
+                    reason="AOTInductor: GP-P-HOCBF s=0 on the generic chain",
+                )
+            )
+        super().test_exported_filter_equals_eager(make, assert_close)
+
 
 def test_double_integrator_gpphocbf_s1(di, assert_close, toys):
     sys, x, p, v, h, psi1, mu = di
