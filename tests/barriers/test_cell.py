@@ -357,3 +357,32 @@ def test_compiled_cell_rows_equal_eager(toys, assert_close):
     assert_close(got.b, ref.b, "tight", rel=True)
     assert got.diagnostics.row_names == cell.row_names
     assert_close(got.diagnostics.psi, ref.diagnostics.psi, "tight", rel=True)
+
+
+def test_row_gradients_equal_scalar_barriers(panda, cell, states, toys, assert_close):
+    """Rows differentiable in x: d b_k/dx and d A_k/dx (through the analytic
+    chain with a graph) equal those of row k alone on the second-order path."""
+    x = states[:2].clone().requires_grad_(True)
+    gp, eta, eps = toys.PandaGP(), toys.PANDA_ETA, tb.ExpEpsilon(1.0, 10.0)
+    m = tm.GPPHOCBF(cell, panda, gp, ALPHAS, eta, eps, validate=False)
+    rows = m.constraints(x)
+    assert rows.b.requires_grad
+    for k in (41, 105, 126):
+        ref = tm.GPPHOCBF(
+            _Row(cell, k),
+            panda,
+            gp,
+            ALPHAS,
+            eta,
+            eps,
+            validate=False,
+            chain="second-order",
+        )
+        one = ref.constraints(x)
+        for got, want in (
+            (rows.b[:, k], one.b[:, 0]),
+            (rows.A[:, k, 2], one.A[:, 0, 2]),
+        ):
+            (g,) = torch.autograd.grad(got.sum(), x, retain_graph=True)
+            (w,) = torch.autograd.grad(want.sum(), x, retain_graph=True)
+            assert_close(g, w, "tight", rel=True, msg=f"row {k}")

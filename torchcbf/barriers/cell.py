@@ -107,6 +107,12 @@ def _stack(rows: list[torch.Tensor]) -> torch.Tensor:
     return torch.stack(rows) if rows else torch.zeros(0, 3, dtype=torch.float64)
 
 
+def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``(a * b).sum(-1)`` over a last axis of 3, as three products (broadcast
+    elementwise work; a reduction over 3 entries is several times slower)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _joint_rows(robot, margin: float):
     """``(names, S (J, nq), c (J,))`` with the joint rows ``h = S q + c``."""
     if not (math.isfinite(margin) and margin >= 0.0):
@@ -255,20 +261,23 @@ class CellBarrier(Barrier):
         if C.shape[0]:
             diff = p.unsqueeze(-2) - C  # (..., Kp, M, 3)
             reach = rho.unsqueeze(-1) + r  # (Kp, M)
-            hs.append(((diff * diff).sum(-1) - reach * reach).flatten(-2))
+            hs.append((_dot3(diff, diff) - reach * reach).flatten(-2))
             if J is not None:  # ∇h = 2 Jᵀd, ∂ḣ/∂q_i = 2 J_i·v + 2 d·∂v/∂q_i
-                d_ = diff.unsqueeze(-2)  # (..., Kp, M, 1, 3)
-                dh = 2.0 * (J.unsqueeze(-3) * d_).sum(-1)
-                Jv = (J * v.unsqueeze(-2)).sum(-1).unsqueeze(-2)  # (..., Kp, 1, nq)
-                dhd = 2.0 * (Jv + (dv_dq.unsqueeze(-3) * d_).sum(-1))
+                d_, J_ = (
+                    diff.unsqueeze(-2),
+                    J.unsqueeze(-3),
+                )  # (..., Kp, M, 1, 3), (..., Kp, 1, nq, 3)
+                Jv = _dot3(J, v.unsqueeze(-2)).unsqueeze(-2)  # (..., Kp, 1, nq)
+                dh = 2.0 * _dot3(J_, d_)  # (..., Kp, M, nq)
+                dhd = 2.0 * (Jv + _dot3(dv_dq.unsqueeze(-3), d_))
                 dhs.append(dh.flatten(-3, -2))
                 dhds.append(dhd.flatten(-3, -2))
         if N.shape[0]:
-            hs.append(((p @ N.T) - d - rho.unsqueeze(-1)).flatten(-2))
+            hs.append((_dot3(p.unsqueeze(-2), N) - d - rho.unsqueeze(-1)).flatten(-2))
             if J is not None:  # ∇h = J n, ∂ḣ/∂q_i = n·∂v/∂q_i
                 n_ = N.unsqueeze(-2)  # (H, 1, 3)
-                dhs.append((J.unsqueeze(-3) * n_).sum(-1).flatten(-3, -2))
-                dhds.append((dv_dq.unsqueeze(-3) * n_).sum(-1).flatten(-3, -2))
+                dhs.append(_dot3(J.unsqueeze(-3), n_).flatten(-3, -2))
+                dhds.append(_dot3(dv_dq.unsqueeze(-3), n_).flatten(-3, -2))
         if not hs:
             return p.new_zeros(*batch, 0), None, None
         h = torch.cat(hs, -1)
