@@ -187,3 +187,40 @@ def test_no_cycle_between_subpackages():
 
     cycles = sorted(p for p in packages if p in reach(p))
     assert cycles == [], f"subpackages on an import cycle: {cycles}"
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def test_no_private_name_used_across_modules():
+    # A module's `_name`s are its own: another module neither imports one
+    # (`from torchcbf.x import _f`) nor reaches one through a module alias
+    # (`x._f`). Private modules (`_validation`, `qp._common`) are shared on
+    # purpose and may be imported whole.
+    bad = []
+    for name, path in MODULES.items():
+        tree = ast.parse(path.read_text())
+        aliases = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                targets = _imported(name, node, path.name == "__init__.py")
+                for target, alias in zip(targets, node.names, strict=True):
+                    whole_module = target.endswith("." + alias.name)
+                    if _private(alias.name) and not whole_module and target in MODULES:
+                        bad.append(f"{name}: from {target} import {alias.name}")
+                    if whole_module:
+                        aliases[alias.asname or alias.name] = target
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name in MODULES and alias.asname:
+                        aliases[alias.asname] = alias.name
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in aliases
+                and _private(node.attr)
+            ):
+                bad.append(f"{name}: {node.value.id}.{node.attr}")
+    assert bad == [], sorted(set(bad))

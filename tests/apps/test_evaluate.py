@@ -292,7 +292,7 @@ def test_collection_explores_randomised_obstacles(monkeypatch):
 
     monkeypatch.setattr(rnd, "EvaluationController", Recording)
     sc = replace(SCENARIO, collection_rounds=2, duration=0.05)
-    configs = [rnd._group_config(sc, c, s) for c, s in ((0.1, 0), (0.3, 1))]
+    configs = [rnd.group_config(sc, c, s) for c, s in ((0.1, 0), (0.3, 1))]
     data = rnd.collect_group_transitions(
         configs,
         Panda(),

@@ -162,7 +162,7 @@ def _lumped_inertia(model: mujoco.MjModel, poses: dict) -> dict[str, np.ndarray]
     return {"mass": mass, "com": com, "inertia_com": inertia_com}
 
 
-def _chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
+def chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     """Read the serial hinge chain of ``model`` and lump jointless bodies.
 
     Returns numpy arrays (float64) describing each link ``k`` (the body of
@@ -412,7 +412,7 @@ class RigidBodyDynamics(nn.Module):
 
     def __init__(self, model: mujoco.MjModel) -> None:
         super().__init__()
-        data = _chain_from_model(model)
+        data = chain_from_model(model)
         self.nv = int(model.nv)
         self.joint_bodies = tuple(int(b) for b in data["joint_body"])
         f64 = torch.float64
@@ -707,7 +707,7 @@ class LinkPoints(nn.Module):
 
     def __init__(self, model: mujoco.MjModel, points) -> None:
         super().__init__()
-        data = _chain_from_model(model)
+        data = chain_from_model(model)
         resolved = [_resolve_point(model, data, spec) for spec in points]
         self.nv = int(model.nv)
         self.names = tuple(r[0] for r in resolved)
@@ -786,7 +786,7 @@ class SitePosition(nn.Module):
         names = [model.site(i).name for i in range(model.nsite)]
         if site not in names:
             raise ModelError(f"`site` {site!r} is not a site of the model: {names}")
-        data = _chain_from_model(model)
+        data = chain_from_model(model)
         sid = names.index(site)
         body = int(model.site_bodyid[sid])
         link = int(data["body_link"][body])

@@ -83,7 +83,7 @@ class GPData:
     n_transitions: int
 
 
-def _transitions_inside_limits(panda: Panda, log: SimLog, margin: float):
+def transitions_inside_limits(panda: Panda, log: SimLog, margin: float):
     """Valid ``(x_k, u_k, x_{k+1})`` of ``log`` away from the joint limits.
 
     MuJoCo's joint-limit constraint forces act only beyond a limit; they are not
@@ -128,7 +128,9 @@ def _nominal_rollouts(config: FrankaScenario, panda: Panda, progress: bool) -> S
     return loop.run(nominal, config.duration, q0=q0, progress=progress)
 
 
-def _dataset(config: FrankaScenario, panda: Panda, x, u, x_next, dt) -> GPData:
+def gp_data_from_transitions(
+    config: FrankaScenario, panda: Panda, x, u, x_next, dt
+) -> GPData:
     data = disturbance_targets(
         x, u, x_next, dt, panda, noise_bound=config.noise_bound, seed=config.seed
     )
@@ -183,9 +185,9 @@ def collect_transitions(
     """
     margin = config.collection_limit_margin
     log = _nominal_rollouts(config, panda, progress)
-    x, u, x_next = _transitions_inside_limits(panda, log, margin)
+    x, u, x_next = transitions_inside_limits(panda, log, margin)
     for _ in range(1, config.collection_rounds if config.exploration_methods else 1):
-        data = _dataset(config, panda, x, u, x_next, log.dt)
+        data = gp_data_from_transitions(config, panda, x, u, x_next, log.dt)
         gp = fit_gp(config, data.dataset)
         eta_bar = gp.max_error_bound(data.region)
         log2, _ = run_methods(
@@ -197,7 +199,7 @@ def collect_transitions(
             horizon=config.horizon,
             progress=progress,
         )
-        x2, u2, xn2 = _transitions_inside_limits(panda, log2, margin)
+        x2, u2, xn2 = transitions_inside_limits(panda, log2, margin)
         x, u, x_next = torch.cat([x, x2]), torch.cat([u, u2]), torch.cat([x_next, xn2])
     return x, u, x_next, log.dt
 
@@ -207,7 +209,7 @@ def collect_gp_data(
 ) -> GPData:
     """The GP dataset and operating region from :func:`collect_transitions`."""
     x, u, x_next, dt = collect_transitions(config, panda, progress=progress)
-    return _dataset(config, panda, x, u, x_next, dt)
+    return gp_data_from_transitions(config, panda, x, u, x_next, dt)
 
 
 def fit_gp(config: FrankaScenario, dataset: DisturbanceDataset) -> DisturbanceGP:

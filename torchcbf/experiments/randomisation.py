@@ -38,10 +38,10 @@ from torchcbf.experiments.episodes import (
     quiet_divergence,
 )
 from torchcbf.experiments.franka import (
-    _dataset,
-    _transitions_inside_limits,
     collection_targets,
     fit_gp,
+    gp_data_from_transitions,
+    transitions_inside_limits,
 )
 from torchcbf.robots import Panda
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
@@ -52,10 +52,14 @@ __all__ = [
     "Episodes",
     "GPModel",
     "Randomisation",
+    "cache_path",
     "collect_group_transitions",
     "draw_episodes",
+    "fit_group",
     "fit_gps",
     "gp_scales",
+    "group_config",
+    "load_cached",
 ]
 
 # Exploration obstacle / q(0) draws per group and collection round (plus the
@@ -197,7 +201,8 @@ class GPModel:
     cached: bool
 
 
-def _group_config(scenario: FrankaScenario, scale: float, seed: int) -> FrankaScenario:
+def group_config(scenario: FrankaScenario, scale: float, seed: int) -> FrankaScenario:
+    """The scenario of one GP group: its disturbance scale and seed."""
     return replace(scenario, disturbance_scale=float(scale), seed=int(seed))
 
 
@@ -241,7 +246,7 @@ def _variations(
 
 
 def _env_transitions(panda: Panda, log, cols: torch.Tensor, margin: float):
-    """``_transitions_inside_limits`` of the environments ``cols`` of ``log``."""
+    """``transitions_inside_limits`` of the environments ``cols`` of ``log``."""
     env_fields = ("q", "qd", "u_cmd", "u_applied", "clipped", "ee")
     sub = replace(
         log,
@@ -253,7 +258,7 @@ def _env_transitions(panda: Panda, log, cols: torch.Tensor, margin: float):
         disturbance_scale=log.disturbance_scale[cols],
         extras={},
     )
-    return _transitions_inside_limits(panda, sub, margin)
+    return transitions_inside_limits(panda, sub, margin)
 
 
 def _nominal_round(configs, panda: Panda, draws, stepper: str, progress: bool):
@@ -288,7 +293,7 @@ def _provisional_gps(configs, panda: Panda, data, dt: float) -> list[tuple]:
     """``(gp, η̄)`` of each group's data so far."""
     gps = []
     for c, (x, u, xn) in zip(configs, data, strict=True):
-        d = _dataset(c, panda, x, u, xn, dt)
+        d = gp_data_from_transitions(c, panda, x, u, xn, dt)
         gp = fit_gp(c, d.dataset)
         gps.append((gp, float(gp.max_error_bound(d.region))))
     return gps
@@ -389,7 +394,7 @@ def collect_group_transitions(
     return [(x, u, xn, dt) for x, u, xn in data]
 
 
-def _cache_path(
+def cache_path(
     cfg: FrankaScenario, randomisation, variations, horizon, cache_dir: Path | None
 ) -> tuple[Path | None, str]:
     """Where group ``cfg``'s transitions are cached, and the key they are
@@ -400,7 +405,7 @@ def _cache_path(
     return path, key
 
 
-def _load_cached(path: Path | None, key: str) -> tuple | None:
+def load_cached(path: Path | None, key: str) -> tuple | None:
     """The cached ``(x, u, x_next, dt)`` at ``path`` saved under ``key``, else
     ``None`` (a missing, unreadable or stale file)."""
     if path is None or not path.exists():
@@ -414,10 +419,10 @@ def _load_cached(path: Path | None, key: str) -> tuple | None:
     return saved["x"], saved["u"], saved["x_next"], float(saved["dt"])
 
 
-def _fit_group(cfg: FrankaScenario, panda: Panda, transitions, cached: bool):
+def fit_group(cfg: FrankaScenario, panda: Panda, transitions, cached: bool):
     """The :class:`GPModel` of one group's transitions."""
     x, u, xn, dt = transitions
-    data = _dataset(cfg, panda, x, u, xn, dt)
+    data = gp_data_from_transitions(cfg, panda, x, u, xn, dt)
     gp = fit_gp(cfg, data.dataset)
     eta_bar = float(gp.max_error_bound(data.region))
     return GPModel(
@@ -450,15 +455,15 @@ def fit_gps(
     ``gp_transitions_<hash>.pt``, keyed by everything it depends on, and reused
     while that is unchanged (collecting costs minutes)."""
     configs = [
-        _group_config(scenario, c, seed + g) for g, c in enumerate(scales.tolist())
+        group_config(scenario, c, seed + g) for g, c in enumerate(scales.tolist())
     ]
     paths = [
-        _cache_path(cfg, randomisation, variations, horizon, cache_dir)
+        cache_path(cfg, randomisation, variations, horizon, cache_dir)
         for cfg in configs
     ]
     found = {}
     for g, (path, key) in enumerate(paths):
-        saved = _load_cached(path, key)
+        saved = load_cached(path, key)
         if saved is not None:
             found[g] = saved
     missing = [g for g in range(len(configs)) if g not in found]
@@ -479,6 +484,6 @@ def fit_gps(
                 torch.save({"key": key, "x": x, "u": u, "x_next": xn, "dt": dt}, path)
             fresh[g] = (x, u, xn, dt)
     return [
-        _fit_group(cfg, panda, found[g] if g in found else fresh[g], g in found)
+        fit_group(cfg, panda, found[g] if g in found else fresh[g], g in found)
         for g, cfg in enumerate(configs)
     ]

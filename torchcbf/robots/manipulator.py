@@ -30,7 +30,7 @@ from torchcbf.dynamics.rigid_body import (
     RigidBodyDynamics,
     SitePosition,
     SiteTerms,
-    _chain_from_model,
+    chain_from_model,
     spd_solve,
 )
 from torchcbf.errors import ConfigurationError, ModelError, ShapeError
@@ -127,7 +127,7 @@ def load_mjcf(mjcf, arg: str = "mjcf") -> tuple[mujoco.MjModel, Path | None]:
     return model, path.resolve()
 
 
-def _build_kinematic_chain(path: Path, model: mujoco.MjModel) -> pk.Chain:
+def build_kinematic_chain(path: Path, model: mujoco.MjModel) -> pk.Chain:
     """A float64 pytorch-kinematics chain of the MJCF at ``path``.
 
     ``build_chain_from_mjcf`` stores the frame offsets in float32 (an error of
@@ -229,7 +229,7 @@ def _check_actuators(model: mujoco.MjModel) -> None:
             )
 
 
-def _torque_limits(model: mujoco.MjModel) -> np.ndarray:
+def model_torque_limits(model: mujoco.MjModel) -> np.ndarray:
     """Per-joint torque bound from the joint actuators' control ranges (times
     their gears), their force ranges and the joints' actuator force ranges: the
     smallest symmetric bound among those set; ``inf`` where none is."""
@@ -260,7 +260,7 @@ def _resolve_torque_limits(model: mujoco.MjModel, torque_limits) -> torch.Tensor
     """The given limits, checked, or the model's; every joint must have one."""
     nv = int(model.nv)
     if torque_limits is None:
-        limits = _torque_limits(model)
+        limits = model_torque_limits(model)
         missing = [
             model.joint(j).name or str(j) for j in np.flatnonzero(~np.isfinite(limits))
         ]
@@ -468,7 +468,7 @@ class Manipulator(ControlAffineSystem):
             ConfigurationError: ``per_link`` < 1.
         """
         _check_per_link(per_link)
-        model, data = self.model, _chain_from_model(self.model)
+        model, data = self.model, chain_from_model(self.model)
         names, specs, radii = [], [], []
         covered = set()
         for g in range(model.ngeom):
@@ -492,7 +492,7 @@ class Manipulator(ControlAffineSystem):
 
     def _segment_points(self, per_link: int) -> list[tuple[int, str, tuple]]:
         """``(link, name, spec)`` of :meth:`link_points`."""
-        data = _chain_from_model(self.model)
+        data = chain_from_model(self.model)
         t = (np.arange(per_link) + 0.5) / per_link
         out = []
         for k, (a, b) in enumerate(self._link_segments(data)):
@@ -764,7 +764,7 @@ class Manipulator(ControlAffineSystem):
                 "Manipulator was built from an MjModel"
             )
         if self._pk_chain is None:
-            self._pk_chain = _build_kinematic_chain(self.mjcf_path, self.model)
+            self._pk_chain = build_kinematic_chain(self.mjcf_path, self.model)
         chain = self._pk_chain
         if chain.device != q.device:
             self._pk_chain = chain = chain.to(device=q.device)

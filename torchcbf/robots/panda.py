@@ -23,8 +23,6 @@ from torchcbf.robots.manipulator import (
     Manipulator,
     PointSet,
     SecondOrderTerms,  # noqa: F401  (importable from here, where it lived)
-    _build_kinematic_chain,  # noqa: F401
-    _torque_limits,  # noqa: F401
 )
 
 DEFAULT_MJCF = Path(__file__).with_name("panda.xml")

@@ -37,7 +37,7 @@ from torch import nn
 import torchcbf as tc
 from torchcbf._validation import check_finite
 from torchcbf.errors import ConfigurationError, ShapeError
-from torchcbf.tuning.rollout import PandaScenarios, PandaTuningModel, _GroupMean
+from torchcbf.tuning.rollout import GroupMean, PandaScenarios, PandaTuningModel
 
 __all__ = [
     "FilteredPolicy",
@@ -329,7 +329,7 @@ def imitation_filter(
     the rows at ``data.x`` once (:class:`_CachedRows`; called on that very
     tensor the filter then answers exactly as without the cache)."""
     params.requires_grad_(False)
-    gp = _GroupMean(gps, data.group)
+    gp = GroupMean(gps, data.group)
     filt = params.safety_filter(panda, data.center, radius, gp, data.eta_bar, limits)
     if not cache:
         return filt
@@ -442,10 +442,10 @@ def scenario_gps(
     from dataclasses import replace
 
     from torchcbf.experiments.franka import (
-        _dataset,
-        _transitions_inside_limits,
         collection_targets,
         fit_gp,
+        gp_data_from_transitions,
+        transitions_inside_limits,
     )
     from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
 
@@ -460,8 +460,8 @@ def scenario_gps(
         loop = MujocoLoop(panda, envs, disturbance_scale=c, dt=dt)
         with torch.no_grad():
             log = loop.run(nominal, cfg.duration, q0=q0, progress=False)
-        x, u, xn = _transitions_inside_limits(panda, log, cfg.collection_limit_margin)
-        data = _dataset(cfg, panda, x, u, xn, log.dt)
+        x, u, xn = transitions_inside_limits(panda, log, cfg.collection_limit_margin)
+        data = gp_data_from_transitions(cfg, panda, x, u, xn, log.dt)
         gp = fit_gp(cfg, data.dataset)
         out.append((gp, float(gp.max_error_bound(data.region))))
     return out

@@ -293,7 +293,7 @@ def draw_scenarios(
     return PandaScenarios(eps.center, eps.q0, eps.scale, eps.group, eta, mode, d, rho)
 
 
-class _GroupMean:
+class GroupMean:
     """``mean(x)``: each row's own GP (differentiable)."""
 
     def __init__(self, gps, group: torch.Tensor) -> None:
@@ -362,7 +362,7 @@ class PandaTuningModel:
         self.panda = panda
         self.config = config
         self.sc = scenarios
-        self.gp = _GroupMean(gps, scenarios.group)
+        self.gp = GroupMean(gps, scenarios.group)
         self.reference = reference(config)
         self._cache = None
 

@@ -87,18 +87,18 @@ def _submit_gps(study: Study, cache_dir: Path, ray):
     data a local run would not have collected."""
     scales = study.gp_scales().tolist()
     configs = [
-        rnd._group_config(study.scenario, c, study.seed + g)
+        rnd.group_config(study.scenario, c, study.seed + g)
         for g, c in enumerate(scales)
     ]
     paths = [
-        rnd._cache_path(
+        rnd.cache_path(
             cfg, study.randomisation, study.variations, study.explore_horizon, cache_dir
         )
         for cfg in configs
     ]
     refs, cached = {}, set()
     for g, (path, key) in enumerate(paths):
-        saved = rnd._load_cached(path, key)
+        saved = rnd.load_cached(path, key)
         if saved is not None:
             refs[g] = ray.put(saved)
             cached.add(g)

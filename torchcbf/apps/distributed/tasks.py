@@ -58,7 +58,7 @@ def fit_task(config, transitions, cached: bool, seed: int):
     """One group's :class:`~torchcbf.experiments.randomisation.GPModel`."""
     _as_in_the_local_run(seed)
     # fit_gps's own per-group step (the module keeps it private)
-    return rnd._fit_group(config, _panda(), transitions, cached)
+    return rnd.fit_group(config, _panda(), transitions, cached)
 
 
 def batch_task(spec: MethodSpec, shared: tuple, batch: Batch, seed: int, batch_fn):
