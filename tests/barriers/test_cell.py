@@ -177,6 +177,37 @@ def test_rows_equal_scalar_barriers(panda, cell, states, toys, assert_close):
                 assert_close(a, b, "tight", rel=True, msg=f"{msg} {key}")
 
 
+def test_all_rows_before_normalisation_equal_scalar_barriers(
+    panda, cell, states, toys, assert_close
+):
+    """All 134 rows of GP-P-HOCBF before normalisation (``_rows``: the row
+    times its positive factor) against each row alone on the second-order
+    path. Compared before normalisation because a row whose L_g ψ_1 vanishes
+    structurally (a point on link 2's axis vs the table: |A| ~ 1e-34) has a
+    direction of rounding noise once scaled to unit norm."""
+    x = states[:2]
+    gp, eta, eps = toys.PandaGP(), toys.PANDA_ETA, tb.ExpEpsilon(1.0, 10.0)
+    m = tm.GPPHOCBF(cell, panda, gp, ALPHAS, eta, eps, validate=False)
+    raw = m._rows(x, False, False)
+    for k in range(cell.num_rows):
+        ref = tm.GPPHOCBF(
+            _Row(cell, k),
+            panda,
+            gp,
+            ALPHAS,
+            eta,
+            eps,
+            validate=False,
+            chain="second-order",
+        )
+        one = ref._rows(x, False, False)
+        scale = max(1.0, float(one.b.abs().max()), float(one.A.abs().max()))
+        msg = f"row {k} ({cell.row_names[k]})"
+        assert_close(raw.A[:, k], one.A, 1e-12 * scale, msg=msg)
+        assert_close(raw.b[:, k], one.b, 1e-12 * scale, msg=msg)
+        assert_close(raw.diagnostics.h_star[:, k], one.diagnostics.h_star, 1e-12)
+
+
 def test_one_row_equals_sphere_barrier(toys, assert_close):
     """K = 1 (the tcp site as the only point, radius 0, one sphere): the
     vector rows equal SphereBarrier's scalar analytic rows to 1e-14."""

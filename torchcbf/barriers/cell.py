@@ -170,7 +170,12 @@ class CellBarrier(Barrier):
         ShapeError: a centre or normal not of shape (3,).
 
     The start state is checked by :meth:`check_start`, which a constraint
-    method also runs on its first validated call.
+    method also runs on its first validated call. A row that the input
+    cannot change (a point on link 1 against the table: ``L_g ψ_1 = 0``)
+    reads ``0·u ≥ b`` up to rounding: scaled to unit norm, its direction is
+    rounding noise and ``|b|`` huge; like the exact row it holds for every
+    ``u`` when ``b < 0`` and for none when ``b > 0``. Leave such pairs out of
+    a scene when they are known.
 
     Example:
         Two points on a UR5e, one sphere, a table at ``z = -0.5`` and the
