@@ -20,8 +20,8 @@ which adds ``q = 1/ρ`` to their Gram diagonal and makes them always independent
 
 The answer is then recomputed by the closed form on the final working set
 (a small solve, the only step autograd sees), and certified by its KKT
-residual. Infeasibility is proven by a Farkas certificate read off the relaxed
-solution, feasibility by a certified hard solution.
+residual. Infeasibility is proven by a Farkas certificate (the loop's dual
+ray, or the relaxed slacks), feasibility by a certified hard solution.
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ RATIO_TOL = 1e-11
 # Reciprocal condition estimate of the final Gram matrix below which the
 # closed form is refused (``ok`` False).
 COND_TOL = 1e-13
+# Margin over the relaxed KKT residual's rounding floor (see solve_relaxed).
+RELAXED_ROUNDING = 8.0
 # Iterations between two exact recomputations of the working set's inverse
 # Gram matrix (see :func:`_refresh`).
 REFRESH_EVERY = 4
@@ -84,7 +86,9 @@ class _State(NamedTuple):
     bool, ``lam`` `N x K` multipliers, ``H`` `N x K x K` inverse Gram matrix of
     the working set (zero outside it), ``W`` `N x n x K` working normals;
     ``p`` `N` the constraint being added, ``lam_p`` its multiplier so far,
-    ``has_p``; ``done``, ``infeasible``, ``overflow`` (no free slot) `N` bool.
+    ``has_p``; ``done``, ``infeasible``, ``overflow`` (no free slot) `N` bool;
+    ``ray`` `N x K`: where infeasible, ``n_p = Σ ray_k n_k`` with every
+    ``ray_k ≤ 0`` (the dual ray that proves it, see :func:`farkas_rows`).
     """
 
     z: torch.Tensor
@@ -99,6 +103,7 @@ class _State(NamedTuple):
     done: torch.Tensor
     infeasible: torch.Tensor
     overflow: torch.Tensor
+    ray: torch.Tensor
 
 
 def _constraints(A, b, lb, ub, q_rows: float) -> _Constraints:
@@ -138,21 +143,10 @@ def _initial_state(z_nom, lb, ub, r: int, K: int) -> _State:
     W = torch.diag_embed(sign * act_box)
     W = torch.cat([W, W.new_zeros(N, n, pad)], 2)
     z = C.clip(z_nom, lb, ub)
-    zeros_b = torch.zeros(N, dtype=torch.bool, device=z.device)
-    return _State(
-        z,
-        idx,
-        act,
-        lam,
-        H,
-        W,
-        idx.new_zeros(N),
-        z.new_zeros(N),
-        zeros_b,
-        zeros_b,
-        zeros_b,
-        zeros_b,
-    )
+    # four distinct flags: a traced while_loop refuses aliased loop inputs
+    flags = [torch.zeros(N, dtype=torch.bool, device=z.device) for _ in range(4)]
+    p, lam_p, ray = idx.new_zeros(N), z.new_zeros(N), lam.new_zeros(N, K)
+    return _State(z, idx, act, lam, H, W, p, lam_p, *flags, ray)
 
 
 def _pick(cons: _Constraints, st: _State, tol):
@@ -211,7 +205,11 @@ def _step(cons: _Constraints, st: _State, tol) -> _State:
     st = st._replace(z=z, lam=lam, lam_p=lam_p, p=p, has_p=has_p, done=done)
     st = _add(st, add, n_p, r, delta)
     st = _drop(st, drop, l)
-    return st._replace(done=st.done | infeasible, infeasible=st.infeasible | infeasible)
+    return st._replace(
+        done=st.done | infeasible,
+        infeasible=st.infeasible | infeasible,
+        ray=torch.where(infeasible.unsqueeze(-1), r, st.ray),
+    )
 
 
 def _add(st: _State, add, n_p, r, delta) -> _State:
@@ -260,14 +258,29 @@ def _drop(st: _State, drop, l) -> _State:
 
 
 @torch.no_grad()
+def farkas_rows(st: _State, r: int) -> torch.Tensor:
+    """The row part `N x r` of the infeasibility ray ``y = e_p − Σ ray_k e_k``
+    (the bounds' parts dropped: :func:`~torchcbf.qp._common.farkas_margin`
+    maximises over the box itself); zero where no ray was found."""
+    N = st.p.shape[0]
+    y = st.ray.new_zeros(N, r + 1)
+    rows = st.act & (st.idx < r) & st.infeasible.unsqueeze(-1)
+    y = y.scatter_add(1, torch.where(rows, st.idx, r), -st.ray * rows)
+    p_row = (st.infeasible & (st.p < r)).unsqueeze(-1)
+    y = y.scatter_add(1, torch.where(p_row, st.p.unsqueeze(-1), r), p_row.to(y.dtype))
+    return y[:, :r]
+
+
+@torch.no_grad()
 def active_set(z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol):
     """Run the active-set loop; the final :class:`_State` (no gradient).
 
     ``q_rows`` 0 for the hard problem, ``1/ρ`` for the relaxed one; ``slots``
     defaults to ``n`` (hard) or ``n + r`` (relaxed), enough for any answer;
-    ``iters`` to :func:`default_iterations`. ``tol`` `N` is the selection
-    threshold. Outside ``torch.compile`` the loop stops once every element is
-    done (one host read per iteration).
+    ``iters`` to :func:`default_iterations` (rounded up to whole rounds of
+    ``REFRESH_EVERY``). ``tol`` `N` is the selection threshold. The loop stops
+    once every element is done (eagerly one host read per round; traced, the
+    condition of a ``torch.while_loop``).
     """
     N, r, n = A.shape
     if slots is None:
@@ -276,14 +289,37 @@ def active_set(z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol):
         iters = default_iterations(n, r) + (slots - n)
     cons = _constraints(A, b, lb, ub, q_rows)
     st = _initial_state(z_nom, lb, ub, r, slots)
-    eager = not torch.compiler.is_compiling()
-    for k in range(iters):
-        st = _step(cons, st, tol)
-        if (k + 1) % REFRESH_EVERY == 0:
-            st = _refresh(cons, st, z_nom)
-        if eager and bool(st.done.all()):
+    rounds = -(-iters // REFRESH_EVERY)
+    if torch.compiler.is_compiling():
+        return _traced_loop(cons, st, z_nom, tol, rounds), cons
+    for _ in range(rounds):
+        st = _round(cons, st, z_nom, tol)
+        if bool(st.done.all()):  # eagerly: stop once every element is done
             break
     return st, cons
+
+
+def _round(cons: _Constraints, st: _State, z_nom, tol) -> _State:
+    """``REFRESH_EVERY`` iterations, then the exact recomputation."""
+    for _ in range(REFRESH_EVERY):
+        st = _step(cons, st, tol)
+    return _refresh(cons, st, z_nom)
+
+
+def _traced_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _State:
+    """The rounds as one ``torch.while_loop``: traced once (an unrolled loop
+    costs ``torch.export`` seconds per iteration), and it still stops once
+    every element is done."""
+
+    def cond(k, *fields):
+        return (k < rounds) & ~_State(*fields).done.all()
+
+    def body(k, *fields):
+        return (k + 1, *_round(cons, _State(*fields), z_nom, tol))
+
+    k0 = torch.zeros((), dtype=torch.long, device=z_nom.device)
+    out = torch.while_loop(cond, body, (k0, *st))
+    return _State(*out[1:])
 
 
 def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
@@ -299,6 +335,8 @@ def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
     M = st.W.transpose(-1, -2) @ st.W + torch.diag_embed(q_w + (1.0 - af))
     L, info = torch.linalg.cholesky_ex(M)
     ok = info == 0
+    eye = torch.eye(K, dtype=M.dtype, device=M.device)
+    L = torch.where(ok[:, None, None], L, eye)  # (kept below) no inverse of 0
     H = torch.cholesky_inverse(L) * af.unsqueeze(-1) * af.unsqueeze(-2)
     # the point of the working set plus the pending constraint's share so far
     n_p = cons.normals.gather(1, st.p.view(-1, 1, 1).expand(-1, 1, n)).squeeze(1)
@@ -343,6 +381,12 @@ def closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
     M = torch.where(ok[:, None, None], M, eye)
     rhs = c_w - C.matvec(Wt, z_nom) * af
     lam = torch.linalg.solve(M, rhs)
+    # one step of iterative refinement with the residual read off z (O(1)
+    # terms, where M λ has terms of size ‖λ‖ ~ ρσ on relaxed rows); in exact
+    # arithmetic the step is zero, so the gradient is unchanged
+    z = z_nom + C.rmatvec(Wt, lam)
+    res = (c_w - C.matvec(Wt, z) - q_w * lam) * af
+    lam = lam + torch.linalg.solve(M, res)
     z = z_nom + C.rmatvec(Wt, lam)
     z = torch.where(z > ub, ub, torch.where(z < lb, lb, z))
     rows = act & (idx < r)
@@ -386,11 +430,11 @@ class ManyRowSolution(NamedTuple):
 
 
 def solve_hard(z_nom, A, b, lb, ub, scale, iters=None):
-    """The hard problem: ``(z, ν, certified, infeasible_seen)``, `N` masks.
+    """The hard problem: ``(z, ν, certified, y)``.
 
     ``z`` is differentiable (closed form on the working set found with no
-    gradient); ``infeasible_seen`` is the loop's own verdict (a dual ray),
-    which the caller confirms with a Farkas certificate.
+    gradient); ``y`` `N x r` is the loop's infeasibility ray on the rows (zero
+    where it found none), which the caller checks as a Farkas certificate.
     """
     st, _ = active_set(
         z_nom.detach(),
@@ -404,14 +448,15 @@ def solve_hard(z_nom, A, b, lb, ub, scale, iters=None):
     z, nu, ok = closed_form(z_nom, A, b, lb, ub, st.idx, st.act)
     finished = st.done & ~st.infeasible & ~st.overflow
     good = finished & C.certify(z, nu, ok, z_nom, A, b, lb, ub, C.KKT_TOL * scale)
-    return z, nu, good, st.infeasible
+    return z, nu, good, farkas_rows(st, A.shape[1])
 
 
 def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None):
     """The relaxed problem: ``(u, ν, σ, certified)`` with ``σ = ν/ρ``.
 
     Its KKT conditions are those of the hard problem with ``b − σ`` for ``b``
-    (``σ`` fixed), which is how it is certified.
+    (``σ`` fixed), which is how it is certified, within ``KKT_TOL`` x scale
+    plus the rounding floor of multipliers of size ``ρσ``.
     """
     q = 1.0 / rho
     st, _ = active_set(
@@ -427,8 +472,15 @@ def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None):
     u, nu, ok = closed_form(u_nom, A, b, lb, ub, st.idx, st.act, q)
     sigma = nu * q
     finished = st.done & ~st.overflow
-    b_eff = b.detach() - sigma.detach()
-    good = finished & C.certify(u, nu, ok, u_nom, A, b_eff, lb, ub, C.KKT_TOL * scale)
+    with torch.no_grad():
+        b_eff = b - sigma
+        # the residual's rounding floor: rows' multipliers are ρσ (up to ~1e7
+        # for ρ = 1e6), and a backward-stable solve leaves A u + σ − b at
+        # about eps·‖ν‖₁·max‖aᵢ‖² (measured: at most 0.8 of it)
+        floor = RELAXED_ROUNDING * torch.finfo(A.dtype).eps * nu.abs().sum(-1)
+        floor = floor * (A**2).sum(-1).amax(-1)
+        tol = C.KKT_TOL * scale + floor
+    good = finished & C.certify(u, nu, ok, u_nom, A, b_eff, lb, ub, tol)
     return u, nu, sigma, good
 
 
@@ -440,9 +492,10 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     ``torch.compile`` / ``torch.export`` every element runs both problems in
     fixed shapes; eagerly the relaxed one runs only where the hard one is not
     certified. Feasibility: a certified hard solution proves it; a Farkas
-    certificate read off the relaxed solution (``σ``), or a row the box cannot
-    meet, proves infeasibility. Elements with neither are ``certified=False``
-    (the caller's fallback decides them).
+    certificate (the active-set loop's dual ray, or the relaxed slacks ``σ``),
+    or a row the box cannot meet, proves infeasibility. Elements with neither,
+    or whose relaxed solution is not certified, are ``certified=False`` (the
+    caller's fallback decides them).
 
     Returns:
         :class:`ManyRowSolution`.
@@ -451,7 +504,7 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
         scale = C.problem_scale(u_nom, A, b, lb, ub)
         feas_tol = C.FEAS_TOL * scale
         row_bad = ((b - C.box_max(A, lb, ub)) > feas_tol.unsqueeze(-1)).any(-1)
-    z, nu, good, seen = solve_hard(u_nom, A, b, lb, ub, scale, iters)
+    z, nu, good, ray = solve_hard(u_nom, A, b, lb, ub, scale, iters)
     good = good & ~row_bad
     if torch.compiler.is_compiling():
         ur, nur, sigma, good_r = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, iters)
@@ -465,9 +518,16 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
         sigma = torch.zeros_like(nu).index_put(i, sub[2])
         good_r = torch.zeros_like(good).index_put(i, sub[3])
     with torch.no_grad():
-        margin = C.farkas_margin(sigma.detach(), A.detach(), b, lb, ub)
-        proven = ~good & good_r & (row_bad | (margin > feas_tol))
-        feasible = ~proven & ~(~good & seen)
+        # the loop's ray, or the relaxed slacks (close to a ray for a large
+        # ρ), proves infeasibility
+        Ad, bd, lbd, ubd = A.detach(), b.detach(), lb.detach(), ub.detach()
+        margin = torch.maximum(
+            C.farkas_margin(ray, Ad, bd, lbd, ubd),
+            C.farkas_margin(sigma.detach(), Ad, bd, lbd, ubd),
+        )
+        infeasible = ~good & (row_bad | (margin > feas_tol))
+        proven = infeasible & good_r
+        feasible = ~infeasible
     u = torch.where(feasible.unsqueeze(-1), z, ur)
     nu = torch.where(feasible.unsqueeze(-1), nu, nur)
     slack = torch.where(feasible, 0.0, sigma.amax(-1)).to(u.dtype)

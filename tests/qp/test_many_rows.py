@@ -1,0 +1,388 @@
+"""Many-row exact QP (qp/many_rows.py) against Clarabel, qpth, gradcheck.
+
+5,000 random problems in the default run, in families: random feasible,
+degenerate (duplicated rows, positive multiples of a row, zero rows, rows
+through a box corner where the solution sits), redundant (nonnegative
+combinations of other rows, weakly or strictly implied) and infeasible
+(contradictory rows, a row the box cannot meet, a zero row with b > 0, rows
+each feasible alone but not together in the box). Each goes through the public
+path (``solve_cbf_qp_with_report``, backend ``"exact"``); Clarabel solves each
+problem alone at tolerances 1e-12 (at its defaults it is only ~1e-4 accurate).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from torchcbf.qp import many_rows
+from torchcbf.qp.solve import solve_cbf_qp, solve_cbf_qp_with_report
+
+clarabel = pytest.importorskip("clarabel")
+sparse = pytest.importorskip("scipy.sparse")
+
+f64 = torch.float64
+U = 2.0  # box |u_i| <= U
+RHO = 1e6  # the default slack penalty
+
+
+def _unit(g, *shape):
+    a = torch.randn(*shape, generator=g, dtype=f64)
+    return a / a.norm(dim=-1, keepdim=True)
+
+
+def feasible_family(B, r, s, seed):
+    """Rows met by a point inside the box; the nominal pushed against about
+    half of them, so that several bind (unit-ish rows of norm 0.5 to 1.5)."""
+    g = torch.Generator().manual_seed(seed)
+    A = _unit(g, B, r, s) * (0.5 + torch.rand(B, r, 1, generator=g, dtype=f64))
+    u_feas = 0.9 * U * (2 * torch.rand(B, s, generator=g, dtype=f64) - 1)
+    b = (A @ u_feas[..., None]).squeeze(-1)
+    b = b - 0.3 * torch.rand(B, r, generator=g, dtype=f64)
+    c = 2 * torch.rand(B, r, generator=g, dtype=f64)
+    c = c * (torch.rand(B, r, generator=g) < 0.5)
+    u_nom = u_feas - (A.transpose(-1, -2) @ c[..., None]).squeeze(-1)
+    u_nom = u_nom + 1.5 * torch.randn(B, s, generator=g, dtype=f64)
+    return u_nom, A, b
+
+
+def _corner(g, A, b, u_nom, i, r, s):
+    """Rows through a box point ``v`` with some coordinates at a bound, the
+    nominal beyond it in their normal cone: the solution is ``v`` with more
+    active constraints than unknowns."""
+    fix = torch.randperm(s, generator=g)[
+        : int(torch.randint(1, s + 1, (1,), generator=g))
+    ]
+    held = torch.zeros(s, dtype=torch.bool)
+    held[fix] = True
+    sign = torch.sign(torch.randn(s, generator=g, dtype=f64))
+    v = torch.where(held, U * sign, 0.5 * torch.randn(s, generator=g, dtype=f64))
+    m = min(r, s + 2)
+    A[i, :m] = _unit(g, m, s)
+    b[i, :m] = A[i, :m] @ v
+    b[i, m:] = A[i, m:] @ v - 0.5 - torch.rand(r - m, generator=g, dtype=f64)
+    push = torch.where(held, sign * torch.rand(s, generator=g, dtype=f64), 0.0)
+    u_nom[i] = v - A[i, :m].T @ torch.rand(m, generator=g, dtype=f64) + push
+
+
+def degenerate_family(B, r, s, seed):
+    """Feasible problems with a quarter of the rows made degenerate."""
+    g = torch.Generator().manual_seed(seed)
+    u_nom, A, b = feasible_family(B, r, s, seed + 1)
+    k = max(r // 4, 1)
+    dst = torch.arange(r - k, r)
+    for i in range(B):
+        kind = int(torch.randint(0, 4, (1,), generator=g))
+        src = torch.randint(0, r - k, (k,), generator=g)
+        if kind == 0:  # exact duplicates
+            A[i, dst], b[i, dst] = A[i, src], b[i, src]
+        elif kind == 1:  # positive multiples: the same constraint
+            c = 0.5 + 2 * torch.rand(k, 1, generator=g, dtype=f64)
+            A[i, dst], b[i, dst] = c * A[i, src], c[:, 0] * b[i, src]
+        elif kind == 2:  # zero rows, met (b <= 0, half of them b = 0)
+            A[i, dst] = 0.0
+            keep = torch.rand(k, generator=g) < 0.5
+            b[i, dst] = -torch.rand(k, generator=g, dtype=f64) * keep
+        else:
+            _corner(g, A, b, u_nom, i, r, s)
+    return u_nom, A, b
+
+
+def redundant_family(B, r, s, seed):
+    """A quarter of the rows nonnegative combinations of the others; half of
+    them weakly implied (active together with the rows they combine)."""
+    g = torch.Generator().manual_seed(seed)
+    u_nom, A, b = feasible_family(B, r, s, seed + 3)
+    k = max(r // 4, 1)
+    w = torch.rand(B, k, r - k, generator=g, dtype=f64)
+    w = w * (torch.rand(B, k, r - k, generator=g) < 0.3)
+    A[:, r - k :] = w @ A[:, : r - k]
+    margin = 0.1 * torch.rand(B, k, generator=g, dtype=f64)
+    margin = margin * (torch.rand(B, k, generator=g) < 0.5)
+    b[:, r - k :] = (w @ b[:, : r - k, None]).squeeze(-1) - margin
+    return u_nom, A, b
+
+
+def infeasible_family(B, r, s, seed):
+    """Feasible problems made infeasible, four ways (r >= 5)."""
+    g = torch.Generator().manual_seed(seed)
+    u_nom, A, b = feasible_family(B, r, s, seed + 2)
+    for i in range(B):
+        kind = int(torch.randint(0, 4, (1,), generator=g))
+        if kind == 0:  # a u >= beta and a u <= beta - gap
+            j = int(torch.randint(1, r, (1,), generator=g))
+            A[i, j] = -A[i, 0]
+            b[i, j] = -b[i, 0] + 0.05 + torch.rand(1, generator=g, dtype=f64)
+        elif kind == 1:  # a row beyond what the box allows
+            b[i, 0] = (A[i, 0].abs() * U).sum() + 0.01
+            b[i, 0] += torch.rand(1, generator=g, dtype=f64)[0]
+        elif kind == 2:  # a zero row with b > 0
+            A[i, 0] = 0.0
+            b[i, 0] = 0.01 + torch.rand(1, generator=g, dtype=f64)[0]
+        else:  # three rows each met somewhere in the box, their sum not
+            parts = _unit(g, s) + 0.3 * torch.randn(3, s, generator=g, dtype=f64)
+            A[i, :3] = parts
+            b[i, :3] = 0.8 * (parts.abs() * U).sum(-1)
+            A[i, 3] = -parts.sum(0)
+            b[i, 3] = -0.5 * b[i, :3].sum()
+    return u_nom, A, b
+
+
+FAMILIES = {
+    "feasible": feasible_family,
+    "degenerate": degenerate_family,
+    "redundant": redundant_family,
+    "infeasible": infeasible_family,
+}
+
+
+def clarabel_qp(u_nom, A, b, rho=None):
+    """One problem with Clarabel at 1e-12: ``(status, u)``; with ``rho`` the
+    relaxed problem on ``(u, t = √ρ σ)`` (identity Hessian: better scaled
+    than ``σ`` with Hessian ``ρ``)."""
+    r, s = A.shape
+    n = s + (r if rho is not None else 0)
+    rows = [-A]
+    if rho is not None:
+        rows = [np.hstack([-A, -(rho**-0.5) * np.eye(r)])]
+    box = np.eye(s, n)
+    G = np.vstack([*rows, box, -box])
+    h = np.concatenate([-b, np.full(s, U), np.full(s, U)])
+    if rho is not None:
+        G = np.vstack([G, -np.eye(r, n, s)])
+        h = np.concatenate([h, np.zeros(r)])
+    q = np.zeros(n)
+    q[:s] = -u_nom
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = 1e-12
+    settings.tol_feas = settings.tol_ktratio = 1e-12
+    settings.max_iter = 400
+    solver = clarabel.DefaultSolver(
+        sparse.eye(n, format="csc"),
+        q,
+        sparse.csc_matrix(G),
+        h,
+        [clarabel.NonnegativeConeT(G.shape[0])],
+        settings,
+    )
+    sol = solver.solve()
+    return str(sol.status), np.asarray(sol.x[:s])
+
+
+def relaxed_objective(u, u_nom, A, b, rho):
+    """``‖u − u_nom‖² + ρ‖(b − Au)₊‖²`` per element (numpy)."""
+    sigma = np.maximum(b - np.einsum("...rs,...s->...r", A, u), 0.0)
+    return ((u - u_nom) ** 2).sum(-1) + rho * (sigma**2).sum(-1)
+
+
+# (family, rows, inputs, problems): 5,000 in all
+CASES = [
+    ("feasible", 42, 7, 1100),
+    ("feasible", 64, 12, 300),
+    ("feasible", 8, 7, 400),
+    ("feasible", 2, 3, 300),
+    ("degenerate", 42, 7, 700),
+    ("degenerate", 16, 7, 400),
+    ("degenerate", 64, 12, 200),
+    ("redundant", 42, 7, 500),
+    ("redundant", 8, 4, 300),
+    ("infeasible", 42, 7, 400),
+    ("infeasible", 8, 7, 300),
+    ("infeasible", 64, 12, 100),
+]
+
+
+def test_cases_hold_5000_problems():
+    assert sum(c[-1] for c in CASES) == 5000
+
+
+@pytest.mark.parametrize(("family", "r", "s", "B"), CASES)
+def test_matches_clarabel(family, r, s, B):
+    u_nom, A, b = FAMILIES[family](B, r, s, seed=100 * r + s)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U, U, backend="exact")
+    assert bool(torch.isfinite(sol.u).all()) and bool((sol.u.abs() <= U).all())
+    ref = [clarabel_qp(u_nom[i].numpy(), A[i].numpy(), b[i].numpy()) for i in range(B)]
+    status = np.array([st for st, _ in ref])
+    assert set(status) <= {"Solved", "PrimalInfeasible"}, set(status)
+    feasible = torch.from_numpy(status == "Solved")
+    assert torch.equal(sol.feasible, feasible)  # feasibility agrees everywhere
+    assert bool(rep.reliable.all())  # every answer certified
+    assert not bool(rep.fallback.any())  # none handed to qpth
+    u_ref = torch.from_numpy(np.stack([u for _, u in ref]))
+    err = (sol.u - u_ref).abs().amax(-1)[feasible]
+    assert float(err.max()) <= 1e-7 if err.numel() else True
+    if family == "infeasible":
+        assert not bool(feasible.any())
+        assert bool((sol.slack > 1e-3).all())
+    else:
+        assert bool(feasible.all()) and bool((sol.slack == 0).all())
+
+
+@pytest.mark.parametrize(
+    ("r", "s"), [(42, 7), (8, 7), pytest.param(64, 12, marks=pytest.mark.slow)]
+)
+def test_relaxed_solution_is_clarabels_optimum(r, s):
+    """Infeasible members: the relaxed optimum, to 1e-7 at ρ = 100. At
+    ρ = 1e6 the rows' multipliers are ρσ ~ 1e6 and double precision leaves
+    ``u`` about 1e-10 off along the stiff directions (projected gradient
+    ~1e-4; Clarabel, with its iterative refinement, ~1e-8): the objective
+    agrees to 1e-9 relative and the point to 1e-5 (measured 8e-7)."""
+    B = 40
+    u_nom, A, b = infeasible_family(B, r, s, seed=7 + r)
+    for rho, point_tol in ((RHO, 1e-5), (100.0, 1e-7)):
+        sol, rep = solve_cbf_qp_with_report(
+            u_nom, A, b, -U, U, backend="exact", slack_penalty=rho
+        )
+        assert not bool(sol.feasible.any()) and bool(rep.reliable.all())
+        assert not bool(rep.fallback.any())
+        args = (u_nom.numpy(), A.numpy(), b.numpy())
+        ref = [clarabel_qp(*(x[i] for x in args), rho=rho)[1] for i in range(B)]
+        ref = np.stack(ref)
+        ours = relaxed_objective(sol.u.numpy(), *args, rho)
+        theirs = relaxed_objective(ref, *args, rho)
+        assert (ours <= theirs * (1 + 1e-9) + 1e-9).all()
+        assert np.abs(sol.u.numpy() - ref).max() <= point_tol
+        # the slack is the relaxed optimum's largest row violation
+        viol = (b - (A @ sol.u[..., None]).squeeze(-1)).clamp(min=0).amax(-1)
+        assert torch.allclose(sol.slack, viol, rtol=0, atol=1e-12)
+
+
+def test_agrees_with_qpth_on_a_subset(assert_close):
+    u_nom, A, b = feasible_family(80, 8, 7, seed=31)
+    u_i, A_i, b_i = infeasible_family(20, 8, 7, seed=32)
+    u_nom, A, b = torch.cat([u_nom, u_i]), torch.cat([A, A_i]), torch.cat([b, b_i])
+    ex, rep = solve_cbf_qp_with_report(u_nom, A, b, -U, U, backend="exact")
+    qp = solve_cbf_qp(u_nom, A, b, -U, U, backend="qpth")
+    assert bool(rep.reliable.all())
+    assert torch.equal(ex.feasible, qp.feasible)
+    assert int((~ex.feasible).sum()) == 20
+    assert_close(ex.u[:80], qp.u[:80], 1e-6)
+    assert_close(ex.u[80:], qp.u[80:], 1e-5)  # qpth on the relaxed problem
+
+
+def test_traced_path_equals_eager(monkeypatch):
+    """What torch.compile / torch.export trace (both problems on every element,
+    the loop as ``torch.while_loop``) gives the eager answer, bit for bit."""
+    parts = [FAMILIES[name](20, 42, 7, seed=k) for k, name in enumerate(FAMILIES, 50)]
+    u_nom, A, b = (torch.cat(x) for x in zip(*parts, strict=True))
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    eager = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    monkeypatch.setattr(torch, "while_loop", _python_while_loop)
+    traced = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    for x, y in zip(eager, traced, strict=True):
+        assert torch.equal(x, y)
+    assert bool(eager.certified.all()) and int((~eager.feasible).sum()) == 20
+
+
+def _python_while_loop(cond, body, carried):
+    """``torch.while_loop``'s semantics, run eagerly (the real one refuses to
+    run outside a trace when ``is_compiling`` is patched)."""
+    while bool(cond(*carried)):
+        carried = body(*carried)
+    return carried
+
+
+# rows scaled by 1e4 or 1e-6 are beyond the certificates' scale (rows of
+# size O(1)): qpth's fallback fails its check there too, and warns
+@pytest.mark.filterwarnings("ignore::torchcbf.errors.NumericalWarning")
+def test_no_nan_on_hostile_inputs():
+    """Zero rows, huge and tiny rows, duplicated contradictory rows, a box of
+    zero width in one coordinate: finite answers, flags consistent."""
+    g = torch.Generator().manual_seed(5)
+    B, r, s = 64, 12, 5
+    A = torch.randn(B, r, s, generator=g, dtype=f64)
+    A[:8] = 0.0
+    A[8:16] *= 1e4
+    A[16:24] *= 1e-6
+    A[24:32, 1] = -A[24:32, 0]
+    b = torch.randn(B, r, generator=g, dtype=f64)
+    u_nom = 3 * torch.randn(B, s, generator=g, dtype=f64)
+    lo = torch.full((s,), -U, dtype=f64)
+    lo[2] = 0.5
+    hi = torch.full((s,), U, dtype=f64)
+    hi[2] = 0.5
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, lo, hi, backend="exact")
+    assert bool(torch.isfinite(sol.u).all()) and bool(torch.isfinite(sol.slack).all())
+    assert bool(((sol.u >= lo) & (sol.u <= hi)).all())
+    gap = (A @ sol.u[..., None]).squeeze(-1) - b
+    tol = 1e-9 * (1 + b.abs().amax(-1) + A.abs().amax((-1, -2)) * U)
+    met = sol.feasible & rep.reliable
+    assert bool((gap.amin(-1)[met] >= -tol[met]).all())
+    assert bool((sol.slack[~sol.feasible] > 0).all())
+
+
+def _nondegenerate(B, r, s, seed, margin=1e-2):
+    """Feasible problems whose solution is strictly complementary by
+    ``margin`` in every row and bound (so the active set is locally fixed)."""
+    u_nom, A, b = feasible_family(B, r, s, seed)
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    gap = (A @ sol.u[..., None]).squeeze(-1) - b
+    rows_ok = ((sol.nu > margin) & (gap.abs() < 1e-12)) | (
+        (sol.nu == 0) & (gap > margin)
+    )
+    w = u_nom + (A.transpose(-1, -2) @ sol.nu[..., None]).squeeze(-1)
+    box_ok = ((w - lb).abs() > margin) & ((w - ub).abs() > margin)
+    keep = sol.certified & rows_ok.all(-1) & box_ok.all(-1)
+    active = (sol.nu > 0).sum(-1) >= 2
+    idx = torch.nonzero(keep & active).flatten()
+    return u_nom[idx], A[idx], b[idx]
+
+
+@pytest.mark.parametrize(
+    ("r", "s", "fast"),
+    [
+        (3, 2, False),
+        (42, 7, True),
+        pytest.param(6, 3, False, marks=pytest.mark.slow),
+        pytest.param(42, 7, False, marks=pytest.mark.slow),
+    ],
+)
+def test_gradcheck(r, s, fast):
+    """Exact gradients w.r.t. u_nom, A and b through the closed form on the
+    active set (at least two active rows at each problem). Full mode perturbs
+    every input entry (two solves each): 22 solves at 3 rows and 2 inputs;
+    beyond that it is slow, and the default run checks a random projection
+    of the Jacobian (fast mode: a wrong gradient still fails it)."""
+    u_nom, A, b = _nondegenerate(2000, r, s, seed=9)
+    k = 1 if r <= 3 else 2
+    assert u_nom.shape[0] >= k
+    args = tuple(x[:k].clone().requires_grad_() for x in (u_nom, A, b))
+
+    def f(u_nom, A, b):
+        return solve_cbf_qp(u_nom, A, b, -U, U, backend="exact").u
+
+    assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-7, fast_mode=fast)
+
+
+@pytest.mark.parametrize("fast", [True, pytest.param(False, marks=pytest.mark.slow)])
+def test_gradcheck_relaxed(fast):
+    """The relaxed solution (infeasible elements) is differentiable too."""
+    u_nom, A, b = infeasible_family(40, 5, 3, seed=11)
+    sol = solve_cbf_qp(u_nom, A, b, -U, U, backend="exact", slack_penalty=10.0)
+    gap = (A @ sol.u[..., None]).squeeze(-1) - b
+    inside = (sol.u.abs() < U - 1e-2).all(-1) & (gap.abs() > 1e-3).all(-1)
+    idx = torch.nonzero(inside & ~sol.feasible).flatten()[:2]
+    assert idx.numel() == 2
+    args = tuple(x[idx].clone().requires_grad_() for x in (u_nom, A, b))
+
+    def f(u_nom, A, b):
+        out = solve_cbf_qp(u_nom, A, b, -U, U, backend="exact", slack_penalty=10.0)
+        return out.u, out.slack
+
+    assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-7, fast_mode=fast)
+
+
+def test_iteration_cap_leaves_elements_uncertified_not_wrong():
+    """Stopped early (two rounds), the solver certifies only what it finished;
+    the public path hands the rest to checked qpth and flags them."""
+    u_nom, A, b = feasible_family(200, 42, 7, seed=13)
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO, iters=8)
+    full = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    assert 0 < int(sol.certified.sum()) < 200 and bool(full.certified.all())
+    good = sol.certified
+    assert torch.equal(sol.u[good], full.u[good])
