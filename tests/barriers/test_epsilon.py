@@ -188,8 +188,7 @@ def test_every_bounded_parameter_is_valid(lam_raw, log_eps_min, log_eps_gap, psi
     else:
         assert _f(e.eps_min) <= _f(e.eps0)
     # ε is non-increasing along sorted ψ
-    s = torch.sort(psi).values
-    assert bool((e.log_value(s).detach().diff() <= 0).all())
+    _assert_non_increasing(e, psi)
     moderate = psi[(psi * lam).abs() < 500]
     if moderate.numel():
         torch.testing.assert_close(
@@ -198,6 +197,16 @@ def test_every_bounded_parameter_is_valid(lam_raw, log_eps_min, log_eps_gap, psi
             rtol=1e-9,
             atol=1e-300,
         )
+
+
+def _assert_non_increasing(e, psi):
+    """``log ε`` non-increasing along the distinct sorted ``ψ``, up to two ulps:
+    torch's vectorised kernels round the same input one ulp apart depending on
+    its position in the batch (equal ψ gave log ε 2.8e-17 apart at 0.25)."""
+    s = torch.unique(psi)  # sorted
+    lv = e.log_value(s).detach()
+    ulps = 2 * torch.finfo(lv.dtype).eps * lv.abs().clamp(min=1.0)
+    assert bool((lv.diff() <= ulps[1:]).all())
 
 
 def _spline_from(log_amplitudes, log_eps_min, width, centres):
@@ -230,8 +239,7 @@ def test_every_spline_parameter_is_valid(
         assert bool(torch.isfinite(lv).all()) and bool(torch.isfinite(d).all())
         assert bool((lv >= torch.tensor(log_eps_min, dtype=dtype)).all())
         assert bool((d <= 0).all()) and bool((d >= -(1 + 1e-5) / width).all())
-        s = torch.sort(p).values
-        assert bool((e.log_value(s).detach().diff() <= 0).all())
+        _assert_non_increasing(e, p)
     psi = torch.tensor(psi, dtype=F64)
     torch.testing.assert_close(
         e.log_derivative(psi).detach(),
