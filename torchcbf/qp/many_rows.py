@@ -32,6 +32,8 @@ import torch
 
 from torchcbf.qp import _common as C
 
+__all__ = ["ManyRowSolution", "solve_many_rows"]
+
 # Selection threshold: a constraint whose normalised violation is below
 # ``-SELECT_TOL * scale`` enters; far under the certificate's KKT_TOL, so a
 # finished element certifies.
@@ -56,9 +58,12 @@ def default_iterations(n: int, r: int) -> int:
     """Iteration cap of the active-set loop for ``n`` unknowns and ``r`` rows.
 
     Each iteration adds or drops one constraint; a solution has at most ``n``
-    working constraints, and in practice few drops (measured on the random
-    families of tests/qp/test_many_rows.py: at most ``n + 8`` iterations for
-    ``n = 7, r = 42``). The cap leaves room for the drops of harder cases.
+    working constraints, but the most violated constraint first is not always
+    one of them, and drops follow. Measured on the adversarial family of
+    tests/qp/problems.py (nominal pushed against every row, about ``n`` rows
+    active at the solution): at most 37 iterations for ``n = 7, r = 42`` and
+    42 for ``r = 64``; the cap (61 there, rounded up to whole rounds) leaves
+    room for harder cases, which otherwise come back uncertified.
     """
     return 3 * n + 12 + min(r, 4 * n)
 
