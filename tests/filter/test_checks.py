@@ -210,8 +210,34 @@ class FixedRows(torch.nn.Module):
         return self.A, self.b, {}
 
 
-def test_exact_to_qpth_fallback_is_flagged_and_warned():
-    # several infeasible rows: the exact backend hands them to qpth
+def test_several_infeasible_rows_are_certified_by_the_exact_backend():
+    # the many-row solver proves infeasibility (Farkas) itself: no fallback
+    A, b = _many_rows(6, 3, 0)
+    filt = tc.SafetyFilter(
+        [FixedRows(A, b + 10.0)], u_min=-1.0, u_max=1.0, backend="exact",
+        warn_infeasible=False,
+    )  # fmt: skip
+    x, u = torch.zeros(6, 1, dtype=f64), torch.zeros(6, 3, dtype=f64)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _, info = filt(x, u)
+    assert bool((~info.feasible).all()) and bool(info.certified.all())
+    assert not bool(info.fallback.any())
+    assert not [w for w in caught if w.category is FallbackWarning]
+
+
+def test_exact_to_qpth_fallback_is_flagged_and_warned(monkeypatch):
+    # an answer the many-row solver cannot certify goes to checked qpth,
+    # flagged per element and warned
+    import torchcbf.qp.many_rows as many_rows
+
+    real = many_rows.solve_many_rows
+
+    def uncertified(*args, **kwargs):
+        sol = real(*args, **kwargs)
+        return sol._replace(certified=torch.zeros_like(sol.certified))
+
+    monkeypatch.setattr(many_rows, "solve_many_rows", uncertified)
     A, b = _many_rows(6, 3, 0)
     b = b + 10.0
     filt = tc.SafetyFilter([FixedRows(A, b)], u_min=-1.0, u_max=1.0, backend="exact")
