@@ -68,6 +68,7 @@ def _assert_no_absolute_path(data, *roots: Path):
             assert str(root) not in text, (root, text)
 
 
+@pytest.mark.slow  # about 30 s cold: every section's quick run (CI's budget)
 def test_quick_benchmark_writes_every_section(tmp_path):
     out = tmp_path / "bench" / "latest.json"
     results = run_benchmark(out, quick=True, progress=False, sizes=TINY)

@@ -178,19 +178,21 @@ def relaxed_objective(u, u_nom, A, b, rho):
 
 
 # (family, rows, inputs, problems): 5,000 in all
+# 5,000 problems in all; the 64-row ones (600) run with -m slow (CI's budget)
+SLOW = pytest.mark.slow
 CASES = [
     ("feasible", 42, 7, 1100),
-    ("feasible", 64, 12, 300),
+    pytest.param("feasible", 64, 12, 300, marks=SLOW),
     ("feasible", 8, 7, 400),
     ("feasible", 2, 3, 300),
     ("degenerate", 42, 7, 700),
     ("degenerate", 16, 7, 400),
-    ("degenerate", 64, 12, 200),
+    pytest.param("degenerate", 64, 12, 200, marks=SLOW),
     ("redundant", 42, 7, 500),
     ("redundant", 8, 4, 300),
     ("infeasible", 42, 7, 400),
     ("infeasible", 8, 7, 300),
-    ("infeasible", 64, 12, 100),
+    pytest.param("infeasible", 64, 12, 100, marks=SLOW),
 ]
 
 
