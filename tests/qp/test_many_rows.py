@@ -197,7 +197,8 @@ CASES = [
 
 
 def test_cases_hold_5000_problems():
-    assert sum(c[-1] for c in CASES) == 5000
+    sizes = [(c.values if hasattr(c, "values") else c)[-1] for c in CASES]
+    assert sum(sizes) == 5000
 
 
 @pytest.mark.parametrize(("family", "r", "s", "B"), CASES)
