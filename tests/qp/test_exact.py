@@ -37,7 +37,9 @@ def test_three_rows_match_dual_reference(n, assert_close):
     assert int((n_act >= 2).sum()) > n // 5  # many problems with several active rows
 
 
-@pytest.mark.parametrize("r", [1, 3])
+# three rows under -m slow: tests/qp/test_many_rows.py checks several-row
+# infeasible problems against Clarabel in the default run
+@pytest.mark.parametrize("r", [1, pytest.param(3, marks=pytest.mark.slow)])
 def test_infeasible_members_flagged_and_do_not_spoil(r, assert_close):
     u_nom, A, b, bad = random_problems(300, r, seed=3, infeasible_frac=0.2)
     sol = solve_cbf_qp(u_nom, A, b, -U_MAX, U_MAX, backend="exact")

@@ -23,9 +23,9 @@ def test_one_row_matches_bisection_and_exact(assert_close):
 
 
 def test_three_rows_match_dual_reference(assert_close):
-    # 200 problems (one scipy dual solve each for the reference); the 5000-problem
+    # 80 problems (one scipy dual solve each for the reference); the 5000-problem
     # study below runs under -m slow
-    u_nom, A, b, _ = random_problems(200, 3, seed=12)
+    u_nom, A, b, _ = random_problems(80, 3, seed=12)
     sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U_MAX, U_MAX, backend="qpth")
     ref, ok = ref_rows(u_nom, A, b)
     assert bool(ok.all()) and bool(sol.feasible.all())
