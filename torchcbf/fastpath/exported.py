@@ -105,6 +105,36 @@ def _tensors(module: nn.Module) -> list:
     return out
 
 
+def _stale(tensors) -> str | None:
+    """The name of the first snapshot tensor modified or replaced since the
+    export (:func:`_tensors`), or ``None``."""
+    for store, name, t, version in tensors:
+        if store.get(name) is not t or t._version != version:
+            return name
+    return None
+
+
+def _answer(out, stats, filt, info: bool, rerun):
+    """What an exported call returns from the library's outputs: a flagged
+    call redone by ``rerun()`` (the eager step, which raises the precise
+    error), else ``u`` or ``(u, FilterInfo)``, warning about what ``stats``
+    counts."""
+    code = int(stats[0])
+    if code & _RERUN:
+        with torch.no_grad():
+            u, full = rerun()
+        return (u, full) if info else u
+    if not info:
+        if code & _REPORT:
+            n_infeasible, n_uncertified, n_repaired = stats[1:4].tolist()
+            filt.warn_about(n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0)
+        return out[0]
+    full = step_info(_unflatten(out[0], out[1:]), "exported")
+    if code & _REPORT:
+        filt.report(full)
+    return out[0], full
+
+
 def fingerprint(filt, owner: nn.Module | None = None) -> str:
     """SHA-256 of what an exported step bakes in: ``filt``'s backend and slack
     penalty, and the classes and every parameter and buffer (name, dtype,
@@ -260,12 +290,6 @@ class ExportedFilter:
                     f"graph; call the filter for gradients"
                 )
 
-    def _stale(self) -> str | None:
-        for store, name, t, version in self._tensors:
-            if store.get(name) is not t or t._version != version:
-                return name
-        return None
-
     def __call__(self, x: torch.Tensor, u_nom: torch.Tensor):
         """Filter ``u_nom`` at ``x``: ``(u, FilterInfo)`` as
         :meth:`SafetyFilter.forward <torchcbf.SafetyFilter.forward>`, or ``u``
@@ -290,7 +314,7 @@ class ExportedFilter:
             or ((x.requires_grad or u_nom.requires_grad) and torch.is_grad_enabled())
         ):
             self._check_inputs(x, u_nom)  # raises, naming the argument
-        stale = self._stale()
+        stale = _stale(self._tensors)
         if stale is not None:
             raise ConfigurationError(
                 f"the filter's tensor `{stale}` was modified or replaced after "
@@ -320,22 +344,13 @@ class ExportedFilter:
                 torch.cat(pieces)
                 for pieces in zip(*(p[:-1] for p in parts), strict=True)
             ]
-        code = int(stats[0])
-        if code & _RERUN:
-            with torch.no_grad():
-                u, info = self.filter.eager_forward(x, u_nom)
-            return (u, info) if self.info else u
-        if not self.info:
-            if code & _REPORT:
-                n_infeasible, n_uncertified, n_repaired = stats[1:4].tolist()
-                self.filter.warn_about(
-                    n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0
-                )
-            return out[0]
-        info = step_info(_unflatten(out[0], out[1:]), "exported")
-        if code & _REPORT:
-            self.filter.report(info)
-        return out[0], info
+        return _answer(
+            out,
+            stats,
+            self.filter,
+            self.info,
+            lambda: self.filter.eager_forward(x, u_nom),
+        )
 
 
 def _chunkable(filt, x, u_nom, chunk: int) -> bool:
@@ -529,32 +544,19 @@ class ExportedController:
         args = (x, *inputs)
         if not self._fast_inputs_ok(args):
             self._check_inputs(args)  # raises, naming the argument
-        for store, name, t, version in self._tensors:
-            if store.get(name) is not t or t._version != version:
-                raise ConfigurationError(
-                    f"the controller's tensor `{name}` was modified or replaced "
-                    f"after export(); call export() again"
-                )
+        stale = _stale(self._tensors)
+        if stale is not None:
+            raise ConfigurationError(
+                f"the controller's tensor `{stale}` was modified or replaced "
+                f"after export(); call export() again"
+            )
         *out, stats = self._run(
             [a if a.is_contiguous() else a.contiguous() for a in args]
         )
-        code = int(stats[0])
-        if code & _RERUN:
-            with torch.no_grad():
-                u, info = self.controller.eager_forward(x, *inputs)
-            return (u, info) if self.info else u
-        filt = self.controller.filter
-        if not self.info:
-            if code & _REPORT:
-                n_infeasible, n_uncertified, n_repaired = stats[1:4].tolist()
-                filt.warn_about(
-                    n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0
-                )
-            return out[0]
-        info = step_info(_unflatten(out[0], out[1:]), "exported")
-        if code & _REPORT:
-            filt.report(info)
-        return out[0], info
+        ctrl = self.controller
+        return _answer(
+            out, stats, ctrl.filter, self.info, lambda: ctrl.eager_forward(x, *inputs)
+        )
 
 
 def export_controller(
