@@ -24,8 +24,13 @@ from torchcbf.errors import (
 )
 from torchcbf.fastpath.compiled import CompiledStep
 from torchcbf.info import FilterInfo, FilterStep
-from torchcbf.qp.one_row import certify_one_row, solve_one_row
-from torchcbf.qp.solve import BACKENDS, make_box, solve_in_box
+from torchcbf.qp.solve import (
+    BACKENDS,
+    EXACT_MAX_ROWS,
+    make_box,
+    solve_in_box,
+    solve_step,
+)
 from torchcbf.rows import ConstraintRows, RowChecks, as_constraint_rows
 
 __all__ = ["ACTIVE_TOL", "FilterInfo", "SafetyFilter", "check_inputs"]
@@ -161,13 +166,15 @@ class SafetyFilter(nn.Module):
 
         Every constraint that has one compiles its rows
         (:meth:`~torchcbf.barriers.ConstraintMethod.compile`; see there for what
-        is compiled and what it costs). A filter of one such constraint (one
-        row) with the ``"exact"`` / ``"auto"`` backend also compiles the whole
-        step, rows and the one-row QP, as one graph: it runs for float64 states
-        and nominals when no gradient is needed and the constraint is already
-        validated, and equals the eager step to rounding (tested to 1e-10).
-        The input checks run around it; a step whose QP inputs are not finite
-        is redone eagerly, which raises the precise error.
+        is compiled and what it costs). A filter of one such constraint (up to
+        ``EXACT_MAX_ROWS`` = 64 rows) with the ``"exact"`` / ``"auto"``
+        backend also compiles the whole step, rows and the exact QP, as one
+        graph: it runs for float64 states and nominals when no gradient is
+        needed and the constraint is already validated, and equals the eager
+        step to rounding (tested to 1e-10). The input checks run around it; a
+        step whose QP inputs are not finite, or (several rows) whose answer is
+        not certified, is redone eagerly, which raises the precise error or
+        hands the element to checked qpth (``info.fallback``).
 
         Args:
             options: ``torch.compile`` options (e.g. ``dynamic=True``), on top
@@ -249,18 +256,23 @@ class SafetyFilter(nn.Module):
 
     def step_compilable(self) -> bool:
         """Whether the whole step compiles and exports (:meth:`step`): one
-        constraint method with rows (``fast_rows``), the exact/auto backend
-        and a finite slack penalty."""
+        constraint method with rows (``fast_rows``) and at most
+        ``EXACT_MAX_ROWS`` of them, the exact/auto backend and a finite slack
+        penalty."""
+        if len(self.constraint_modules) != 1:
+            return False
+        c = self.constraint_modules[0]
         return (
-            len(self.constraint_modules) == 1
-            and callable(getattr(self.constraint_modules[0], "fast_rows", None))
+            callable(getattr(c, "fast_rows", None))
+            and (getattr(c, "num_rows", None) or 1) <= EXACT_MAX_ROWS
             and self.backend in ("auto", "exact")
             and math.isfinite(self.slack_penalty)
         )
 
     def step(self, x, u_nom, box, terms=None) -> FilterStep:
         """The filter's pure no-grad step for one constraint method: its rows
-        (``fast_rows``) and the one-row QP, without graph or Python checks;
+        (``fast_rows``) and the exact QP in fixed shapes
+        (:func:`~torchcbf.qp.solve.solve_step`), without graph or Python checks;
         what :class:`~torchcbf.fastpath.CompiledStep` and
         :class:`~torchcbf.fastpath.ExportedFilter` compile. Call
         :meth:`forward` instead unless you compile it yourself.
@@ -273,15 +285,15 @@ class SafetyFilter(nn.Module):
 
         Returns:
             :class:`~torchcbf.info.FilterStep`; ``check`` is finite exactly
-            when every input of the QP is.
+            when every input of the QP is and, with several rows, the answer
+            is certified (else the caller redoes the call eagerly).
         """
         rows = self.constraint_modules[0].fast_rows(x, terms)
-        res = solve_one_row(u_nom, rows.A, rows.b, box, self.slack_penalty)
-        certified = certify_one_row(res, u_nom, rows.A, rows.b, box)
-        gap = res.value[..., :1] - rows.b
-        active = torch.add(gap, rows.b.abs(), alpha=-ACTIVE_TOL) <= ACTIVE_TOL
-        feasible, slack = res.feasible.squeeze(-1), res.slack.squeeze(-1)
-        return FilterStep(res.u, res.check, feasible, slack, active, certified, rows)
+        qp = solve_step(u_nom, rows.A, rows.b, box, self.slack_penalty)
+        active = torch.add(qp.gap, rows.b.abs(), alpha=-ACTIVE_TOL) <= ACTIVE_TOL
+        return FilterStep(
+            qp.u, qp.check, qp.feasible, qp.slack, active, qp.certified, rows
+        )
 
     def report(self, info: FilterInfo) -> None:
         """Warn about what ``info`` records (see :meth:`warn_about`); one

@@ -69,7 +69,7 @@ class FilterInfo:
 
 class FilterStep(NamedTuple):
     """The output of :meth:`SafetyFilter.step <torchcbf.SafetyFilter.step>`:
-    one constraint's rows and the one-row QP, as tensors only.
+    one constraint's rows and the exact QP, as tensors only.
 
     Attributes:
         u: `... x s` the command.

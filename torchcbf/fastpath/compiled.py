@@ -71,7 +71,7 @@ def compile_fn(fn, options: dict):
 
 
 class CompiledStep:
-    """A filter's whole no-grad step, rows and the one-row QP, compiled as one
+    """A filter's whole no-grad step, rows and the exact QP, compiled as one
     graph (:meth:`SafetyFilter.step <torchcbf.SafetyFilter.step>` through
     :func:`compile_fn`). Built by :meth:`SafetyFilter.compile
     <torchcbf.SafetyFilter.compile>` for a filter whose

@@ -1,7 +1,7 @@
 """An ahead-of-time compiled filter step (AOTInductor) for fixed shapes.
 
 :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>` exports the whole
-no-grad step (rows and the one-row QP, as :meth:`~torchcbf.SafetyFilter.compile`)
+no-grad step (rows and the exact QP, as :meth:`~torchcbf.SafetyFilter.compile`)
 with ``torch.export`` and compiles it with AOTInductor into a shared library.
 Calling it skips dynamo's guards and Python dispatch: the input and QP checks
 run inside the compiled code and come back as one flag; a flagged call is
@@ -25,7 +25,12 @@ from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
 from torchcbf.fastpath.compiled import tracing_autograd
 from torchcbf.info import FilterStep, step_info
-from torchcbf.rows import ConstraintRows, RowChecks, RowDiagnostics
+from torchcbf.rows import (
+    ConstraintRows,
+    NamedRowDiagnostics,
+    RowChecks,
+    RowDiagnostics,
+)
 
 __all__ = [
     "ExportedController",
@@ -87,9 +92,16 @@ def _flatten(step: FilterStep) -> tuple:
     )
 
 
-def _unflatten(u, outputs) -> FilterStep:
+def _unflatten(u, outputs, row_names=None) -> FilterStep:
+    """The :class:`FilterStep` of the library's outputs; ``row_names`` those
+    of a vector barrier's rows (the constraint's ``row_names``), else None."""
     feasible, slack, active, certified, A, b, psi, psi_star, h_star, repaired = outputs
-    diagnostics = RowDiagnostics(psi, psi_star, psi[..., 0], h_star)
+    if row_names is None:
+        diagnostics = RowDiagnostics(psi, psi_star, psi[..., 0], h_star)
+    else:
+        diagnostics = NamedRowDiagnostics(
+            psi, psi_star, psi[..., 0], h_star, tuple(row_names)
+        )
     rows = ConstraintRows(A, b, diagnostics, RowChecks(repaired))
     return FilterStep(u, None, feasible, slack, active, certified, rows)
 
@@ -129,7 +141,8 @@ def _answer(out, stats, filt, info: bool, rerun):
             n_infeasible, n_uncertified, n_repaired = stats[1:4].tolist()
             filt.warn_about(n_infeasible > 0, n_uncertified > 0, False, n_repaired > 0)
         return out[0]
-    full = step_info(_unflatten(out[0], out[1:]), "exported")
+    row_names = getattr(filt.constraint_modules[0], "row_names", None)
+    full = step_info(_unflatten(out[0], out[1:], row_names), "exported")
     if code & _REPORT:
         filt.report(full)
     return out[0], full

@@ -25,6 +25,7 @@ from torchcbf._validation import check_finite, check_positive, check_tensor
 from torchcbf.errors import ConfigurationError, ShapeError
 from torchcbf.qp import _common as C
 from torchcbf.qp.exact import solve_exact, solve_plain
+from torchcbf.qp.many_rows import solve_many_rows
 from torchcbf.qp.one_row import certify_one_row, solve_one_row
 from torchcbf.qp.qpth_backend import solve_qpth
 
@@ -280,6 +281,76 @@ def solve_in_box(
     return (sol, active, rep) if report else (sol, active)
 
 
+class StepSolution(NamedTuple):
+    """The QP of one traceable filter step (:func:`solve_step`).
+
+    ``u`` `... x s`; ``feasible``, ``slack``, ``certified`` `...`; ``gap``
+    ``A u − b`` `... x r`; ``check`` finite exactly when every input of the
+    QP is finite and (several rows) the answer is certified.
+    """
+
+    u: torch.Tensor
+    check: torch.Tensor
+    feasible: torch.Tensor
+    slack: torch.Tensor
+    certified: torch.Tensor
+    gap: torch.Tensor
+
+
+def solve_step(u_nom, A, b, box: Box, rho: float) -> StepSolution:
+    """The exact QP in fixed shapes, for the compiled and exported step.
+
+    One row: the breakpoint root (:func:`~torchcbf.qp.one_row.solve_one_row`);
+    up to ``EXACT_MAX_ROWS`` rows: the dual active-set method
+    (:func:`~torchcbf.qp.many_rows.solve_many_rows`). ``u_nom`` `... x s`,
+    ``A`` `... x r x s`, ``b`` `... x r` of one batch shape, float64;
+    ``box`` from :func:`make_box`. No Python branch on the data.
+
+    Raises:
+        ConfigurationError: more than ``EXACT_MAX_ROWS`` rows.
+    """
+    r, s = A.shape[-2], A.shape[-1]
+    if r == 1:
+        res = solve_one_row(u_nom, A, b, box, rho)
+        certified = certify_one_row(res, u_nom, A, b, box)
+        gap = res.value[..., :1] - b
+        return StepSolution(
+            res.u,
+            res.check,
+            res.feasible.squeeze(-1),
+            res.slack.squeeze(-1),
+            certified,
+            gap,
+        )
+    if r > EXACT_MAX_ROWS:
+        raise ConfigurationError(
+            f"the exact QP of a compiled or exported step takes at most "
+            f"{EXACT_MAX_ROWS} rows, got {r}; call the filter eagerly (backend "
+            f"'auto' or 'qpth' solves it with qpth)"
+        )
+    batch = A.shape[:-2]
+    flat = (-1, s)
+    lb = box.lb.expand(*batch, s).reshape(flat)
+    ub = box.ub.expand(*batch, s).reshape(flat)
+    un, An, bn = u_nom.reshape(flat), A.reshape(-1, r, s), b.reshape(-1, r)
+    sol = solve_many_rows(un, An, bn, lb, ub, rho=rho)
+    # uncertified answers (the iteration cap, degenerate rows) are not
+    # returned from the traced step: its caller redoes the call eagerly,
+    # where checked qpth decides them and info.fallback says so
+    check = un.sum(-1) + An.sum((-2, -1)) + bn.sum(-1)
+    check = torch.where(sol.certified, check, math.nan)
+    u = sol.u.reshape(*batch, s)
+    gap = (A @ u.unsqueeze(-1)).squeeze(-1) - b
+    return StepSolution(
+        u,
+        check.reshape(batch),
+        sol.feasible.reshape(batch),
+        sol.slack.reshape(batch),
+        sol.certified.reshape(batch),
+        gap,
+    )
+
+
 def _qpth_polished(u_nom, A, b, lb, ub, *, rho):
     """qpth, checked; answers that fail the check twice go to the exact solver."""
     return solve_qpth(u_nom, A, b, lb, ub, rho=rho, polish=solve_plain)
@@ -395,6 +466,11 @@ def _solve_general(u_nom, A, b, u_min, u_max, backend, slack_penalty):
     used = (
         backend if backend != "auto" else ("exact" if r <= EXACT_MAX_ROWS else "qpth")
     )
+    if used == "exact" and r > EXACT_MAX_ROWS:
+        raise ConfigurationError(
+            f"the 'exact' backend takes at most {EXACT_MAX_ROWS} rows, got {r} "
+            f"(`A` of shape {tuple(A.shape)}); use backend 'auto' or 'qpth'"
+        )
 
     u = C.clip(un, lbn, ubn)
     feasible = torch.ones(N, dtype=torch.bool, device=un.device)

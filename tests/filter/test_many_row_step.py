@@ -1,0 +1,162 @@
+"""The filter's pure step with many rows: the exact QP in fixed shapes
+(``solve_step``) equals the eager filter, refuses what it cannot take, and
+hands uncertified answers back; compiled and exported under ``-m slow``."""
+
+from __future__ import annotations
+
+import importlib.util
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+import torchcbf as tc
+import torchcbf.barriers as tb
+import torchcbf.methods as tm
+from torchcbf import robots
+from torchcbf.errors import ConfigurationError, InfeasibleQPWarning
+from torchcbf.qp import solve_cbf_qp
+from torchcbf.qp.solve import EXACT_MAX_ROWS, make_box, solve_step
+from torchcbf.sim import PANDA_Q0
+
+F64 = torch.float64
+SPHERES = {
+    "ball": ([0.55, 0.25, 0.45], 0.1),
+    "box": ([0.45, -0.3, 0.6], 0.08),
+    "lamp": ([-0.35, 0.3, 0.8], 0.1),
+}
+TABLE = {"table": ((0.0, 0.0, 1.0), 0.05)}
+
+
+def _problems():
+    path = Path(__file__).parents[1] / "qp" / "problems.py"
+    spec = importlib.util.spec_from_file_location("torchcbf_test_qp_problems", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def cell_filter(toys):
+    """GP-P-HOCBF on a Panda cell: 10 points × 3 spheres + a table + 14 joint
+    rows = 54 rows."""
+    arm = robots.Panda()
+    arm.set_points(arm.collision_points(per_link=1))
+    cell = tb.CellBarrier(arm, spheres=SPHERES, half_spaces=TABLE, joint_limits=True)
+    method = tm.GPPHOCBF(cell, arm, toys.PandaGP(), (5.0, 10.0), toys.PANDA_ETA)
+    lim = arm.torque_limits
+    return tc.SafetyFilter([method], u_min=-lim, u_max=lim)
+
+
+def cell_inputs(B: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.tensor(PANDA_Q0, dtype=F64) + 0.15 * torch.randn(
+        B, 7, generator=g, dtype=F64
+    )
+    x = torch.cat([q, 0.5 * torch.randn(B, 7, generator=g, dtype=F64)], -1)
+    lim = robots.Panda().torque_limits
+    sign = torch.randn(B, 7, generator=g, dtype=F64).sign()
+    return x, 0.8 * lim * sign
+
+
+def test_step_equals_the_eager_filter(cell_filter, assert_close):
+    x, u_nom = cell_inputs(8, seed=3)
+    with torch.no_grad():
+        u, info = cell_filter(x, u_nom)
+        _, _, box = cell_filter.bounds(F64, 7)
+        step = cell_filter.step(x, u_nom, box)
+    assert cell_filter.step_compilable()
+    assert info.A.shape == (8, 54, 7)
+    assert bool(torch.isfinite(step.check).all())
+    assert_close(step.u, u, 1e-12)
+    assert torch.equal(step.feasible, info.feasible)
+    assert torch.equal(step.active, info.active)
+    assert bool(step.certified.all())
+
+
+def test_solve_step_matches_the_solver_on_hard_problems(assert_close):
+    """Random 12-row problems, a quarter infeasible: solve_step gives what
+    solve_cbf_qp gives, with the infeasible ones flagged and relaxed."""
+    problems = _problems()
+    u_nom, A, b, bad = problems.random_problems(64, 12, seed=4, infeasible_frac=0.25)
+    U = problems.U_MAX
+    box = make_box(-U, U, A.shape[-1], A.device)
+    ref = solve_cbf_qp(u_nom, A, b, -U, U, backend="exact")
+    out = solve_step(u_nom, A, b, box, 1e6)
+    assert bool(bad.any()) and torch.equal(out.feasible, ~bad)
+    assert torch.equal(out.feasible, ref.feasible)
+    assert_close(out.u, ref.u, 1e-9)
+    assert_close(out.slack, ref.slack, 1e-9)
+    gap = (A @ out.u.unsqueeze(-1)).squeeze(-1) - b
+    assert_close(out.gap, gap, 1e-12)
+
+
+def test_uncertified_answers_are_handed_back(monkeypatch):
+    """Where the active-set loop stops short, the step's check is not finite
+    (so the compiled and exported steps redo the call eagerly)."""
+    problems = _problems()
+    u_nom, A, b, _ = problems.random_problems(16, 20, seed=6)
+    U = problems.U_MAX
+    box = make_box(-U, U, A.shape[-1], A.device)
+    from torchcbf.qp import many_rows
+
+    monkeypatch.setattr(many_rows, "default_iterations", lambda n, r: 2)
+    out = solve_step(u_nom, A, b, box, 1e6)
+    assert bool((~out.certified).any())
+    assert torch.equal(torch.isfinite(out.check), out.certified)
+
+
+def test_row_counts_beyond_the_exact_qp_are_refused():
+    problems = _problems()
+    r = EXACT_MAX_ROWS + 1
+    u_nom, A, b, _ = problems.random_problems(2, r, seed=7)
+    U = problems.U_MAX
+    box = make_box(-U, U, A.shape[-1], A.device)
+    with pytest.raises(
+        ConfigurationError, match=f"at most {EXACT_MAX_ROWS} rows, got {r}"
+    ):
+        solve_step(u_nom, A, b, box, 1e6)
+    with pytest.raises(ConfigurationError, match="'exact' backend takes at most"):
+        solve_cbf_qp(u_nom, A, b, -U, U, backend="exact")
+    assert solve_cbf_qp(u_nom, A, b, -U, U).u.shape == u_nom.shape  # auto: qpth
+
+
+def test_a_filter_of_too_many_rows_is_not_step_compilable(toys):
+    """100 rows: the filter solves them eagerly (auto: qpth), and neither
+    compiles the step nor exports."""
+    arm = robots.Panda()
+    arm.set_points(arm.collision_points(per_link=1))
+    spheres = {f"s{k}": ([0.5, -0.4 + 0.1 * k, 0.9], 0.03) for k in range(9)}
+    cell = tb.CellBarrier(arm, spheres=spheres, joint_limits=True)
+    assert cell.num_rows == 104
+    method = tm.GPPHOCBF(cell, arm, toys.PandaGP(), (5.0, 10.0), toys.PANDA_ETA)
+    lim = arm.torque_limits
+    filt = tc.SafetyFilter([method], u_min=-lim, u_max=lim)
+    assert not filt.step_compilable()
+    x, u_nom = cell_inputs(2, seed=8)
+    with pytest.raises(ConfigurationError, match="export"):
+        filt.export(x, u_nom)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
+        u, info = filt(x, u_nom)
+    assert info.A.shape == (2, 104, 7) and bool(torch.isfinite(u).all())
+
+
+@pytest.mark.slow
+def test_compiled_and_exported_cell_step_equal_eager(cell_filter, assert_close):
+    """54 rows: the compiled step and the exported library (minutes each on
+    2 cores) equal the eager filter to 1e-10, with the rows' names."""
+    x, u_nom = cell_inputs(4, seed=9)
+    with torch.no_grad():
+        u, info = cell_filter.eager_forward(x, u_nom)
+        exported = cell_filter.export(x, u_nom)
+        u_ex, info_ex = exported(x, u_nom)
+        cell_filter.compile()
+        u_c, info_c = cell_filter(x, u_nom)
+    assert info_c.path == "compiled" and info_ex.path == "exported"
+    for other in (u_c, u_ex):
+        assert_close(other, u, 1e-10)
+    for other in (info_c, info_ex):
+        assert torch.equal(other.feasible, info.feasible)
+        assert other.diag[0].row_names == info.diag[0].row_names
