@@ -330,8 +330,10 @@ def solve_step(u_nom, A, b, box: Box, rho: float) -> StepSolution:
         )
     batch = A.shape[:-2]
     flat = (-1, s)
-    lb = box.lb.expand(*batch, s).reshape(flat)
-    ub = box.ub.expand(*batch, s).reshape(flat)
+    # copies, not views: a float box's bounds are views of one tensor, and
+    # torch.while_loop refuses inputs that alias each other
+    lb = box.lb.expand(*batch, s).reshape(flat).clone()
+    ub = box.ub.expand(*batch, s).reshape(flat).clone()
     un, An, bn = u_nom.reshape(flat), A.reshape(-1, r, s), b.reshape(-1, r)
     sol = solve_many_rows(un, An, bn, lb, ub, rho=rho)
     # uncertified answers (the iteration cap, degenerate rows) are not
