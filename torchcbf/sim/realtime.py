@@ -1,0 +1,299 @@
+"""A control loop at MuJoCo's timestep, timed: one controller call per step on
+tensors allocated once.
+
+Per step ``k`` the loop copies ``x_k = (q_k, q'_k)`` of each environment and
+row ``k`` of every input schedule (e.g. the reference ``q_d, q'_d, q''_d``)
+into tensors made before the first step, calls ``u_k = controller(x, *inputs)``
+(timed alone), writes ``u_k`` into ``MjData.ctrl`` with the disturbance
+``qfrc_applied = -scale · qfrc_bias(x_k)`` and advances one step (``mj_step2``
+then ``mj_step1``, as :class:`~torchcbf.sim.MujocoLoop`'s ``"loop"`` stepper,
+whose trajectories it reproduces bit for bit). The real-time factor is the
+simulated time over the loop's wall time, MuJoCo included.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+
+from torchcbf.errors import ConfigurationError, ModelError, NonFiniteError, ShapeError
+
+__all__ = ["RealTimeLog", "RealTimeLoop"]
+
+_MAXVAL = 1e10  # mjMAXVAL: MuJoCo calls a |value| above it "bad"
+
+
+@dataclass(frozen=True)
+class RealTimeLog:
+    """What one :meth:`RealTimeLoop.run` measured and where it went.
+
+    Attributes:
+        dt: MuJoCo's timestep [s].
+        wall_s: wall seconds of the whole loop (copies, controller, MuJoCo).
+        controller_s: `(T,)` wall seconds of each controller call.
+        states: `(T + 1, N, 2 nq)` states, row ``k`` the one the controller saw
+            at step ``k`` (row ``T``: the final state).
+        u: `(T, N, nu)` the commands written to ``MjData.ctrl``.
+
+    Example:
+        >>> import numpy as np
+        >>> log = RealTimeLog(1e-3, 0.002, np.array([1e-4, 3e-4]), np.zeros((3, 1, 2)),
+        ...                   np.zeros((2, 1, 1)))
+        >>> log.n_steps, log.real_time_factor, round(log.latency_ms(0.5), 3)
+        (2, 1.0, 0.1)
+    """
+
+    dt: float
+    wall_s: float
+    controller_s: np.ndarray
+    states: np.ndarray
+    u: np.ndarray
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.controller_s.shape[0])
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated time over wall time (> 1: faster than real time)."""
+        return self.n_steps * self.dt / self.wall_s
+
+    def latency_ms(self, q: float) -> float:
+        """The ``q`` quantile (0 < q <= 1, nearest rank) of the controller
+        latency [ms]."""
+        if not 0.0 < q <= 1.0:
+            raise ConfigurationError(f"expected `q` in (0, 1], got {q!r}")
+        v = np.sort(self.controller_s)
+        k = min(len(v) - 1, max(0, math.ceil(q * len(v)) - 1))
+        return 1e3 * float(v[k])
+
+    def summary(self) -> dict:
+        """The JSON-ready numbers: steps, wall time, real-time factor, controller
+        latency (median, p99, max) and ms per step."""
+        return {
+            "n_steps": self.n_steps,
+            "wall_s": self.wall_s,
+            "real_time_factor": self.real_time_factor,
+            "ms_per_step": 1e3 * self.wall_s / self.n_steps,
+            "controller_median_ms": self.latency_ms(0.5),
+            "controller_p99_ms": self.latency_ms(0.99),
+            "controller_max_ms": 1e3 * float(self.controller_s.max()),
+        }
+
+
+def _model(robot) -> mujoco.MjModel:
+    model = (
+        robot if isinstance(robot, mujoco.MjModel) else getattr(robot, "model", None)
+    )
+    if not isinstance(model, mujoco.MjModel):
+        raise ModelError(
+            f"expected `robot` a mujoco.MjModel or an object with one as `.model`, "
+            f"got {type(robot).__name__}"
+        )
+    if model.nq != model.nv or model.nu == 0:
+        raise ModelError(
+            f"RealTimeLoop needs nq == nv (hinge/slide joints) and actuators, got "
+            f"nq={model.nq}, nv={model.nv}, nu={model.nu}"
+        )
+    return model
+
+
+class RealTimeLoop:
+    """``n_envs`` MuJoCo environments driven at their timestep by one batched
+    controller call per step, with no tensor made per step by the loop.
+
+    Args:
+        robot: a ``mujoco.MjModel`` or an object holding one as ``.model``
+            (e.g. :class:`~torchcbf.robots.Panda`); ``nq == nv``.
+        n_envs: ``N``, environments stepped together.
+        disturbance_scale: ``scale`` of ``qfrc_applied = -scale · qfrc_bias``
+            (0: none).
+
+    The controller gets the same tensors every step, written in place (their
+    version counters are bumped, so a cache keyed on a tensor's version, as the
+    Panda's kinematics pass, sees the new values).
+
+    Example:
+        >>> import mujoco, torch
+        >>> from torchcbf.sim import RealTimeLoop
+        >>> xml = '''<mujoco><option timestep="0.001"/><worldbody><body>
+        ...   <joint name="j" type="hinge" axis="0 1 0"/>
+        ...   <geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02" mass="1"/>
+        ... </body></worldbody><actuator><motor joint="j"/></actuator></mujoco>'''
+        >>> loop = RealTimeLoop(mujoco.MjModel.from_xml_string(xml), disturbance_scale=0.0)
+        >>> def pd(x, q_d):  # x: (1, 2) = [q, q'], q_d: (1, 1)
+        ...     return 20.0 * (q_d - x[:, :1]) - 2.0 * x[:, 1:]
+        >>> q_d = torch.full((500, 1, 1), 0.3, dtype=torch.float64)  # (T, N, 1)
+        >>> log = loop.run(pd, 500, inputs=[q_d])
+        >>> log.states.shape, log.controller_s.shape, log.real_time_factor > 0
+        ((501, 1, 2), (500,), True)
+    """
+
+    def __init__(self, robot, n_envs: int = 1, *, disturbance_scale: float = 0.2):
+        if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
+            raise ConfigurationError(
+                f"expected `n_envs` a positive int, got {n_envs!r}"
+            )
+        scale = float(disturbance_scale)
+        if not math.isfinite(scale):
+            raise ConfigurationError(
+                f"expected `disturbance_scale` finite, got {disturbance_scale!r}"
+            )
+        self.model = _model(robot)
+        self.n_envs = n_envs
+        self.nq, self.nu = int(self.model.nq), int(self.model.nu)
+        self.dt = float(self.model.opt.timestep)
+        self.disturbance_scale = scale
+        self.data = [mujoco.MjData(self.model) for _ in range(n_envs)]
+        self._split = self.model.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4
+
+    def _schedules(self, inputs, n_steps: int) -> list[np.ndarray]:
+        out = []
+        for j, value in enumerate(inputs):
+            if isinstance(value, torch.Tensor):
+                value = value.detach().cpu().numpy()
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.ndim < 1 or arr.shape[0] < n_steps:
+                raise ShapeError(
+                    f"expected `inputs[{j}]` of shape (T, ...) with T >= {n_steps} "
+                    f"rows (one per step), got {arr.shape}"
+                )
+            if not np.isfinite(arr[:n_steps]).all():
+                raise NonFiniteError(f"`inputs[{j}]` holds NaN/inf entries")
+            out.append(arr)
+        return out
+
+    def _start(self, q0, qd0) -> None:
+        m, N, nq = self.model, self.n_envs, self.nq
+        if q0 is None:  # as MujocoLoop: keyframe "home", else keyframe 0, else qpos0
+            key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home")
+            q0 = m.key_qpos[max(key, 0)] if m.nkey > 0 else m.qpos0
+        q0 = np.broadcast_to(np.asarray(q0, dtype=np.float64), (N, nq))
+        qd0 = np.broadcast_to(np.asarray(0.0 if qd0 is None else qd0), (N, nq))
+        if not (np.isfinite(q0).all() and np.isfinite(qd0).all()):
+            raise NonFiniteError("`q0` or `qd0` holds NaN/inf entries")
+        for i, d in enumerate(self.data):
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = q0[i]
+            d.qvel[:] = qd0[i]
+            # position and velocity stages at x_0: qfrc_bias of x_0
+            mujoco.mj_step1(m, d) if self._split else mujoco.mj_forward(m, d)
+
+    def _check_command(self, u, k: int) -> np.ndarray:
+        """``u`` as a `(N, nu)` array, refused (naming step ``k``) unless a
+        tensor of that shape with every entry finite and within ``mjMAXVAL``."""
+        if not isinstance(u, torch.Tensor):
+            raise TypeError(
+                f"expected the controller to return a torch.Tensor `u`, got "
+                f"{type(u).__name__}"
+            )
+        if tuple(u.shape) != (self.n_envs, self.nu):
+            raise ShapeError(
+                f"expected the controller's `u` of shape ({self.n_envs}, "
+                f"{self.nu}), got {tuple(u.shape)}"
+            )
+        return self._finite_command(u.numpy(), k)
+
+    def _finite_command(self, u_np: np.ndarray, k: int) -> np.ndarray:
+        if not np.abs(u_np).max() <= _MAXVAL:  # NaN fails the comparison too
+            raise NonFiniteError(
+                f"the controller's `u` at step {k} (t = {k * self.dt:.4f} s) holds "
+                f"NaN/inf or |u| > 1e10; it was not applied"
+            )
+        return u_np
+
+    def run(
+        self,
+        controller: Callable[..., torch.Tensor],
+        n_steps: int,
+        *,
+        inputs: Sequence = (),
+        q0=None,
+        qd0=None,
+    ) -> RealTimeLog:
+        """Run ``n_steps`` steps as fast as they go, under ``torch.no_grad()``.
+
+        Args:
+            controller: ``controller(x, *inputs) -> u``: ``x`` `(N, 2 nq)`,
+                ``inputs`` one tensor per schedule, ``u`` a `(N, nu)` tensor
+                (e.g. an :class:`~torchcbf.fastpath.ExportedController`).
+            n_steps: ``T``, steps of ``dt`` (MuJoCo's timestep).
+            inputs: schedules, each `(T, *shape)` (a tensor or array): the
+                controller's input ``j`` at step ``k`` is ``inputs[j][k]``.
+            q0, qd0: initial positions and velocities `(nq,)` or `(N, nq)`;
+                default (as :class:`~torchcbf.sim.MujocoLoop`) the keyframe
+                "home", else keyframe 0, else ``qpos0``, and zero.
+
+        Returns:
+            :class:`RealTimeLog`.
+
+        Raises:
+            ShapeError: a schedule with fewer than ``T`` rows, or ``u`` of
+                another shape than `(N, nu)`.
+            NonFiniteError: NaN/inf in a schedule, ``q0`` or ``qd0``, or in a
+                command (or ``|u| > 1e10``): the loop stops before MuJoCo gets
+                it.
+        """
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+            raise ConfigurationError(
+                f"expected `n_steps` a positive int, got {n_steps!r}"
+            )
+        schedules = self._schedules(inputs, n_steps)
+        self._start(q0, qd0)
+        x = torch.zeros(self.n_envs, 2 * self.nq, dtype=torch.float64)
+        buffers = [torch.zeros(s.shape[1:], dtype=torch.float64) for s in schedules]
+        states = np.zeros((n_steps + 1, self.n_envs, 2 * self.nq))
+        u_log = np.zeros((n_steps, self.n_envs, self.nu))
+        latency = np.zeros(n_steps)
+        with torch.no_grad():
+            wall = self._loop(controller, schedules, x, buffers, states, u_log, latency)
+        return RealTimeLog(self.dt, wall, latency, states, u_log)
+
+    def _loop(self, controller, schedules, x, buffers, states, u_log, latency):
+        """The timed steps; their wall seconds."""
+        m, nq, split, data = self.model, self.nq, self._split, self.data
+        x_np = x.numpy()
+        q_rows = [x_np[i, :nq] for i in range(self.n_envs)]
+        qd_rows = [x_np[i, nq:] for i in range(self.n_envs)]
+        pairs = list(zip([b.numpy() for b in buffers], schedules, strict=True))
+        touched = [x, *buffers]
+        neg_scale = -self.disturbance_scale
+        perf = time.perf_counter
+        bump = torch.autograd.graph.increment_version
+        envs = list(enumerate(data))
+        t_start = perf()
+        for k in range(latency.shape[0]):
+            for i, d in envs:
+                np.copyto(q_rows[i], d.qpos)
+                np.copyto(qd_rows[i], d.qvel)
+            for buf, schedule in pairs:
+                np.copyto(buf, schedule[k])
+            bump(touched)
+            t0 = perf()
+            u = controller(x, *buffers)
+            latency[k] = perf() - t0
+            u_np = self._check_command(u, k) if k == 0 else u.numpy()
+            if not np.abs(u_np).max() <= _MAXVAL:
+                self._finite_command(u_np, k)  # raises, naming the step
+            states[k] = x_np
+            u_log[k] = u_np
+            for i, d in envs:
+                d.ctrl[:] = u_np[i]
+                np.multiply(d.qfrc_bias, neg_scale, out=d.qfrc_applied)
+                if split:
+                    mujoco.mj_step2(m, d)
+                    mujoco.mj_step1(m, d)
+                else:
+                    mujoco.mj_step(m, d)
+                    mujoco.mj_forward(m, d)
+        wall = perf() - t_start
+        for i, d in envs:
+            states[-1, i, :nq] = d.qpos
+            states[-1, i, nq:] = d.qvel
+        return wall
