@@ -98,3 +98,92 @@ def test_exported_controller_equals_eager():
         ctrl.filter.u_max.fill_(4.0)
     with pytest.raises(ConfigurationError, match="modified or replaced"):
         exported(x2, p2, k2)
+
+
+class _FakeLibrary:
+    """Stands in for the AOTInductor runner of a controller (no export: minutes
+    on the development host): ``run(args)`` gives the eager command and the
+    library's flag, set when an input is not finite, as the compiled step does."""
+
+    def __init__(self, ctrl):
+        self.loader = self
+        self.ctrl = ctrl
+        self.calls = 0
+
+    def run(self, args):
+        self.calls += 1
+        with torch.no_grad():
+            u, _ = self.ctrl.eager_forward(*args)
+        finite = all(bool(torch.isfinite(a).all()) for a in args)
+        stats = torch.tensor([0.0 if finite else 1.0, 0.0, 0.0, 0.0, 0.0], dtype=F64)
+        return [u, stats]
+
+
+def _lean(n=4):
+    from torchcbf.fastpath.exported import ExportedController
+
+    ctrl = tc.Controller(_track, _filter())
+    x, p, k = _states(n)
+    library = _FakeLibrary(ctrl)
+    lean = ExportedController(ctrl, [x.shape, p.shape, k.shape], library, info=False)
+    return lean, library, ctrl, (x, p, k)
+
+
+def test_lean_call_returns_the_command():
+    lean, library, ctrl, (x, p, k) = _lean()
+    u = lean(x, p, k)
+    with torch.no_grad():
+        u_ref, _ = ctrl(x, p, k)
+    assert torch.equal(u, u_ref) and library.calls == 1
+    # a non-contiguous input of the right shape is copied, not refused
+    x_t = torch.stack([x[:, 0], x[:, 1]]).T
+    assert not x_t.is_contiguous()
+    assert torch.equal(lean(x_t, p, k), u_ref)
+    # an input asking for grad passes under no_grad (nothing to differentiate)
+    with torch.no_grad():
+        assert torch.equal(lean(x.clone().requires_grad_(), p, k), u_ref)
+
+
+def test_lean_call_keeps_every_check_that_protects():
+    lean, library, ctrl, (x, p, k) = _lean()
+    with pytest.raises(ShapeError, match="inputs\\[1\\]"):
+        lean(x, p, k[:2])
+    with pytest.raises(TypeError, match="float64"):
+        lean(x, p.float(), k)
+    with pytest.raises(TypeError, match="takes 3 tensors"):
+        lean(x, p)
+    with pytest.raises(ConfigurationError, match="requires grad"):
+        lean(x.clone().requires_grad_(), p, k)
+    assert library.calls == 0  # refused before the library ran
+    with pytest.raises(NonFiniteError, match="x"):  # flagged: redone eagerly
+        lean(x.clone().fill_(float("nan")), p, k)
+    with torch.no_grad():
+        ctrl.filter.u_max.add_(0.0)  # in place: the version moves, the library is stale
+    with pytest.raises(ConfigurationError, match="u_max.*modified or replaced"):
+        lean(x, p, k)
+
+
+def test_lean_call_refuses_a_replaced_parameter():
+    lean, _, ctrl, (x, p, k) = _lean()
+    lean(x, p, k)
+    ctrl.filter.u_min = ctrl.filter.u_min.clone()  # a buffer replaced, same values
+    with pytest.raises(ConfigurationError, match="u_min"):
+        lean(x, p, k)
+
+
+@pytest.mark.slow
+def test_exported_controller_loads_from_its_package(tmp_path):
+    ctrl = tc.Controller(_track, _filter())
+    x, p, k = _states(4)
+    path = tmp_path / "controller.pt2"
+    exported = ctrl.export(x, p, k, package_path=path)
+    loaded = type(exported).load(path, ctrl)
+    assert loaded.shapes == exported.shapes and not loaded.info
+    assert torch.equal(loaded(x, p, k), exported(x, p, k))
+    other = tc.Controller(_track, _filter())
+    with torch.no_grad():
+        other.filter.u_max.fill_(4.0)
+    with pytest.raises(ConfigurationError, match="differs"):
+        type(exported).load(path, other)
+    with pytest.raises(ConfigurationError, match="controller, not a filter"):
+        tc.fastpath.ExportedFilter.load(path, ctrl.filter)

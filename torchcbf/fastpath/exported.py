@@ -125,8 +125,9 @@ def _signature(shapes) -> list:
 class _Snapshot:
     """The parameters and buffers an exported library baked in, with their
     versions: :meth:`stale` says whether one was modified in place or replaced
-    since. Every call runs it, so it reads all versions and dict entries with
-    C-level ``map`` (measured ~3x cheaper than a Python loop over 52 tensors)."""
+    since. Every call runs it: it reads every version and dict entry (52
+    tensors on the Panda controller, ~50 µs on the 6x-slow development host;
+    ``map`` is no faster than a loop there, the reads themselves cost)."""
 
     def __init__(self, module: nn.Module) -> None:
         self.stores, self.names, self.tensors = [], [], []
