@@ -10,16 +10,26 @@ from pathlib import Path
 
 import torch
 
+from torchcbf.apps.benchmark.cell import section_cell
 from torchcbf.apps.benchmark.closed_loop import section_sim
 from torchcbf.apps.benchmark.gp import section_gp
 from torchcbf.apps.benchmark.panda import section_panda
 from torchcbf.apps.benchmark.peer import section_peer
 from torchcbf.apps.benchmark.qp import section_qp
+from torchcbf.apps.benchmark.realtime import section_realtime
 from torchcbf.apps.benchmark.sizes import BenchmarkSizes
 from torchcbf.apps.benchmark.startup import section_startup
 from torchcbf.experiments.reproduce import machine_info
 
-__all__ = ["run_benchmark"]
+__all__ = ["PANDA_SECTIONS", "run_benchmark"]
+
+
+# The sections that run on the Panda problem of the Panda section, in order:
+# (JSON key, section(sizes, ctx, log) -> dict). A new one is one more entry.
+PANDA_SECTIONS = [
+    ("closed_loop", section_sim),
+    ("realtime", section_realtime),
+]
 
 
 def _sections(sizes: BenchmarkSizes, gen, log) -> dict:
@@ -30,9 +40,11 @@ def _sections(sizes: BenchmarkSizes, gen, log) -> dict:
     out["startup"] = section_startup(sizes, log)
     out["panda_filter"], ctx = section_panda(sizes, gen, log)
     out["qp_backends"] = section_qp(sizes, gen, log)
-    out["closed_loop"] = section_sim(sizes, ctx, log)
+    for key, section in PANDA_SECTIONS:
+        out[key] = section(sizes, ctx, log)
     out["gp"] = section_gp(sizes, ctx, gen, log)
     out["peer_problem"] = section_peer(sizes, gen, log)
+    out["cell"] = section_cell(sizes, ctx, gen, log)
     return out
 
 
