@@ -38,3 +38,9 @@ test: setup lint
 
 test-slow: setup
 	$(BIN)/python -m pytest -q -m slow --durations=15
+
+# The CBFpy peer's own environment (.peer-venv, git-ignored) for the side-by-side
+# comparison of docs/peer_problem.md.
+.PHONY: peer-venv
+peer-venv:
+	$(PY) scripts/peer/setup_peer.py
