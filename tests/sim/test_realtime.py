@@ -47,7 +47,7 @@ def test_latency_record_and_tensors_reused():
     seen = []
 
     def ctrl(x, q_d):
-        seen.append((x, q_d, x._version, x.clone()))
+        seen.append((x, q_d, (x._version, q_d._version), x.clone()))
         return _pd(x, q_d)
 
     loop = RealTimeLoop(arm2_model(dt=0.001), 1)
@@ -60,8 +60,9 @@ def test_latency_record_and_tensors_reused():
     assert s["n_steps"] == 5
     # the same two tensors every step, written in place with their versions bumped
     assert all(x is seen[0][0] and q is seen[0][1] for x, q, _, _ in seen)
-    versions = [v for _, _, v, _ in seen]
-    assert versions == sorted(set(versions))
+    for j in range(2):  # x's version and the input's
+        versions = [v[j] for _, _, v, _ in seen]
+        assert versions == sorted(set(versions))
     for k, (_, _, _, x_k) in enumerate(seen):
         assert np.array_equal(x_k.numpy(), log.states[k])
 

@@ -27,6 +27,7 @@ from torchcbf.errors import ConfigurationError, ModelError, NonFiniteError, Shap
 __all__ = ["RealTimeLog", "RealTimeLoop"]
 
 _MAXVAL = 1e10  # mjMAXVAL: MuJoCo calls a |value| above it "bad"
+_STATE_SPEC = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,33 @@ def _model(robot) -> mujoco.MjModel:
             f"nq={model.nq}, nv={model.nv}, nu={model.nu}"
         )
     return model
+
+
+class _Tensors:
+    """What the loop hands the controller and reads back, made once: the state
+    ``x`` `(N, 2 nq)`, the inputs (views of one flat tensor, so one copy per step
+    fills them from ``table``, every schedule's rows side by side), and the
+    command's staging tensor ``u`` `(N, nu)`, with their numpy views."""
+
+    def __init__(self, n_envs, nq, nu, schedules, n_steps: int) -> None:
+        self.x = torch.zeros(n_envs, 2 * nq, dtype=torch.float64)
+        self.u = torch.zeros(n_envs, nu, dtype=torch.float64)
+        sizes = [int(np.prod(s.shape[1:], dtype=np.int64)) for s in schedules]
+        flat = torch.zeros(sum(sizes), dtype=torch.float64)
+        self.table = np.empty((n_steps, sum(sizes)))
+        self.inputs, start = [], 0
+        for schedule, size in zip(schedules, sizes, strict=True):
+            self.inputs.append(flat[start : start + size].view(schedule.shape[1:]))
+            self.table[:, start : start + size] = schedule[:n_steps].reshape(
+                n_steps, size
+            )
+            start += size
+        self.touched = (self.x, flat)  # the inputs share flat's version counter
+        self.x_np, self.u_np, self.flat_np = (
+            self.x.numpy(),
+            self.u.numpy(),
+            flat.numpy(),
+        )
 
 
 class RealTimeLoop:
@@ -185,9 +213,8 @@ class RealTimeLoop:
             # position and velocity stages at x_0: qfrc_bias of x_0
             mujoco.mj_step1(m, d) if self._split else mujoco.mj_forward(m, d)
 
-    def _check_command(self, u, k: int) -> np.ndarray:
-        """``u`` as a `(N, nu)` array, refused (naming step ``k``) unless a
-        tensor of that shape with every entry finite and within ``mjMAXVAL``."""
+    def _check_command(self, u) -> None:
+        """Refuse ``u`` unless a tensor of shape `(N, nu)`."""
         if not isinstance(u, torch.Tensor):
             raise TypeError(
                 f"expected the controller to return a torch.Tensor `u`, got "
@@ -198,15 +225,15 @@ class RealTimeLoop:
                 f"expected the controller's `u` of shape ({self.n_envs}, "
                 f"{self.nu}), got {tuple(u.shape)}"
             )
-        return self._finite_command(u.numpy(), k)
 
-    def _finite_command(self, u_np: np.ndarray, k: int) -> np.ndarray:
+    def _finite_command(self, u_np: np.ndarray, k: int) -> None:
+        """Raise unless every entry of ``u_np`` is finite and within
+        ``mjMAXVAL`` (MuJoCo would zero ``ctrl`` and warn)."""
         if not np.abs(u_np).max() <= _MAXVAL:  # NaN fails the comparison too
             raise NonFiniteError(
                 f"the controller's `u` at step {k} (t = {k * self.dt:.4f} s) holds "
                 f"NaN/inf or |u| > 1e10; it was not applied"
             )
-        return u_np
 
     def run(
         self,
@@ -246,54 +273,52 @@ class RealTimeLoop:
             )
         schedules = self._schedules(inputs, n_steps)
         self._start(q0, qd0)
-        x = torch.zeros(self.n_envs, 2 * self.nq, dtype=torch.float64)
-        buffers = [torch.zeros(s.shape[1:], dtype=torch.float64) for s in schedules]
+        io = _Tensors(self.n_envs, self.nq, self.nu, schedules, n_steps)
         states = np.zeros((n_steps + 1, self.n_envs, 2 * self.nq))
         u_log = np.zeros((n_steps, self.n_envs, self.nu))
         latency = np.zeros(n_steps)
         with torch.no_grad():
-            wall = self._loop(controller, schedules, x, buffers, states, u_log, latency)
+            wall = self._loop(controller, io, states, u_log, latency)
         return RealTimeLog(self.dt, wall, latency, states, u_log)
 
-    def _loop(self, controller, schedules, x, buffers, states, u_log, latency):
+    def _loop(self, controller, io: _Tensors, states, u_log, latency) -> float:
         """The timed steps; their wall seconds."""
-        m, nq, split, data = self.model, self.nq, self._split, self.data
-        x_np = x.numpy()
-        q_rows = [x_np[i, :nq] for i in range(self.n_envs)]
-        qd_rows = [x_np[i, nq:] for i in range(self.n_envs)]
-        pairs = list(zip([b.numpy() for b in buffers], schedules, strict=True))
-        touched = [x, *buffers]
+        m, split, data = self.model, self._split, self.data
+        x, inputs, x_np, u_stage, u_np = io.x, io.inputs, io.x_np, io.u, io.u_np
+        flat_np, table, touched, u_shape = io.flat_np, io.table, io.touched, io.u.shape
         neg_scale = -self.disturbance_scale
         perf = time.perf_counter
         bump = torch.autograd.graph.increment_version
-        envs = list(enumerate(data))
+        get_state, step1, step2 = mujoco.mj_getState, mujoco.mj_step1, mujoco.mj_step2
+        envs = [(d, x_np[i], u_np[i]) for i, d in enumerate(data)]
         t_start = perf()
         for k in range(latency.shape[0]):
-            for i, d in envs:
-                np.copyto(q_rows[i], d.qpos)
-                np.copyto(qd_rows[i], d.qvel)
-            for buf, schedule in pairs:
-                np.copyto(buf, schedule[k])
-            bump(touched)
+            for d, x_row, _ in envs:  # x_k = (q_k, q'_k), in place
+                get_state(m, d, x_row, _STATE_SPEC)
+            np.copyto(flat_np, table[k])  # every input's row k, in place
+            bump(touched)  # numpy's writes do not move torch's versions
             t0 = perf()
-            u = controller(x, *buffers)
+            u = controller(x, *inputs)
             latency[k] = perf() - t0
-            u_np = self._check_command(u, k) if k == 0 else u.numpy()
-            if not np.abs(u_np).max() <= _MAXVAL:
-                self._finite_command(u_np, k)  # raises, naming the step
+            if k == 0 or type(u) is not torch.Tensor or u.shape != u_shape:
+                self._check_command(u)
+            u_stage.copy_(u)
+            # NaN, inf and |u| > mjMAXVAL fail this; the exact test then raises
+            if not np.vdot(u_np, u_np) <= _MAXVAL**2:
+                self._finite_command(u_np, k)
             states[k] = x_np
             u_log[k] = u_np
-            for i, d in envs:
-                d.ctrl[:] = u_np[i]
+            for d, _, u_row in envs:
+                d.ctrl[:] = u_row
                 np.multiply(d.qfrc_bias, neg_scale, out=d.qfrc_applied)
                 if split:
-                    mujoco.mj_step2(m, d)
-                    mujoco.mj_step1(m, d)
+                    step2(m, d)
+                    step1(m, d)
                 else:
                     mujoco.mj_step(m, d)
                     mujoco.mj_forward(m, d)
         wall = perf() - t_start
-        for i, d in envs:
-            states[-1, i, :nq] = d.qpos
-            states[-1, i, nq:] = d.qvel
+        for d, x_row, _ in envs:
+            get_state(m, d, x_row, _STATE_SPEC)
+        states[-1] = x_np
         return wall

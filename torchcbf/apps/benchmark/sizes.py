@@ -18,7 +18,10 @@ class BenchmarkSizes:
         filter_batches: batch sizes of the batched Panda filter.
         qp_batches: batch sizes of the QP backend comparison.
         sim_envs: numbers of MuJoCo environments of the closed loop.
-        sim_horizon: simulated seconds per closed-loop run.
+        sim_horizon: simulated seconds per closed-loop run (the real-time
+            section's batched loop too).
+        realtime_horizon: simulated seconds of the real-time section's
+            ``N = 1`` loop (at 1 kHz).
         gp_queries: query-point counts of the GP comparison.
         peer_batches: batch sizes of the peer problem (1 is timed per state).
         gp_points: ``M``, the GP's data size.
@@ -52,6 +55,7 @@ class BenchmarkSizes:
     qp_batches: tuple[int, ...] = (1, 256, 4096)
     sim_envs: tuple[int, ...] = (1, 16, 256)
     sim_horizon: float = 0.2
+    realtime_horizon: float = 2.0
     gp_queries: tuple[int, ...] = (1, 256, 4096)
     peer_batches: tuple[int, ...] = (1, 64, 1024, 4096)
     gp_points: int = 400
@@ -87,6 +91,8 @@ class BenchmarkSizes:
                 raise ConfigurationError(f"expected every entry of `{name}` >= 1")
         if not self.sim_horizon > 0 or not self.budget_s > 0:
             raise ConfigurationError("expected `sim_horizon` and `budget_s` > 0")
+        if not self.realtime_horizon > 0:
+            raise ConfigurationError("expected `realtime_horizon` > 0")
 
     def quick(self) -> BenchmarkSizes:
         """Fewer steps, a shorter closed loop without N = 256, no QP batch above
@@ -97,6 +103,7 @@ class BenchmarkSizes:
             filter_steps=200,
             sim_envs=tuple(n for n in self.sim_envs if n <= 16),
             sim_horizon=0.05,
+            realtime_horizon=min(self.realtime_horizon, 0.1),
             qp_batches=tuple(b for b in self.qp_batches if b <= 256),
             repeats=10,
             budget_s=0.3,

@@ -1,0 +1,192 @@
+"""Section: the whole Panda controller in one compiled call, in a real-time loop.
+
+The controller is ``tc.Controller(ComputedTorquePD.torque, filter)``: the
+computed-torque nominal toward the quintic reference with the GP mean, then the
+section's GP-P-HOCBF filter, exported as one AOTInductor library per batch size
+(``Controller.export(..., info=False)``, the command-only call). At ``N = 1``
+:class:`~torchcbf.sim.RealTimeLoop` runs it at MuJoCo's 1 kHz: the real-time
+factor (simulated over wall time, MuJoCo included) and the controller's
+latency. At ``N = 256`` the batched loop's rate is set against MuJoCo stepping
+alone in the same run: the same loop replaying the logged commands (the same
+trajectory, with the controller's call replaced by handing back a tensor).
+
+The host's speed is recorded next to the numbers (the µs of a 3-element
+float64 ``aten::add``, before and after). ``--quick`` runs the eager controller
+instead (no export). An export takes minutes; with the environment variable
+``TORCHCBF_EXPORT_CACHE`` naming a directory the section keeps its packages
+there and loads them on a later run (:meth:`ExportedController.load
+<torchcbf.fastpath.ExportedController.load>` refuses a package of another
+controller or torch version); the JSON says which.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import torchcbf as tc
+from torchcbf.apps.benchmark.panda import DISTURBANCE_SCALE, F64
+from torchcbf.apps.benchmark.sizes import BenchmarkSizes
+from torchcbf.apps.benchmark.timing import timed
+from torchcbf.experiments.reproduce import torch_threads
+from torchcbf.fastpath import ExportedController
+from torchcbf.sim import ComputedTorquePD, QuinticReference, RealTimeLoop
+from torchcbf.sim.trajectory import PANDA_Q0
+
+__all__ = ["CACHE_ENV", "aten_add_us", "section_realtime"]
+
+CACHE_ENV = "TORCHCBF_EXPORT_CACHE"
+
+
+def aten_add_us(n: int = 20000) -> float:
+    """Median µs of ``a + a`` on a 3-element float64 tensor: the host's speed
+    for small tensor calls (~1 µs on an unloaded modern core)."""
+    a = torch.ones(3, dtype=F64)
+    return 1e6 * statistics.median(timed(lambda: a + a, n, 1000))
+
+
+def _reference(n_steps: int, dt: float, n_envs: int) -> list[torch.Tensor]:
+    """The quintic reference ``(q_d, q'_d, q''_d)`` per step, each `(T, N, 7)`
+    (a broadcast view over the environments)."""
+    t = torch.arange(n_steps, dtype=F64) * dt
+    return [r[:, None, :].expand(n_steps, n_envs, 7) for r in QuinticReference()(t)]
+
+
+def _controller(ctx) -> tc.Controller:
+    panda = ctx["panda"]
+    _, filt = ctx["make_filter"](panda)
+    nominal = ComputedTorquePD(panda, QuinticReference(), disturbance_model=ctx["gp"])
+    return tc.Controller(nominal.torque, filt)
+
+
+def _exported(controller, example: list[torch.Tensor], cache: Path, log) -> tuple:
+    """``(ExportedController, how)``: loaded from ``cache`` when a package of
+    this controller and these shapes is there, else exported into it."""
+    n = example[0].shape[0]
+    path = cache / f"panda_ctrl_N{n}.pt2"
+    shapes = tuple(tuple(a.shape) for a in example)
+    if path.is_file():
+        try:
+            loaded = ExportedController.load(path, controller)
+        except tc.errors.ConfigurationError as e:
+            log(f"realtime: not reusing the package for N = {n}: {e}")
+        else:
+            if loaded.shapes == shapes and not loaded.info:
+                return loaded, {"package": "loaded"}
+    log(f"realtime: exporting the Panda controller at N = {n} (minutes)")
+    t0 = time.perf_counter()
+    exported = controller.export(*example, info=False, package_path=path)
+    return exported, {"package": "exported", "export_s": time.perf_counter() - t0}
+
+
+def _replay(commands: np.ndarray):
+    """A controller handing back the logged commands, one per step: MuJoCo
+    stepping alone on the same trajectory."""
+    tensors = [torch.from_numpy(u) for u in commands]
+    it = iter(tensors)
+    return lambda x, *inputs: next(it)
+
+
+def _loop_rows(ctrl, n_envs: int, n_steps: int, q0, ctx) -> tuple[dict, dict]:
+    """The closed loop and MuJoCo alone (the replay), ``N`` environments."""
+    loop = RealTimeLoop(ctx["panda"], n_envs, disturbance_scale=DISTURBANCE_SCALE)
+    ref = _reference(n_steps, loop.dt, n_envs)
+    warm = min(20, n_steps)
+    loop.run(ctrl, warm, inputs=ref, q0=q0)
+    closed = loop.run(ctrl, n_steps, inputs=ref, q0=q0)
+    alone = loop.run(_replay(closed.u), n_steps, inputs=ref, q0=q0)
+    row = closed.summary()
+    row["env_steps_per_s"] = n_envs * n_steps / closed.wall_s
+    mujoco = alone.summary()
+    mujoco["env_steps_per_s"] = n_envs * n_steps / alone.wall_s
+    mujoco["same_trajectory"] = bool(np.array_equal(alone.states, closed.states))
+    row["rate_over_mujoco_alone"] = row["env_steps_per_s"] / mujoco["env_steps_per_s"]
+    return {"closed_loop": row, "mujoco_alone": mujoco}, {"log": closed, "ref": ref}
+
+
+def _versus_eager(controller, run: dict, n_states: int) -> float:
+    """max |u - u_eager| over ``n_states`` steps of a closed loop's log."""
+    log, ref = run["log"], run["ref"]
+    steps = np.linspace(0, log.n_steps - 1, min(n_states, log.n_steps)).astype(int)
+    worst = 0.0
+    with torch.no_grad():
+        for k in steps.tolist():
+            x = torch.from_numpy(log.states[k])
+            u, _ = controller(x, *(r[k].contiguous() for r in ref))
+            worst = max(worst, float(np.abs(log.u[k] - u.numpy()).max()))
+    return worst
+
+
+def _lean_call(exported, example: list[torch.Tensor], n: int) -> dict:
+    """The exported call against its library's own run on the same inputs:
+    what the Python around the library costs."""
+    runner = torch._inductor.aoti_load_package(exported.package_path)
+    call = statistics.median(timed(lambda: exported(*example), n, 50))
+    lib = statistics.median(timed(lambda: runner.loader.run(example), n, 50))
+    return {
+        "call_median_us": 1e6 * call,
+        "library_median_us": 1e6 * lib,
+        "python_overhead_us": 1e6 * (call - lib),
+        "n": n,
+    }
+
+
+def _n1_rows(sizes, ctrl, controller, ctx, example, n_steps: int) -> dict:
+    """N = 1: the real-time loop at the default threads and at one thread."""
+    q0 = torch.tensor(PANDA_Q0, dtype=F64)
+    out, run = _loop_rows(ctrl, 1, n_steps, q0, ctx)
+    with torch_threads(1):
+        out["1_thread"], _ = _loop_rows(ctrl, 1, n_steps, q0, ctx)
+    out["max_abs_diff_vs_eager"] = _versus_eager(controller, run, 20)
+    if sizes.exported:
+        out["lean_call"] = _lean_call(ctrl, example, max(200, sizes.filter_steps))
+    return out
+
+
+def section_realtime(sizes: BenchmarkSizes, ctx, log) -> dict:
+    """The section (``ctx``: the Panda problem of the Panda section)."""
+    host_before = aten_add_us()
+    controller = _controller(ctx)
+    n_steps = max(1, round(sizes.realtime_horizon / 1e-3))
+    n_batch = max(sizes.sim_envs)
+    gen = torch.Generator().manual_seed(sizes.seed)
+    panda = ctx["panda"]
+    q0 = torch.tensor(PANDA_Q0, dtype=F64) + 0.02 * torch.randn(
+        n_batch, 7, generator=gen, dtype=F64
+    )
+    q0 = torch.maximum(torch.minimum(q0, panda.q_max), panda.q_min)
+    section: dict = {
+        "controller": "tc.Controller(ComputedTorquePD(QuinticReference(), GP "
+        "mean).torque, GP-P-HOCBF filter of the Panda section); MuJoCo dt = 1 ms, "
+        f"disturbance {DISTURBANCE_SCALE} (C q' + G)",
+        "n_steps": n_steps,
+        "mujoco_alone": "RealTimeLoop replaying the closed loop's commands (same "
+        "trajectory, the controller call replaced by handing back a tensor)",
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(os.environ.get(CACHE_ENV) or tmp)
+        cache.mkdir(parents=True, exist_ok=True)
+        for n in (1, n_batch):
+            x0 = torch.cat([q0[:n], torch.zeros(n, 7, dtype=F64)], -1)
+            example = [x0, *(r[0].contiguous() for r in _reference(1, 1e-3, n))]
+            if sizes.exported:
+                ctrl, how = _exported(controller, example, cache, log)
+            else:
+                ctrl, how = (lambda x, *i: controller(x, *i)[0]), {"package": None}
+            log(f"realtime: closed loop N = {n}")
+            if n == 1:
+                rows = _n1_rows(sizes, ctrl, controller, ctx, example, n_steps)
+            else:
+                steps = max(1, round(sizes.sim_horizon / 1e-3))
+                rows, run = _loop_rows(ctrl, n, steps, q0[:n], ctx)
+                rows["max_abs_diff_vs_eager"] = _versus_eager(controller, run, 2)
+            path = "exported" if sizes.exported else "eager"
+            section[f"N{n}"] = {"path": path, **how, **rows}
+    section["host_aten_add_us"] = {"before": host_before, "after": aten_add_us()}
+    return section
