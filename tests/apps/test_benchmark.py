@@ -18,6 +18,7 @@ TINY = BenchmarkSizes(
     qp_batches=(1, 8),
     sim_envs=(1, 2),
     sim_horizon=0.003,
+    realtime_horizon=0.005,
     gp_queries=(1, 8),
     peer_batches=(1, 8),
     gp_points=50,
@@ -81,6 +82,7 @@ def test_quick_benchmark_writes_every_section(tmp_path):
         "panda_filter",
         "qp_backends",
         "closed_loop",
+        "realtime",
         "gp",
         "peer_problem",
     ):
@@ -107,7 +109,8 @@ def test_quick_benchmark_writes_every_section(tmp_path):
         assert isinstance(v, float) and math.isfinite(v) and v > 0, (path, v)
 
     table = format_table(results)
-    headings = ("0. Start-up", "1. Panda", "2. QP", "3. Closed loop", "4. GP")
+    headings = ("0. Start-up", "1. Panda", "2. QP", "3. Closed loop", "3b. Real-time")
+    headings += ("4. GP",)
     for heading in (*headings, "5. Shared"):
         assert heading in table
 
@@ -125,6 +128,11 @@ def test_benchmark_compiled_and_exported_sections(tmp_path):
     cl = results["closed_loop"]
     assert set(cl["envs_exported"]) == {"1", "2"}
     assert cl["envs_exported"]["1"]["real_time_factor"] > 0
+    rt = results["realtime"]
+    assert rt["N1"]["path"] == "exported" and rt["N1"]["package"] == "exported"
+    assert rt["N1"]["max_abs_diff_vs_eager"] <= 1e-10
+    assert rt["N2"]["max_abs_diff_vs_eager"] <= 1e-10
+    assert rt["N1"]["lean_call"]["library_median_us"] > 0
     pe = results["peer_problem"]["torchcbf_exported"]
     assert {"1", "8", "1_command"} <= set(pe)
     assert pf["exported"]["B1_command"]["median_ms"] > 0
@@ -147,3 +155,40 @@ def test_startup_rows():
         "import torchcbf; torchcbf.SafetyFilter": [],
     }
     _assert_no_absolute_path(st, Path.cwd(), Path(sys.executable).parent)
+
+
+def test_realtime_section_quick():
+    """The real-time section's quick run (the eager controller, no export):
+    every row, MuJoCo alone on the very same trajectory, the host's speed."""
+    import torch
+
+    import torchcbf as tc
+    from torchcbf.apps.benchmark import panda_gp
+    from torchcbf.apps.benchmark.realtime import section_realtime
+
+    panda = tc.robots.Panda()
+    gp = panda_gp(panda, 30, torch.Generator().manual_seed(0))
+
+    def make_filter(robot):
+        h = tc.SphereBarrier(robot, center=(0.295, 0.038, 0.458), radius=0.02)
+        cbf = tc.GPPHOCBF(h, robot, gp, alphas=(5.0, 10.0), eta_bar=1.0)
+        lim = robot.torque_limits
+        return cbf, tc.SafetyFilter([cbf], u_min=-lim, u_max=lim)
+
+    ctx = {"panda": panda, "gp": gp, "make_filter": make_filter}
+    sizes = replace(TINY.quick(), realtime_horizon=0.004, sim_horizon=0.002)
+    with torch.no_grad():
+        rt = section_realtime(sizes, ctx, lambda _: None)
+    assert set(k for k in rt if k.startswith("N")) == {"N1", "N2"}
+    for key in ("N1", "N2"):
+        r = rt[key]
+        assert r["path"] == "eager" and r["package"] is None
+        assert r["mujoco_alone"]["same_trajectory"]
+        assert r["max_abs_diff_vs_eager"] == 0.0
+        c = r["closed_loop"]
+        assert c["controller_p99_ms"] >= c["controller_median_ms"] > 0
+        assert c["rate_over_mujoco_alone"] > 0
+    assert rt["N1"]["closed_loop"]["n_steps"] == 4
+    assert "1_thread" in rt["N1"] and "lean_call" not in rt["N1"]
+    assert rt["host_aten_add_us"]["before"] > 0
+    _assert_no_absolute_path(rt, Path.cwd(), Path.home())

@@ -76,12 +76,13 @@ class RealTimeLog:
 
     def summary(self) -> dict:
         """The JSON-ready numbers: steps, wall time, real-time factor, controller
-        latency (median, p99, max) and ms per step."""
+        latency (mean, median, p99, max) and ms per step."""
         return {
             "n_steps": self.n_steps,
             "wall_s": self.wall_s,
             "real_time_factor": self.real_time_factor,
             "ms_per_step": 1e3 * self.wall_s / self.n_steps,
+            "controller_mean_ms": 1e3 * float(self.controller_s.mean()),
             "controller_median_ms": self.latency_ms(0.5),
             "controller_p99_ms": self.latency_ms(0.99),
             "controller_max_ms": 1e3 * float(self.controller_s.max()),

@@ -9,6 +9,7 @@ factor (simulated over wall time, MuJoCo included) and the controller's
 latency. At ``N = 256`` the batched loop's rate is set against MuJoCo stepping
 alone in the same run: the same loop replaying the logged commands (the same
 trajectory, with the controller's call replaced by handing back a tensor).
+Both run at torch's default threads and at one thread (``1_thread``).
 
 The host's speed is recorded next to the numbers (the µs of a 3-element
 float64 ``aten::add``, before and after). ``--quick`` runs the eager controller
@@ -185,6 +186,8 @@ def section_realtime(sizes: BenchmarkSizes, ctx, log) -> dict:
             else:
                 steps = max(1, round(sizes.sim_horizon / 1e-3))
                 rows, run = _loop_rows(ctrl, n, steps, q0[:n], ctx)
+                with torch_threads(1):  # measured far faster on a loaded 2-core host
+                    rows["1_thread"], _ = _loop_rows(ctrl, n, steps, q0[:n], ctx)
                 rows["max_abs_diff_vs_eager"] = _versus_eager(controller, run, 2)
             path = "exported" if sizes.exported else "eager"
             section[f"N{n}"] = {"path": path, **how, **rows}

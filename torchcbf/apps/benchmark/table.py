@@ -151,6 +151,48 @@ def _closed_loop(results: dict) -> list[str]:
     return lines
 
 
+def _realtime_row(label: str, r: dict) -> str:
+    c, m = r["closed_loop"], r["mujoco_alone"]
+    return (
+        f"   {label:<10} real-time factor {c['real_time_factor']:.3f} "
+        f"(MuJoCo alone {m['real_time_factor']:.3f}), controller median "
+        f"{c['controller_median_ms']:.3f} ms p99 {c['controller_p99_ms']:.3f} ms, "
+        f"{_rate(c['env_steps_per_s'])} env-steps = "
+        f"{100 * c['rate_over_mujoco_alone']:.1f}% of MuJoCo alone"
+    )
+
+
+def _realtime(results: dict) -> list[str]:
+    rt = results.get("realtime")  # absent from files written before it existed
+    if not rt:
+        return []
+    host = rt["host_aten_add_us"]
+    lines = [
+        "",
+        f"3b. Real-time loop, whole controller ({rt['n_steps']} steps at 1 kHz; "
+        f"host: 3-element aten add {host['before']:.1f} / {host['after']:.1f} µs)",
+    ]
+    for key, r in rt.items():
+        if not key.startswith("N") or not isinstance(r, dict):
+            continue
+        label = f"{key[1:]} ({r['path']})"
+        lines.append(_realtime_row(f"N={label}", r))
+        if "1_thread" in r:
+            lines.append(_realtime_row("  1 thread", r["1_thread"]))
+        lines.append(
+            f"   {'':<10} max |u - u_eager| {r['max_abs_diff_vs_eager']:.1e}"
+            + (f", export {r['export_s']:.0f} s" if "export_s" in r else "")
+        )
+        lean = r.get("lean_call")
+        if lean:
+            lines.append(
+                f"   {'':<10} lean call {lean['call_median_us']:.0f} µs, its library "
+                f"alone {lean['library_median_us']:.0f} µs (Python around it "
+                f"{lean['python_overhead_us']:.0f} µs)"
+            )
+    return lines
+
+
 def _gp(results: dict) -> list[str]:
     lines = ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
     lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
@@ -224,5 +266,15 @@ def _footer(results: dict) -> list[str]:
 def format_table(results: dict) -> str:
     """A plain-text summary of :func:`~torchcbf.apps.benchmark.run_benchmark`'s
     results."""
-    sections = (_machine, _startup, _panda, _qp, _closed_loop, _gp, _peer, _footer)
+    sections = (
+        _machine,
+        _startup,
+        _panda,
+        _qp,
+        _closed_loop,
+        _realtime,
+        _gp,
+        _peer,
+        _footer,
+    )
     return "\n".join(line for section in sections for line in section(results))
