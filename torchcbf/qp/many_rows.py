@@ -277,13 +277,16 @@ def farkas_rows(st: _State, r: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def active_set(z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol):
+def active_set(
+    z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol, skip=None
+):
     """Run the active-set loop; the final :class:`_State` (no gradient).
 
     ``q_rows`` 0 for the hard problem, ``1/ρ`` for the relaxed one; ``slots``
     defaults to ``n`` (hard) or ``n + r`` (relaxed), enough for any answer;
     ``iters`` to :func:`default_iterations` (rounded up to whole rounds of
-    ``REFRESH_EVERY``). ``tol`` `N` is the selection threshold. The loop stops
+    ``REFRESH_EVERY``). ``tol`` `N` is the selection threshold. Elements
+    where ``skip`` `N` bool is True start done (no iteration). The loop stops
     once every element is done (eagerly one host read per round; traced, the
     condition of a ``torch.while_loop``).
     """
@@ -294,6 +297,8 @@ def active_set(z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol):
         iters = default_iterations(n, r) + (slots - n)
     cons = _constraints(A, b, lb, ub, q_rows)
     st = _initial_state(z_nom, lb, ub, r, slots)
+    if skip is not None:
+        st = st._replace(done=st.done | skip)
     rounds = -(-iters // REFRESH_EVERY)
     if torch.compiler.is_compiling():
         return _traced_loop(cons, st, z_nom, tol, rounds), cons
@@ -456,8 +461,9 @@ def solve_hard(z_nom, A, b, lb, ub, scale, iters=None):
     return z, nu, good, farkas_rows(st, A.shape[1])
 
 
-def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None):
-    """The relaxed problem: ``(u, ν, σ, certified)`` with ``σ = ν/ρ``.
+def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None, skip=None):
+    """The relaxed problem: ``(u, ν, σ, certified)`` with ``σ = ν/ρ``; where
+    ``skip`` `N` is True the loop does not run (the answer is not read).
 
     Its KKT conditions are those of the hard problem with ``b − σ`` for ``b``
     (``σ`` fixed), which is how it is certified, within ``KKT_TOL`` x scale
@@ -473,6 +479,7 @@ def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None):
         q_rows=q,
         iters=iters,
         tol=SELECT_TOL * scale,
+        skip=skip,
     )
     u, nu, ok = closed_form(u_nom, A, b, lb, ub, st.idx, st.act, q)
     sigma = nu * q
@@ -512,7 +519,11 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     z, nu, good, ray = solve_hard(u_nom, A, b, lb, ub, scale, iters)
     good = good & ~row_bad
     if torch.compiler.is_compiling():
-        ur, nur, sigma, good_r = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, iters)
+        # fixed shapes: every element, but the loop skips the certified ones
+        # (it ends at once when all are: the relaxed loop has n + r slots)
+        ur, nur, sigma, good_r = solve_relaxed(
+            u_nom, A, b, lb, ub, rho, scale, iters, skip=good
+        )
     else:
         # eagerly, only the uncertified elements (few) need the relaxed problem
         rest = torch.nonzero(~good).squeeze(-1)
