@@ -98,6 +98,66 @@ def test_a_peer_that_fails_is_reported_with_its_error():
     assert out["answers"] is None
 
 
+def _fake_peer(tmp_path, answer: dict) -> Path:
+    """An executable standing in for the peer's python: it writes ``answer``
+    as the peer script's JSON (stdlib only, no JAX)."""
+    prepared = tmp_path / "answer.json"
+    prepared.write_text(json.dumps(answer))
+    fake = tmp_path / "fake-python"
+    fake.write_text(
+        f"#!{sys.executable}\nimport shutil, sys\n"
+        f"shutil.copy({str(prepared)!r}, sys.argv[3])\n"
+    )
+    fake.chmod(0o755)
+    return fake
+
+
+def test_measured_peer_answers_and_speeds_are_compared(tmp_path):
+    # the states side_by_side draws (N = 64, after the section's own 64 from
+    # the same generator); CBFpy's stand-in answers torchcbf's commands except
+    # on state 0, moved away from u_nom (so not the optimum there)
+    gen = torch.Generator().manual_seed(0)
+    peer_problem(64, gen)
+    filt, x, x_des = peer_problem(64, gen)
+    with torch.no_grad():
+        u, _ = peer_controller(filt)(x, x_des)
+    d = u - peer_nominal(x, x_des)
+    u_peer = u.clone()
+    u_peer[0] += 0.1 * (2.0 * (d[0] >= 0).double() - 1.0)
+    timing = {"median_ms": 1.0, "p10_ms": 0.9, "p90_ms": 1.2, "n": 3}
+    answer = {
+        "library": {"cbfpy": "0.1.0", "jax": "0.10.2", "qpax": "0.1.4"},
+        "settings": {"solver_tol": 1e-8, "relax_qp": False},
+        "u": u_peer.tolist(),
+        "converged": [False] * 64,
+        "timing": {
+            "1": {**timing, "states_per_s": 1000.0},
+            "4": {**timing, "states_per_s": 4000.0},
+        },
+    }
+    fake = _fake_peer(tmp_path, answer)
+    pp = section_peer(TINY, torch.Generator().manual_seed(0), _quiet, peer_python=fake)
+    sbs = pp["cbfpy_side_by_side"]
+    assert sbs["cbfpy"]["status"] == "measured"
+    a = sbs["answers"]
+    assert a["states"] == 64 and a["states_over_tolerance"] == 1
+    assert a["max_abs_diff_on_the_other_states"] <= 1e-12
+    assert abs(a["max_abs_diff_eager_vs_cbfpy"] - 0.1) < 1e-12
+    (bad,) = a["over_tolerance"]
+    assert bad["state"] == 0 and bad["torchcbf_feasible_and_lower"]
+    assert bad["cbfpy"]["objective"] > bad["torchcbf"]["objective"]
+    assert a["same_problem"] is False and a["same_problem_except_cbfpy_wrong"]
+    s = sbs["speed"]
+    eager = sbs["torchcbf"]["controller_eager"]
+    slower = min(eager["1"]["states_per_s"], eager["1_after_peer"]["states_per_s"])
+    assert s["ours_over_cbfpy_B1"] == slower / 1000.0
+    assert s["met"] is False  # not the same problem on every state
+    assert set(s["controller_eager_over_cbfpy_batched"]) == {"4"}
+    (row,) = pp["peers"]["rows"]
+    assert row["states_per_s"] == {"1": 1000.0, "4": 4000.0}
+    assert "63 of 64 states" in pp["peers"]["note"]
+
+
 def test_controller_is_the_nominal_then_the_filter(assert_close):
     filt, x, x_des = peer_problem(8, torch.Generator().manual_seed(1))
     with torch.no_grad():

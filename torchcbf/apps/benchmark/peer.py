@@ -555,11 +555,23 @@ def _peer_rows(sbs: dict) -> dict:
         "what": "whole controller (nominal + filter)",
         "states_per_s": {B: t["states_per_s"] for B, t in peer["timing"].items()},
     }
-    diff = sbs["answers"]["max_abs_diff_eager_vs_cbfpy"]
+    a = sbs["answers"]
+    n_bad, n = a["states_over_tolerance"], a["states"]
+    best = a["max_abs_diff_on_the_other_states"]
+    agree = "no state agrees to the tolerance"
+    if best is not None:
+        agree = f"|u_torchcbf - u_cbfpy| <= {best:.1e} on {n - n_bad} of {n} states"
+    if n_bad:
+        wrong = sum(b["torchcbf_feasible_and_lower"] for b in a["over_tolerance"])
+        agree += (
+            f"; {n_bad} over {a['tolerance']:g} (up to "
+            f"{a['max_abs_diff_eager_vs_cbfpy']:.1e}), of which {wrong} where "
+            f"CBFpy's answer is not the optimum"
+        )
     return {
         "rows": [row],
-        "note": f"measured in this run, side by side on the same states, one "
-        f"thread each; max |u_torchcbf - u_cbfpy| = {diff:.1e}",
+        "note": "measured in this run, side by side on the same states, one "
+        f"thread each; {agree}",
     }
 
 
