@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -111,14 +112,19 @@ def converged(cbf, solver_tol: float, x, x_des) -> np.ndarray:
     return np.asarray(jax.jit(jax.vmap(flag))(x, x_des)).astype(bool)
 
 
+def percentile(values: list[float], q: float) -> float:
+    """Nearest-rank percentile, as torchcbf's benchmark (``timing.percentile``)."""
+    v = sorted(values)
+    return v[min(len(v) - 1, max(0, math.ceil(q * len(v)) - 1))]
+
+
 def summary(times: list[float], batch: int) -> dict:
     """Median, p10 and p90 [ms], states/s (``batch / median``) and the count."""
-    q = statistics.quantiles(times, n=10, method="inclusive")
     med = statistics.median(times)
     return {
         "median_ms": 1e3 * med,
-        "p10_ms": 1e3 * q[0],
-        "p90_ms": 1e3 * q[-1],
+        "p10_ms": 1e3 * percentile(times, 0.1),
+        "p90_ms": 1e3 * percentile(times, 0.9),
         "states_per_s": batch / med,
         "n": len(times),
     }
@@ -231,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--budget-s", type=float, default=1.0)
     args = parser.parse_args(argv)
+    if args.steps < 1 or args.pool < 1 or args.repeats < 1:
+        parser.error("expected --steps, --pool and --repeats >= 1")
     result = run(args)
     with open(args.out, "w") as fh:
         json.dump(result, fh, indent=1)

@@ -36,6 +36,7 @@ __all__ = [
     "PEER_RESULTS",
     "SAME_ANSWER_TOL",
     "Arm7",
+    "aten_add_us",
     "peer_controller",
     "peer_nominal",
     "peer_problem",
@@ -296,9 +297,16 @@ def _run_peer(python: Path, script: Path, x, x_des, sizes: BenchmarkSizes) -> di
         argv += ["--repeats", str(sizes.repeats), "--budget-s", str(sizes.budget_s)]
         env = {**os.environ, **PEER_ENV}
         t0 = time.perf_counter()
-        done = subprocess.run(
-            argv, env=env, capture_output=True, text=True, timeout=_PEER_TIMEOUT_S
-        )
+        try:
+            done = subprocess.run(
+                argv, env=env, capture_output=True, text=True, timeout=_PEER_TIMEOUT_S
+            )
+        except subprocess.TimeoutExpired:
+            return {
+                "status": "peer failed",
+                "error": f"the peer script ran past {_PEER_TIMEOUT_S} s",
+                "install": PEER_BUILD,
+            }
         wall = time.perf_counter() - t0
         if done.returncode != 0 or not out.is_file():
             return {
