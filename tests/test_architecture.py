@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -136,12 +137,34 @@ OUTSIDE = re.compile(r"SPEC\s*§|SPEC\.md|facts/|\.\./shared|/work/|/home/|/User
 TEXT_SUFFIXES = {".py", ".md", ".toml", ".json", ".ipynb", ".cfg", ".txt", ".yml"}
 
 
+def _repository_files():
+    """The repository's files: git's tracked and untracked-but-not-ignored
+    ones (a git-ignored venv, cache or build is not the repository's), or
+    every file outside the usual build directories where there is no git."""
+    try:
+        out = subprocess.run(
+            ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        return [Path(line) for line in out.splitlines() if line]
+    except (OSError, subprocess.CalledProcessError):
+        skip = {".git", ".venv", "build", "dist", ".ruff_cache", ".pytest_cache"}
+        return [
+            p.relative_to(ROOT)
+            for p in ROOT.rglob("*")
+            if not any(
+                part in skip or part.endswith(".egg-info")
+                for part in p.relative_to(ROOT).parts
+            )
+        ]
+
+
 def _repository_texts():
-    skip = {".git", ".venv", "build", "dist", ".ruff_cache", ".pytest_cache"}
-    for path in ROOT.rglob("*"):
-        rel = path.relative_to(ROOT)
-        if any(part in skip or part.endswith(".egg-info") for part in rel.parts):
-            continue
+    for rel in _repository_files():
+        path = ROOT / rel
         if path.is_file() and path.suffix in TEXT_SUFFIXES and path != Path(__file__):
             yield rel, path
 
