@@ -90,6 +90,20 @@ def _add_no_progress(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
+def _add_scene(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scene",
+        choices=("paper", "clutter"),
+        default="paper",
+        help="paper (default): the paper's one-obstacle Franka scenario; clutter: "
+        "the whole Panda arm (7 link spheres) among 6 sphere obstacles and a table, "
+        "with the joint limits (63 rows; docs/clutter.md). With clutter, reproduce "
+        "writes clutter.json, closest_distance.png and arm_clutter.png; evaluate "
+        "randomises the obstacles per episode and writes evaluation.json and "
+        "closest_distance_hist.png",
+    )
+
+
 def _add_reproduce(sub) -> None:
     rep = sub.add_parser(
         "reproduce",
@@ -101,6 +115,7 @@ def _add_reproduce(sub) -> None:
         "fig3_u2.png to --out.",
     )
     _add_out(rep)
+    _add_scene(rep)
     rep.add_argument(
         "--quick",
         action="store_true",
@@ -148,6 +163,7 @@ def _add_evaluate(sub) -> None:
         "method, so an interrupted run keeps them.",
     )
     _add_out(ev)
+    _add_scene(ev)
     ev.add_argument(
         "--episodes",
         type=_positive_int,
@@ -166,8 +182,9 @@ def _add_evaluate(sub) -> None:
     ev.add_argument(
         "--horizon",
         type=_positive_float,
-        default=3.0,
-        help="simulated seconds per episode (default 3, past the obstacle)",
+        default=None,
+        help="simulated seconds per episode (default 3, past the obstacle; "
+        "2.4 with --scene clutter)",
     )
     _add_evaluate_randomisation(ev)
     _add_evaluate_running(ev)
@@ -390,7 +407,91 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _clutter_scenario(args):
+    from torchcbf.experiments.clutter import ClutterScenario
+
+    scenario = ClutterScenario(seed=args.seed)
+    if getattr(args, "torque_scale", 1.0) != 1.0:
+        scenario = dataclasses.replace(scenario, torque_scale=args.torque_scale)
+    if args.horizon is not None:
+        scenario = dataclasses.replace(scenario, horizon=args.horizon)
+    return scenario
+
+
+def _refuse_for_clutter(args, names: dict) -> None:
+    """Options of the paper scene only: refused with --scene clutter, by name."""
+    given = [flag for flag, (value, default) in names.items() if value != default]
+    if given:
+        raise ConfigurationError(
+            f"{', '.join(given)} apply to --scene paper only, not to --scene clutter"
+        )
+
+
+def _reproduce_clutter(args) -> int:
+    from torchcbf.experiments.clutter_reproduce import run_clutter_reproduction
+
+    _refuse_for_clutter(
+        args, {"--quick": (args.quick, False), "--params": (args.params, None)}
+    )
+    result = run_clutter_reproduction(
+        _clutter_scenario(args), args.out, progress=not args.no_progress
+    )
+    print(f"eta_bar^2 = {result['gp']['eta_bar_sq']:.4g}, {result['num_rows']} rows")
+    for name, m in result["methods"].items():
+        print(
+            f"{name}: closest {m['closest_distance']:.4f} m, inside steps "
+            f"{m['inside_steps']}, h<0 steps {m['row_violation_steps']}, infeasible "
+            f"steps {m['infeasible_steps']}, GP bound violations "
+            f"{m['gp_bound_violations']}/{m['gp_states_checked']}"
+        )
+    print(f"wrote {args.out / 'clutter.json'}, closest_distance.png, arm_clutter.png")
+    return 0
+
+
+def _evaluate_clutter(args) -> int:
+    from torchcbf.apps.evaluation.clutter import run_clutter_evaluation
+    from torchcbf.experiments.reproduce import torch_threads
+
+    _refuse_for_clutter(
+        args,
+        {
+            "--ray": (args.ray, None),
+            "--params": (args.params, None),
+            "--resume": (args.resume, False),
+            "--ship-code": (args.ship_code, False),
+            "--gp-seeds": (args.gp_seeds, 4),
+            "--scale-mode": (args.scale_mode, "per-gp"),
+            "--collection-variations": (args.collection_variations, 8),
+            "--workers": (args.workers, None),
+        },
+    )
+    methods = None if args.methods is None else args.methods.split(",")
+    with torch_threads(1):
+        result = run_clutter_evaluation(
+            args.out,
+            _clutter_scenario(args),
+            episodes=args.episodes,
+            methods=methods,
+            chunk=args.chunk or 250,
+            seed=args.seed,
+            stepper=args.stepper,
+            progress=not args.no_progress,
+        )
+    for name, m in result["methods"].items():
+        print(
+            f"{name}: {m['episodes']} episodes, link inside in "
+            f"{m['episodes_link_inside']} ({m['link_inside_steps']} steps), h<0 in "
+            f"{m['episodes_row_violation']}, infeasible in {m['episodes_infeasible']} "
+            f"({m['infeasible_steps']} steps), GP bound violations "
+            f"{m['gp_bound_violations']}/{m['gp_states_checked']}"
+        )
+    print(f"wrote {args.out / 'evaluation.json'} and closest_distance_hist.png")
+    return 0
+
+
 def _reproduce(args) -> int:
+    if args.scene == "clutter":
+        return _reproduce_clutter(args)
     from torchcbf.experiments.config import FrankaScenario
     from torchcbf.experiments.reproduce import run_reproduction
 
@@ -420,6 +521,8 @@ def _check_ray_flags(args) -> None:
 
 
 def _evaluate(args) -> int:
+    if args.scene == "clutter":
+        return _evaluate_clutter(args)
     from torchcbf.apps.evaluation import run_evaluation, summary_table
     from torchcbf.experiments.randomisation import Randomisation
     from torchcbf.experiments.reproduce import torch_threads
@@ -438,7 +541,7 @@ def _evaluate(args) -> int:
             episodes=args.episodes,
             methods=args.methods,
             seed=args.seed,
-            horizon=args.horizon,
+            horizon=3.0 if args.horizon is None else args.horizon,
             gp_seeds=args.gp_seeds,
             progress=not args.no_progress,
             randomisation=Randomisation(scale_mode=args.scale_mode),
