@@ -264,3 +264,20 @@ def test_tiny_run_measures_and_json_keys(panda, scene, tmp_path):
         assert key in summary
     assert summary["episodes"] == 2
     json.dumps(summary)  # plain numbers
+
+
+def test_cli_scene_option(tmp_path, capsys):
+    """--scene clutter refuses the paper scene's options by name; the paper
+    scene stays the default."""
+    from torchcbf.cli import build_parser, main
+
+    args = build_parser().parse_args(["evaluate", "--out", str(tmp_path)])
+    assert args.scene == "paper" and args.horizon is None
+    rc = main(
+        ["evaluate", "--scene", "clutter", "--out", str(tmp_path), "--gp-seeds", "2"]
+    )
+    assert (
+        rc == 2 and "--gp-seeds apply to --scene paper only" in capsys.readouterr().err
+    )
+    rc = main(["reproduce", "--scene", "clutter", "--out", str(tmp_path), "--quick"])
+    assert rc == 2 and "--quick apply to --scene paper only" in capsys.readouterr().err

@@ -359,7 +359,15 @@ def set_episode_obstacles(
 
 @dataclass
 class ClutterEpisodes:
-    """``E`` episodes' obstacles: ``centers`` `(E, M, 3)`, ``radii`` `(E, M)`."""
+    """``E`` episodes' obstacles: ``centers`` `(E, M, 3)`, ``radii`` `(E, M)`.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.experiments.clutter import ClutterEpisodes
+        >>> eps = ClutterEpisodes(torch.zeros(4, 6, 3), torch.full((4, 6), 0.05))
+        >>> len(eps), len(eps.select(1, 3))
+        (4, 2)
+    """
 
     centers: torch.Tensor
     radii: torch.Tensor

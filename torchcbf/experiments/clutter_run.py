@@ -120,6 +120,27 @@ class ClutterController:
     Extras per step and episode: ``h_geo`` (the smallest sphere or table row
     ``h``), ``h_joint`` (the smallest joint-limit row), ``feasible`` and
     ``solver_flags``.
+
+    Example:
+        HOCBF on three random clutters (a zero GP mean), one step at ``q(0)``:
+
+        >>> import torch
+        >>> from torchcbf.experiments.clutter import (
+        ...     ClutterScenario, clutter_panda, draw_clutter)
+        >>> from torchcbf.experiments.clutter_run import ClutterController
+        >>> from torchcbf.experiments.evaluation_methods import EVALUATION_METHODS
+        >>> class ZeroMean:
+        ...     def mean(self, x):
+        ...         return torch.zeros(*x.shape[:-1], 7, dtype=x.dtype)
+        >>> scene, panda = ClutterScenario(), clutter_panda()
+        >>> eps = draw_clutter(3, scene, panda, seed=0)
+        >>> spec = EVALUATION_METHODS["hocbf"]
+        >>> ctrl = ClutterController(panda, scene, spec, ZeroMean(), 0.1, eps)
+        >>> q0 = torch.tensor(scene.q0, dtype=torch.float64).expand(3, 7)
+        >>> x = torch.cat([q0, torch.zeros_like(q0)], -1)
+        >>> u, extras = ctrl(0.0, x)
+        >>> u.shape, sorted(extras), bool((extras["h_geo"] > 0).all())
+        (torch.Size([3, 7]), ['feasible', 'h_geo', 'h_joint', 'solver_flags'], True)
     """
 
     def __init__(
@@ -220,7 +241,16 @@ def gp_config(scenario: ClutterScenario) -> FrankaScenario:
 
 
 class ClutterGP:
-    """The scene's GP, its ``η̄`` over the visited region and its data sizes."""
+    """The scene's GP, its ``η̄`` over the visited region and its data sizes.
+
+    Example:
+        >>> import torch
+        >>> from torchcbf.experiments.clutter_run import ClutterGP
+        >>> class Stub:
+        ...     rkhs_bound = torch.ones(7)
+        >>> ClutterGP(Stub(), 2.0, 100, 50, 40).record()["eta_bar_sq"]
+        4.0
+    """
 
     def __init__(
         self, gp, eta_bar: float, n_transitions: int, region: int, points: int
