@@ -13,7 +13,9 @@ and is rendered from one committed file:
   applied to the committed metrics, and must agree with the committed verdicts;
 - ``evaluation``: ``results/evaluation/evaluation.json`` (``torchcbf evaluate``);
 - ``perf-panda``, ``perf-qp``, ``perf-closed-loop``, ``perf-gp``, ``perf-peer``,
-  ``perf-targets``: ``benchmarks/latest.json`` (``torchcbf benchmark``).
+  ``perf-targets``: ``benchmarks/latest.json`` (``torchcbf benchmark``);
+- ``perf-peer-side-by-side`` (and the peer's target): ``benchmarks/peer.json``
+  (``python scripts/peer/side_by_side.py``, CBFpy in its own venv).
 
 Usage::
 
@@ -38,6 +40,7 @@ TUNING = Path("results/tuning/tune.json")
 TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
 TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
+PEER = Path("benchmarks/peer.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
@@ -49,6 +52,7 @@ SOURCES = (
     TORQUE_STUDY,
     POLICY,
     SAFE_RL,
+    PEER,
 )
 
 _BLOCK = re.compile(
@@ -433,19 +437,63 @@ def render_perf_peer(b: dict) -> str:
         "torchcbf_exported",
         "_command",
     )
-    for r in _get(peer, "peers", "rows") or []:
-        cells = [_rate(_get(r, "states_per_s", n)) for n in sizes]
-        rows.append(
-            f"| {r['library']}, {r['what']} (peers' figures) | "
-            + " | ".join(cells)
-            + " |"
-        )
+    # peers' figures typed in from another run are no comparison: the peer is
+    # measured side by side (render_peer_side_by_side, benchmarks/peer.json)
     return "\n".join(rows)
 
 
-def render_perf_targets(b: dict) -> str:
-    """The performance targets, each judged on this one run."""
-    p, loop, peer = b["panda_filter"], b["closed_loop"], b["peer_problem"]
+def _version(peer: dict, name: str) -> str:
+    lib = peer.get("library")
+    return str(lib.get(name, "?")) if isinstance(lib, dict) else "?"
+
+
+def render_peer_side_by_side(path: Path) -> str:
+    """torchcbf's controller and CBFpy's, on the same states in one run."""
+    d = json.loads(path.read_text())
+    sp, ans, host, cb = d["speed"], d["answers"], d["host"], d["cbfpy"]
+    rows = [
+        "| nominal + filter, one call, B = 1, one thread | median | states/s |",
+        "|---|---|---|",
+    ]
+    ours = sp["controller_exported_B1_states_per_s"]
+    theirs = sp["cbfpy_B1_states_per_s"]
+    rows.append(
+        f"| torchcbf `Controller.export()` | {_ms(1e3 / ours)} ms | {_rate(ours)} |"
+    )
+    rows.append(
+        f"| CBFpy {_version(cb, 'cbfpy')}, JAX {_version(cb, 'jax')}, qpax "
+        f"{_version(cb, 'qpax')}, jit (its own controller) | "
+        f"{_ms(1e3 / theirs)} ms | {_rate(theirs)} |"
+    )
+    batched = sp.get("controller_eager_over_cbfpy_batched", {})
+    lines = [
+        "\n".join(rows),
+        "",
+        f"- torchcbf / CBFpy at B = 1: **{sp['ours_over_cbfpy_B1']:.1f}×** "
+        f"(target {sp['target_ratio']:g}×); batched, torchcbf's eager controller "
+        "over CBFpy's `vmap`: "
+        + ", ".join(f"{v:.1f}× at B = {k}" for k, v in batched.items())
+        + ".",
+        f"- Answers on {ans['states']} states: {ans['states'] - ans['states_over_tolerance']} "
+        f"agree to {ans['max_abs_diff_on_the_other_states']:.1e} (tolerance "
+        f"{ans['tolerance']:g}); on the other {ans['states_over_tolerance']} "
+        "torchcbf's command is feasible with a lower objective than CBFpy's "
+        "(CBFpy's QP stopped at a non-optimal point): "
+        f"`same_problem` {str(ans['same_problem']).lower()}, "
+        f"`same_problem_except_cbfpy_wrong` "
+        f"{str(ans['same_problem_except_cbfpy_wrong']).lower()}.",
+        f"- The host: a 3-element `a + b` took {host['aten_add_us_before']:.1f} µs "
+        f"before and {host['aten_add_us_after']:.1f} µs after (about "
+        f"{host['aten_add_normal_us']:g} µs on a quiet machine); "
+        f"{d['machine']['cpu']}, {d['machine']['cores']} cores.",
+    ]
+    return "\n".join(lines)
+
+
+def render_perf_targets(b: dict, side: dict) -> str:
+    """The performance targets, each judged on one run (``side``: the peer
+    measured side by side, benchmarks/peer.json)."""
+    p, loop = b["panda_filter"], b["closed_loop"]
     g = _get
     ex, cmd = (
         g(p, "exported", "B1", "median_ms"),
@@ -456,12 +504,6 @@ def render_perf_targets(b: dict) -> str:
         g(p, "B1", "full_step", "median_ms"),
     )
     chunk = b["sizes"].get("export_chunk")
-    peers = g(peer, "peers", "rows") or []
-    cbfpy = next((r for r in peers if "qpax" in r["library"]), None)
-    closed = next((r for r in peers if "closed form" in r["what"]), None)
-    cbfpy1 = g(cbfpy, "states_per_s", "1")
-    cbfpy4k = g(cbfpy, "states_per_s", "4096")
-    closed4k = g(closed, "states_per_s", "4096")
 
     def best(pairs, better):
         pairs = [(v, w) for v, w in pairs if v is not None]
@@ -514,42 +556,23 @@ def render_perf_targets(b: dict) -> str:
             w,
         )
     )
-    rp1 = [
-        (g(peer, "torchcbf_exported", "1", "states_per_s"), "`filter.export()`"),
-        (
-            g(peer, "torchcbf_exported", "1_command", "states_per_s"),
-            "`filter.export(info=False)`",
-        ),
-        (g(peer, "torchcbf", "1", "states_per_s"), "eager"),
-    ]
-    v, w = best(rp1, "high")
+    sp, ans = side["speed"], side["answers"]
     targets.append(
         (
-            f"peer problem B = 1 ≥ CBFpy's {_rate(cbfpy1)} states/s",
-            f"exported {_rate(rp1[0][0])}; command only {_rate(rp1[1][0])}; eager {_rate(rp1[2][0])}",
-            v is not None and cbfpy1 is not None and v >= cbfpy1,
-            w,
-        )
-    )
-    rp4 = [
-        (g(peer, "torchcbf_exported", "4096", "states_per_s"), "`filter.export()`"),
-        (g(peer, "torchcbf", "4096", "states_per_s"), "eager"),
-    ]
-    v, w = best(rp4, "high")
-    targets.append(
-        (
-            f"peer problem B = 4096 ≥ 5× CBFpy ({_rate(None if cbfpy4k is None else 5 * cbfpy4k)})",
-            f"exported {_rate(rp4[0][0])}; eager {_rate(rp4[1][0])}",
-            v is not None and cbfpy4k is not None and v >= 5 * cbfpy4k,
-            w,
-        )
-    )
-    targets.append(
-        (
-            f"peer problem B = 4096 > cbftorch's closed form ({_rate(closed4k)}, box not enforced)",
-            f"exported {_rate(rp4[0][0])} with the box enforced; eager {_rate(rp4[1][0])}",
-            v is not None and closed4k is not None and v > closed4k,
-            w,
+            "peer problem, nominal + filter in one call, B = 1 ≥ 2× CBFpy's "
+            "jitted controller (same run, same states)",
+            f"{sp['ours_over_cbfpy_B1']:.1f}× ({_rate(sp['controller_exported_B1_states_per_s'])} "
+            f"vs {_rate(sp['cbfpy_B1_states_per_s'])}); answers agree to 1e-8 on "
+            f"{ans['states'] - ans['states_over_tolerance']} of {ans['states']} states"
+            + (
+                " (on the others CBFpy's answer is not the optimum; strictly, "
+                "not the same problem there)"
+                if ans["states_over_tolerance"]
+                and ans["same_problem_except_cbfpy_wrong"]
+                else ""
+            ),
+            bool(sp["met"]),
+            "`Controller.export()`",
         )
     )
     rows = ["| target | measured | met? |", "|---|---|---|"]
@@ -579,7 +602,10 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "perf-closed-loop": render_perf_closed_loop(bench),
         "perf-gp": render_perf_gp(bench),
         "perf-peer": render_perf_peer(bench),
-        "perf-targets": render_perf_targets(bench),
+        "perf-targets": render_perf_targets(
+            bench, json.loads((root / PEER).read_text())
+        ),
+        "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
     }
 
 

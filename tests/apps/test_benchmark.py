@@ -101,7 +101,9 @@ def test_quick_benchmark_writes_every_section(tmp_path):
     pp = data["peer_problem"]
     assert set(pp["torchcbf"]) == {"1", "8"}
     assert 0.0 <= pp["nominal_violation"]["row_or_box"] <= 1.0
-    assert pp["peers"]["rows"] and "not in this run" in pp["peers"]["note"]
+    # the peer is measured side by side in the same run, or says why not
+    status = pp["cbfpy_side_by_side"]["cbfpy"]["status"]
+    assert status in ("measured", "peer not installed", "peer failed")
 
     values = list(_timings(data))
     assert len(values) > 40
