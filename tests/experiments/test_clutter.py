@@ -281,3 +281,27 @@ def test_cli_scene_option(tmp_path, capsys):
     )
     rc = main(["reproduce", "--scene", "clutter", "--out", str(tmp_path), "--quick"])
     assert rc == 2 and "--quick apply to --scene paper only" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_small_reproduction_and_evaluation_write_their_files(tmp_path):
+    """The whole pipeline on a small GP and a short horizon: clutter.json with
+    every method, the figures; evaluation.json with per-method counts."""
+    from torchcbf.apps.evaluation.clutter import run_clutter_evaluation
+    from torchcbf.experiments.clutter_reproduce import run_clutter_reproduction
+
+    small = ClutterScenario(collection_envs=2, gp_points=60, horizon=0.2)
+    result = run_clutter_reproduction(small, tmp_path, progress=False)
+    assert set(result["methods"]) == set(small.methods)
+    for name in ("clutter.json", "closest_distance.png", "arm_clutter.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    on_disk = json.loads((tmp_path / "clutter.json").read_text())
+    assert on_disk["num_rows"] == 63
+    assert on_disk["methods"]["nominal"]["filter_ms_per_step"] == 0.0
+    ev = run_clutter_evaluation(
+        tmp_path, small, episodes=5, chunk=3, methods=["gp-p-hocbf-lam0"],
+        progress=False,
+    )  # fmt: skip
+    m = ev["methods"]["gp-p-hocbf-lam0"]
+    assert m["episodes"] == 5 and m["gp_states_checked"] == 5 * 10
+    assert (tmp_path / "closest_distance_hist.png").stat().st_size > 0

@@ -24,6 +24,7 @@ import torch
 from torchcbf._validation import check_finite
 from torchcbf.barriers import CellBarrier
 from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
+from torchcbf.experiments.evaluation_methods import EVALUATION_METHODS
 from torchcbf.robots import Panda
 from torchcbf.robots.manipulator import PointSet
 from torchcbf.sim import QuinticReference
@@ -241,8 +242,6 @@ class ClutterScenario:
                 "expected `gp_points` >= 1, `collection_envs` >= 1 and "
                 "`explore_episodes` >= 0"
             )
-        from torchcbf.experiments.evaluation_methods import EVALUATION_METHODS
-
         bad = [m for m in self.methods if m not in EVALUATION_METHODS]
         if bad or not self.methods or "gp-p-hocbf-tuned" in self.methods:
             raise ConfigurationError(
