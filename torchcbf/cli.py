@@ -388,6 +388,14 @@ def _add_benchmark(sub) -> None:
     bench.add_argument(
         "--no-progress", action="store_true", help="do not print section names"
     )
+    bench.add_argument(
+        "--only",
+        default=None,
+        metavar="SECTIONS",
+        help="comma-separated sections to run (startup, panda_filter, "
+        "qp_backends, closed_loop, realtime, gp, peer_problem, cell); "
+        "default: all",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -618,7 +626,10 @@ def _benchmark(args) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigurationError(f"cannot write `--out` {str(args.out)!r}: {e}") from e
-    results = run_benchmark(args.out, quick=args.quick, progress=not args.no_progress)
+    only = None if args.only is None else [n.strip() for n in args.only.split(",")]
+    results = run_benchmark(
+        args.out, quick=args.quick, progress=not args.no_progress, only=only
+    )
     print(format_table(results))
     print(f"wrote {args.out}")
     return 0

@@ -41,3 +41,17 @@ def test_section_records_eager_rows_and_the_closed_loop():
     assert out["eager"]["B1"]["n"] == 5
     assert out["eager"]["batched"]["8"]["states_per_s"] > 0
     assert out["closed_loop"]["2"]["n_steps"] == 5
+
+
+def test_only_runs_the_named_sections_and_refuses_unknown_names():
+    from torchcbf.apps.benchmark.run import SECTION_NAMES, check_sections
+    from torchcbf.cli import build_parser
+    from torchcbf.errors import ConfigurationError
+
+    assert check_sections(["cell", "gp"]) == ("cell", "gp")
+    with pytest.raises(ConfigurationError, match="unknown benchmark section.*cel"):
+        check_sections(["cel"])
+    bench = build_parser()._subparsers._group_actions[0].choices["benchmark"]
+    only = next(a for a in bench._actions if a.dest == "only")
+    for name in SECTION_NAMES:  # the help lists every section
+        assert name in only.help

@@ -17,6 +17,7 @@ from torchcbf.sim.trajectory import PANDA_Q0, PANDA_Q_MID
 __all__ = [
     "DISTURBANCE_SCALE",
     "F64",
+    "panda_context",
     "panda_gp",
     "panda_states",
     "section_panda",
@@ -240,6 +241,23 @@ def _exported_step(bench: _PandaBench, log) -> dict:
     return exp
 
 
+def _context(bench: _PandaBench, cbf, filt) -> dict:
+    return {
+        "panda": bench.panda,
+        "gp": bench.gp,
+        "filter": filt,
+        "cbf": cbf,
+        "make_filter": bench.make_filter,
+    }
+
+
+def panda_context(sizes: BenchmarkSizes, gen) -> dict:
+    """What the later sections reuse, without the section's timings (a run of
+    some sections only): the same draws from ``gen`` as the section's set-up."""
+    bench = _PandaBench(sizes, gen)
+    return _context(bench, *bench.make_filter())
+
+
 def section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     """The section, and what the later sections reuse (``ctx``: the Panda, its
     GP, the eager and compiled filters, ``make_filter(robot)``)."""
@@ -251,13 +269,7 @@ def section_panda(sizes: BenchmarkSizes, gen, log) -> tuple[dict, dict]:
     with torch_threads(1):
         single["full_step_1_thread"] = bench.single(filt)
     section = {"config": config, "B1": single, "batched": batched}
-    ctx = {
-        "panda": bench.panda,
-        "gp": bench.gp,
-        "filter": filt,
-        "cbf": cbf,
-        "make_filter": bench.make_filter,
-    }
+    ctx = _context(bench, cbf, filt)
     if sizes.compiled:
         section["compiled"], ctx["filter_compiled"] = _compiled_step(bench, log)
     if sizes.exported:

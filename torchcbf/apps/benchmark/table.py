@@ -193,6 +193,35 @@ def _realtime(results: dict) -> list[str]:
     return lines
 
 
+def _cell(results: dict) -> list[str]:
+    c = results["cell"]
+    cfg, eager = c["config"], c["eager"]
+    lines = [
+        "",
+        f"6. Cell: {cfg['rows']} rows ({cfg['links']} link spheres x "
+        f"{len(cfg['obstacles'])} obstacles + joint limits), GP-P-HOCBF "
+        f"(mean active rows {c['active_rows_mean']:.1f})",
+        f"   eager      B = 1 {eager['B1']['median_ms']:.2f} ms (p99 "
+        f"{eager['B1']['p99_ms']:.2f})",
+    ]
+    for B, r in eager["batched"].items():
+        lines.append(f"   eager      B = {B}: {_rate(r['states_per_s'])} states/s")
+    ex = c.get("exported")
+    if ex:
+        b1 = ex["B1_command_1_thread"]
+        lines.append(
+            f"   exported   B = 1 command, 1 thread: {b1['median_ms']:.3f} ms "
+            f"(p99 {b1['p99_ms']:.3f})"
+        )
+        for B, r in ex["batched"].items():
+            lines.append(f"   exported   B = {B}: {_rate(r['states_per_s'])} states/s")
+    for N, r in c["closed_loop"].items():
+        lines.append(
+            f"   closed loop N = {N}: {_rate(r['env_steps_per_s'])} env-steps/s"
+        )
+    return lines
+
+
 def _gp(results: dict) -> list[str]:
     lines = ["", "4. GP, torchcbf vs GPyTorch (median ms)"]
     lines.append(f"   {'points':>6} {'mean':>26} {'mean+variance':>28}")
@@ -266,15 +295,23 @@ def _footer(results: dict) -> list[str]:
 def format_table(results: dict) -> str:
     """A plain-text summary of :func:`~torchcbf.apps.benchmark.run_benchmark`'s
     results."""
+    # (the results' key a block needs, or None; the block), in print order:
+    # a run of some sections (``--only``) prints their blocks alone
     sections = (
-        _machine,
-        _startup,
-        _panda,
-        _qp,
-        _closed_loop,
-        _realtime,
-        _gp,
-        _peer,
-        _footer,
+        (None, _machine),
+        ("startup", _startup),
+        ("panda_filter", _panda),
+        ("qp_backends", _qp),
+        ("closed_loop", _closed_loop),
+        ("realtime", _realtime),
+        ("gp", _gp),
+        ("peer_problem", _peer),
+        ("cell", _cell),
+        (None, _footer),
     )
-    return "\n".join(line for section in sections for line in section(results))
+    return "\n".join(
+        line
+        for key, section in sections
+        if key is None or key in results
+        for line in section(results)
+    )
