@@ -14,6 +14,8 @@ and is rendered from one committed file:
 - ``evaluation``: ``results/evaluation/evaluation.json`` (``torchcbf evaluate``);
 - ``perf-panda``, ``perf-qp``, ``perf-closed-loop``, ``perf-gp``, ``perf-peer``,
   ``perf-targets``: ``benchmarks/latest.json`` (``torchcbf benchmark``);
+- ``perf-realtime``, ``perf-cell``: ``benchmarks/realtime_cell.json``
+  (``torchcbf benchmark --only realtime,cell``);
 - ``perf-peer-side-by-side`` (and the peer's target): ``benchmarks/peer.json``
   (``python scripts/peer/side_by_side.py``, CBFpy in its own venv).
 
@@ -41,6 +43,7 @@ TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
 TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
 PEER = Path("benchmarks/peer.json")
+REALTIME_CELL = Path("benchmarks/realtime_cell.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
@@ -53,6 +56,7 @@ SOURCES = (
     POLICY,
     SAFE_RL,
     PEER,
+    REALTIME_CELL,
 )
 
 _BLOCK = re.compile(
@@ -447,6 +451,95 @@ def _version(peer: dict, name: str) -> str:
     return str(lib.get(name, "?")) if isinstance(lib, dict) else "?"
 
 
+def _host(d: dict, section: dict) -> str:
+    m = d["machine"]
+    h = section.get("host_aten_add_us")
+    add = (
+        f"; a 3-element `a + b`: {h['before']:.1f} / {h['after']:.1f} µs before / after (about 1 µs on a quiet machine)"
+        if h
+        else ""
+    )
+    return f"{m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}{add}"
+
+
+def render_perf_realtime(path: Path) -> str:
+    """The whole controller in a real-time MuJoCo loop (N = 1) and batched."""
+    d = json.loads(path.read_text())
+    rt = d["realtime"]
+    rows = [
+        "| N, threads | path | real-time factor | controller median / p99 [ms] | "
+        "env-steps/s | share of MuJoCo alone |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, r in rt.items():
+        if not key.startswith("N") or not isinstance(r, dict):
+            continue
+        for label, row in (("default", r), ("1", r.get("1_thread"))):
+            if row is None:
+                continue
+            c = row["closed_loop"]
+            rows.append(
+                f"| {key[1:]}, {label} | {r['path']} | {c['real_time_factor']:.2f} | "
+                f"{_ms(c['controller_median_ms'])} / {_ms(c['controller_p99_ms'])} | "
+                f"{_rate(c['env_steps_per_s'])} | {100 * c['rate_over_mujoco_alone']:.0f}% |"
+            )
+    n1 = rt.get("N1", {})
+    lines = ["\n".join(rows), ""]
+    if "max_abs_diff_vs_eager" in n1:
+        lines.append(
+            "- Exported against the eager controller on logged states: "
+            + ", ".join(
+                f"N = {k[1:]} {v['max_abs_diff_vs_eager']:.1e}"
+                for k, v in rt.items()
+                if k.startswith("N") and isinstance(v, dict)
+            )
+            + "."
+        )
+    lean = n1.get("lean_call")
+    if lean:
+        lines.append(
+            f"- The lean call: {lean['call_median_us']:.0f} µs, its library alone "
+            f"{lean['library_median_us']:.0f} µs (Python around it "
+            f"{lean['python_overhead_us']:.0f} µs)."
+        )
+    lines.append(f"- The host: {_host(d, rt)}.")
+    return "\n".join(lines)
+
+
+def render_perf_cell(path: Path) -> str:
+    """The cell section: 42 rows of whole-arm safety."""
+    d = json.loads(path.read_text())
+    c = d["cell"]
+    cfg, eager, ex = c["config"], c["eager"], c.get("exported", {})
+    rows = ["| | B = 1 median (p99) | batched | closed loop |", "|---|---|---|---|"]
+    ((B, eb),) = eager["batched"].items()
+    ((N, loop),) = c["closed_loop"].items()
+    rows.append(
+        f"| eager | {_ms(eager['B1']['median_ms'])} ms ({_ms(eager['B1']['p99_ms'])}) | "
+        f"B = {B}: {_rate(eb['states_per_s'])} states/s | N = {N}: "
+        f"{_rate(loop['env_steps_per_s'])} env-steps/s |"
+    )
+    if ex:
+        b1 = ex["B1_command_1_thread"]
+        cells = ", ".join(
+            f"B = {k}: {_rate(v['states_per_s'])} states/s"
+            for k, v in ex["batched"].items()
+        )
+        rows.append(
+            f"| exported (command only; B = 1 on one thread) | {_ms(b1['median_ms'])} ms "
+            f"({_ms(b1['p99_ms'])}) | {cells} | — |"
+        )
+    lines = [
+        "\n".join(rows),
+        "",
+        f"- {cfg['rows']} rows: {cfg['links']} link spheres × {len(cfg['obstacles'])} "
+        f"obstacles + joint limits; mean active rows at the batch's states "
+        f"{c['active_rows_mean']:.1f}, feasible {100 * c['feasible_fraction']:.0f}%.",
+        f"- The host: {_host(d, {})}.",
+    ]
+    return "\n".join(lines)
+
+
 def render_peer_side_by_side(path: Path) -> str:
     """torchcbf's controller and CBFpy's, on the same states in one run."""
     d = json.loads(path.read_text())
@@ -606,6 +699,8 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
             bench, json.loads((root / PEER).read_text())
         ),
         "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
+        "perf-realtime": render_perf_realtime(root / REALTIME_CELL),
+        "perf-cell": render_perf_cell(root / REALTIME_CELL),
     }
 
 

@@ -205,7 +205,7 @@ def _cell(results: dict) -> list[str]:
         f"{eager['B1']['p99_ms']:.2f})",
     ]
     for B, r in eager["batched"].items():
-        lines.append(f"   eager      B = {B}: {_rate(r['states_per_s'])} states/s")
+        lines.append(f"   eager      B = {B}: {_rate(r['states_per_s'])}")
     ex = c.get("exported")
     if ex:
         b1 = ex["B1_command_1_thread"]
@@ -214,11 +214,9 @@ def _cell(results: dict) -> list[str]:
             f"(p99 {b1['p99_ms']:.3f})"
         )
         for B, r in ex["batched"].items():
-            lines.append(f"   exported   B = {B}: {_rate(r['states_per_s'])} states/s")
+            lines.append(f"   exported   B = {B}: {_rate(r['states_per_s'])}")
     for N, r in c["closed_loop"].items():
-        lines.append(
-            f"   closed loop N = {N}: {_rate(r['env_steps_per_s'])} env-steps/s"
-        )
+        lines.append(f"   closed loop N = {N}: {_rate(r['env_steps_per_s'])} env-steps")
     return lines
 
 
