@@ -14,6 +14,9 @@ and is rendered from one committed file:
 - ``evaluation``: ``results/evaluation/evaluation.json`` (``torchcbf evaluate``);
 - ``perf-panda``, ``perf-qp``, ``perf-closed-loop``, ``perf-gp``, ``perf-peer``,
   ``perf-targets``: ``benchmarks/latest.json`` (``torchcbf benchmark``);
+- ``clutter``: ``results/clutter/evaluation.json`` and
+  ``results/clutter/bounded/evaluation.json`` (``torchcbf evaluate --scene
+  clutter``);
 - ``perf-realtime``, ``perf-cell``: ``benchmarks/realtime_cell.json``
   (``torchcbf benchmark --only realtime,cell``);
 - ``perf-peer-side-by-side`` (and the peer's target): ``benchmarks/peer.json``
@@ -44,6 +47,8 @@ TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
 PEER = Path("benchmarks/peer.json")
 REALTIME_CELL = Path("benchmarks/realtime_cell.json")
+CLUTTER = Path("results/clutter/evaluation.json")
+CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
@@ -57,6 +62,8 @@ SOURCES = (
     SAFE_RL,
     PEER,
     REALTIME_CELL,
+    CLUTTER,
+    CLUTTER_BOUNDED,
 )
 
 _BLOCK = re.compile(
@@ -451,6 +458,34 @@ def _version(peer: dict, name: str) -> str:
     return str(lib.get(name, "?")) if isinstance(lib, dict) else "?"
 
 
+def render_clutter(paths: list[Path]) -> str:
+    """The whole-arm Monte-Carlo evaluation in clutter, one row per method."""
+    rows = [
+        "| method | safe episodes (95% CI) | episodes with a link inside (steps) "
+        "| episodes infeasible (steps) | pointwise GP-bound violations | "
+        "‖μ − δ‖ > η̄ (states) | closest clearance [m] | tracking RMSE [rad] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for path in paths:
+        d = json.loads(path.read_text())
+        for name, m in d["methods"].items():
+            lo, hi = m["safety_rate_ci95"]
+            rows.append(
+                f"| {name} | {m['safe_episodes']} / {m['episodes']} "
+                f"({100 * lo:.1f}–{100 * hi:.1f}%) | {m['episodes_link_inside']} "
+                f"({m['link_inside_steps']:,}) | {m['episodes_infeasible']} "
+                f"({m['infeasible_steps']:,}) | {m['gp_bound_violations']} / "
+                f"{m['gp_states_checked']:,} | {m['gp_error_above_eta_bar_states']:,} "
+                f"| {m['closest_distance_min']:+.3f} | {m['tracking_rmse_mean']:.2f} |"
+            )
+    d = json.loads(paths[0].read_text())
+    st = d["settings"]
+    return "\n".join(rows) + (
+        f"\n\n{st['episodes']} randomised clutters, {st['num_rows']} rows, "
+        f"{st['steps_per_episode']} steps per episode; η̄ = {d['gp']['eta_bar']:.2f}."
+    )
+
+
 def _host(d: dict, section: dict) -> str:
     m = d["machine"]
     h = section.get("host_aten_add_us")
@@ -700,6 +735,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         ),
         "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
         "perf-realtime": render_perf_realtime(root / REALTIME_CELL),
+        "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
         "perf-cell": render_perf_cell(root / REALTIME_CELL),
     }
 
