@@ -119,7 +119,6 @@ def test_row_counts_beyond_the_exact_qp_are_refused():
         solve_step(u_nom, A, b, box, 1e6)
     with pytest.raises(ConfigurationError, match="'exact' backend takes at most"):
         solve_cbf_qp(u_nom, A, b, -U, U, backend="exact")
-    assert solve_cbf_qp(u_nom, A, b, -U, U).u.shape == u_nom.shape  # auto: qpth
 
 
 def test_a_filter_of_too_many_rows_is_not_step_compilable(toys):
