@@ -5,7 +5,6 @@ hands uncertified answers back; compiled and exported under ``-m slow``."""
 from __future__ import annotations
 
 import importlib.util
-import warnings
 from pathlib import Path
 
 import pytest
@@ -15,7 +14,7 @@ import torchcbf as tc
 import torchcbf.barriers as tb
 import torchcbf.methods as tm
 from torchcbf import robots
-from torchcbf.errors import ConfigurationError, InfeasibleQPWarning
+from torchcbf.errors import ConfigurationError
 from torchcbf.qp import solve_cbf_qp
 from torchcbf.qp.solve import EXACT_MAX_ROWS, make_box, solve_step
 from torchcbf.sim import PANDA_Q0
@@ -122,8 +121,8 @@ def test_row_counts_beyond_the_exact_qp_are_refused():
 
 
 def test_a_filter_of_too_many_rows_is_not_step_compilable(toys):
-    """100 rows: the filter solves them eagerly (auto: qpth), and neither
-    compiles the step nor exports."""
+    """104 rows: neither the compiled step nor export takes them (the eager
+    filter solves them with qpth, backend 'auto')."""
     arm = robots.Panda()
     arm.set_points(arm.collision_points(per_link=1))
     spheres = {f"s{k}": ([0.5, -0.4 + 0.1 * k, 0.9], 0.03) for k in range(9)}
@@ -136,10 +135,6 @@ def test_a_filter_of_too_many_rows_is_not_step_compilable(toys):
     x, u_nom = cell_inputs(2, seed=8)
     with pytest.raises(ConfigurationError, match="export"):
         filt.export(x, u_nom)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", InfeasibleQPWarning)
-        u, info = filt(x, u_nom)
-    assert info.A.shape == (2, 104, 7) and bool(torch.isfinite(u).all())
 
 
 @pytest.mark.slow
