@@ -560,6 +560,10 @@ def render_perf_cell(path: Path) -> str:
             f"B = {k}: {_rate(v['states_per_s'])} states/s"
             for k, v in ex["batched"].items()
         )
+        cells += "".join(
+            f"; at one thread {_rate(v['states_per_s'])} states/s"
+            for v in ex.get("batched_1_thread", {}).values()
+        )
         rows.append(
             f"| exported (command only; B = 1 on one thread) | {_ms(b1['median_ms'])} ms "
             f"({_ms(b1['p99_ms'])}) | {cells} | — |"

@@ -109,6 +109,10 @@ def _exported_rows(filt, xs, us, x_big, u_big, sizes: BenchmarkSizes, log) -> di
     out["batched"] = {
         str(B): stats(adaptive(lambda: step(x_big.clone(), u_big), sizes), batch=B)
     }
+    with torch_threads(1):  # two threads stall on a loaded 2-core host
+        out["batched_1_thread"] = {
+            str(B): stats(adaptive(lambda: step(x_big.clone(), u_big), sizes), batch=B)
+        }
     out["export_seconds"] = seconds
     return out
 

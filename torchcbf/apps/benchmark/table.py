@@ -215,6 +215,8 @@ def _cell(results: dict) -> list[str]:
         )
         for B, r in ex["batched"].items():
             lines.append(f"   exported   B = {B}: {_rate(r['states_per_s'])}")
+        for B, r in ex.get("batched_1_thread", {}).items():
+            lines.append(f"   exported   B = {B}, 1 thread: {_rate(r['states_per_s'])}")
     for N, r in c["closed_loop"].items():
         lines.append(f"   closed loop N = {N}: {_rate(r['env_steps_per_s'])} env-steps")
     return lines
