@@ -17,8 +17,9 @@ and is rendered from one committed file:
 - ``clutter``: ``results/clutter/evaluation.json`` and
   ``results/clutter/bounded/evaluation.json`` (``torchcbf evaluate --scene
   clutter``);
-- ``perf-realtime``, ``perf-cell``: ``benchmarks/realtime_cell.json``
-  (``torchcbf benchmark --only realtime,cell``);
+- ``perf-realtime``: ``benchmarks/realtime_cell.json`` (``torchcbf benchmark
+  --only realtime,cell``); ``perf-cell``: ``benchmarks/cell.json``
+  (``torchcbf benchmark --only cell``, a later run on an idle host);
 - ``perf-peer-side-by-side`` (and the peer's target): ``benchmarks/peer.json``
   (``python scripts/peer/side_by_side.py``, CBFpy in its own venv).
 
@@ -47,6 +48,7 @@ TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
 PEER = Path("benchmarks/peer.json")
 REALTIME_CELL = Path("benchmarks/realtime_cell.json")
+CELL = Path("benchmarks/cell.json")
 CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
@@ -62,6 +64,7 @@ SOURCES = (
     SAFE_RL,
     PEER,
     REALTIME_CELL,
+    CELL,
     CLUTTER,
     CLUTTER_BOUNDED,
 )
@@ -740,7 +743,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
         "perf-realtime": render_perf_realtime(root / REALTIME_CELL),
         "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
-        "perf-cell": render_perf_cell(root / REALTIME_CELL),
+        "perf-cell": render_perf_cell(root / CELL),
     }
 
 
