@@ -16,7 +16,6 @@ import time
 
 import torch
 
-from torchcbf.barriers import BoundedExpEpsilon, ConstantEpsilon, ExpEpsilon
 from torchcbf.errors import ShapeError
 from torchcbf.experiments.clutter import (
     ClutterEpisodes,
@@ -33,6 +32,7 @@ from torchcbf.experiments.evaluation_methods import EVALUATION_METHODS
 from torchcbf.experiments.franka import (
     collect_transitions,
     fit_gp,
+    method_filter,
     operating_region,
     solver_flags,
     transitions_inside_limits,
@@ -41,7 +41,6 @@ from torchcbf.experiments.franka import (
 from torchcbf.filter import SafetyFilter
 from torchcbf.gp import DisturbanceDataset, subsample
 from torchcbf.gp.data import disturbance_targets
-from torchcbf.methods import method_from_name
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, SimLog
 
 __all__ = [
@@ -93,24 +92,7 @@ def clutter_filter(
     """
     if spec.kind == "nominal":
         return None
-    if spec.kind == "issf-hocbf":
-        eps = ConstantEpsilon(scenario.eps0)
-    elif spec.epsilon == "bounded-exp":
-        eps = BoundedExpEpsilon(scenario.eps0, spec.lam, spec.eps_min)
-    else:
-        eps = ExpEpsilon(scenario.eps0, spec.lam)
-    cbf = method_from_name(
-        spec.kind,
-        cell,
-        panda,
-        gp,
-        alphas=scenario.alphas,
-        eta_bar=eta_bar,
-        epsilon=eps,
-        shrink_order=1 if spec.shrink_order is None else spec.shrink_order,
-    )
-    limits = panda.torque_limits * scenario.torque_scale
-    return SafetyFilter([cbf], u_min=-limits, u_max=limits, warn_infeasible=False)
+    return method_filter(spec, cell, scenario, panda, gp, eta_bar)
 
 
 class ClutterController:

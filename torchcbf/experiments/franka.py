@@ -261,6 +261,14 @@ def build_filter(
         return own
     center = config.obstacle_center if center is None else center
     h = SphereBarrier(panda, center, config.obstacle_radius)
+    return method_filter(spec, h, config, panda, gp, eta_bar)
+
+
+def method_filter(spec: MethodSpec, barrier, config, panda: Panda, gp, eta_bar):
+    """The filter of method ``spec`` (not the nominal) on ``barrier``'s rows,
+    for any scenario with ``eps0``, ``alphas`` and ``torque_scale``: ε
+    constant ``ε_0`` for ISSf-HOCBF, ``ε_0 exp(−λψ)`` (or its bounded
+    variant) otherwise; the Panda's torque box scaled."""
     if spec.kind == "issf-hocbf":
         eps = ConstantEpsilon(config.eps0)
     elif spec.epsilon == "bounded-exp":
@@ -269,7 +277,7 @@ def build_filter(
         eps = ExpEpsilon(config.eps0, spec.lam)
     cbf = method_from_name(
         spec.kind,
-        h,
+        barrier,
         panda,
         gp,
         alphas=config.alphas,
