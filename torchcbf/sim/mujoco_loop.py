@@ -64,6 +64,7 @@ __all__ = [
     "STEPPERS",
     "MujocoLoop",
     "SimLog",
+    "check_command",
 ]
 
 STEPPERS = ("auto", "rollout", "loop")
@@ -473,6 +474,21 @@ def _ctrl_range(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def check_command(u, n_envs: int, nu: int) -> None:
+    """Refuse a controller's command ``u`` unless a tensor `(n_envs, nu)`
+    (the loops' one check of what a controller returned)."""
+    if not isinstance(u, torch.Tensor):
+        raise TypeError(
+            f"expected the controller's `u` to be a torch.Tensor, got "
+            f"{type(u).__name__}"
+        )
+    if tuple(u.shape) != (n_envs, nu):
+        raise ShapeError(
+            f"expected the controller's `u` of shape ({n_envs}, {nu}), "
+            f"got {tuple(u.shape)}"
+        )
+
+
 class MujocoLoop:
     """Run ``N`` MuJoCo environments of one robot in closed loop with a controller.
 
@@ -669,18 +685,6 @@ class MujocoLoop:
             return out
         return out, None
 
-    def _check_u(self, u) -> None:
-        if not isinstance(u, torch.Tensor):
-            raise TypeError(
-                f"expected the controller's `u` to be a torch.Tensor, got "
-                f"{type(u).__name__}"
-            )
-        if tuple(u.shape) != (self.n_envs, self.nu):
-            raise ShapeError(
-                f"expected the controller's `u` of shape ({self.n_envs}, {self.nu}), "
-                f"got {tuple(u.shape)}"
-            )
-
     def _alloc_extras(self, extras: dict, n_steps: int) -> dict[str, np.ndarray]:
         logs = {}
         for key, val in extras.items():
@@ -777,7 +781,7 @@ class MujocoLoop:
         stepper.seen = x_seen
         u, extras = self._split_output(out)
         if k == 0 or self.validate:
-            self._check_u(u)
+            check_command(u, self.n_envs, self.nu)
         u_np = run.U_cmd[k]
         u_np[:] = u.detach().cpu().numpy()
         if extras:

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from torchcbf.errors import ConfigurationError, ModelError, NonFiniteError, ShapeError
+from torchcbf.sim.mujoco_loop import check_command
 
 __all__ = ["RealTimeLog", "RealTimeLoop"]
 
@@ -214,19 +215,6 @@ class RealTimeLoop:
             # position and velocity stages at x_0: qfrc_bias of x_0
             mujoco.mj_step1(m, d) if self._split else mujoco.mj_forward(m, d)
 
-    def _check_command(self, u) -> None:
-        """Refuse ``u`` unless a tensor of shape `(N, nu)`."""
-        if not isinstance(u, torch.Tensor):
-            raise TypeError(
-                f"expected the controller to return a torch.Tensor `u`, got "
-                f"{type(u).__name__}"
-            )
-        if tuple(u.shape) != (self.n_envs, self.nu):
-            raise ShapeError(
-                f"expected the controller's `u` of shape ({self.n_envs}, "
-                f"{self.nu}), got {tuple(u.shape)}"
-            )
-
     def _finite_command(self, u_np: np.ndarray, k: int) -> None:
         """Raise unless every entry of ``u_np`` is finite and within
         ``mjMAXVAL`` (MuJoCo would zero ``ctrl`` and warn)."""
@@ -302,7 +290,7 @@ class RealTimeLoop:
             u = controller(x, *inputs)
             latency[k] = perf() - t0
             if k == 0 or type(u) is not torch.Tensor or u.shape != u_shape:
-                self._check_command(u)
+                check_command(u, self.n_envs, self.nu)
             u_stage.copy_(u)
             # NaN, inf and |u| > mjMAXVAL fail this; the exact test then raises
             if not np.vdot(u_np, u_np) <= _MAXVAL**2:
