@@ -8,6 +8,8 @@ The two runs must give equal per-episode numbers; the script checks it.
 
     python scripts/ray_overhead.py --out /tmp/ray_overhead                # default evaluation
     python scripts/ray_overhead.py --out /tmp/ray_overhead --episodes 200 --horizon 1
+    python scripts/ray_overhead.py --out /tmp/r2 --ray-first \
+        --append-to benchmarks/ray_overhead.json     # the README's table
 
 Writes ``overhead.json`` (wall times, their ratio, the Ray run's task sizes)
 and prints a summary. A benchmark, not a test: the times depend on what else
@@ -34,9 +36,11 @@ def ray_overhead(
     chunk: int | None = None,
     cache_dir: Path | None = None,
     progress: bool = False,
+    order: tuple[str, str] = ("local", "ray"),
 ) -> dict:
     """Time ``run_evaluation(workers=cpus)`` and ``run_ray_evaluation`` on a
     local cluster of ``cpus`` CPUs (default methods and GP groups)."""
+    from torchcbf.apps.benchmark.realtime import aten_add_us
     from torchcbf.apps.distributed import run_ray_evaluation
     from torchcbf.apps.evaluation import run_evaluation
     from torchcbf.experiments.reproduce import torch_threads
@@ -45,21 +49,40 @@ def ray_overhead(
     cache = cache_dir or out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
     common = dict(episodes=episodes, horizon=horizon, progress=progress, chunk=chunk)
-    t0 = time.perf_counter()
-    with torch_threads(1):  # the CLI's setting
-        local = run_evaluation(out / "local", cache_dir=cache, workers=cpus, **common)
-    t_local = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    on_ray = run_ray_evaluation(
-        out / "ray", address="local", num_cpus=cpus, cache_dir=cache, **common
-    )
-    t_ray = time.perf_counter() - t0
+
+    def run_local():
+        with torch_threads(1):  # the CLI's setting
+            return run_evaluation(
+                out / "local", cache_dir=cache, workers=cpus, **common
+            )
+
+    def run_ray():
+        return run_ray_evaluation(
+            out / "ray", address="local", num_cpus=cpus, cache_dir=cache, **common
+        )
+
+    # The host's speed drifts over minutes; which run goes first is recorded
+    # so that two runs in either order can be set side by side.
+    results, walls, host = {}, {}, {}
+    for name in order:
+        before = aten_add_us()
+        t0 = time.perf_counter()
+        results[name] = {"local": run_local, "ray": run_ray}[name]()
+        walls[name] = time.perf_counter() - t0
+        host[name] = [before, aten_add_us()]
+    local, on_ray = results["local"], results["ray"]
+    t_local, t_ray = walls["local"], walls["ray"]
     equal = all(
         on_ray["methods"][k]["per_episode"] == m["per_episode"]
         for k, m in local["methods"].items()
     )
     report = {
-        "settings": {**common, "cpus": cpus, "os_cpu_count": os.cpu_count()},
+        "settings": {
+            **common,
+            "cpus": cpus,
+            "os_cpu_count": os.cpu_count(),
+            "order": list(order),
+        },
         "gp_transitions_cached": [
             local["timings"]["gp_transitions_cached"],
             on_ray["timings"]["gp_transitions_cached"],
@@ -77,10 +100,18 @@ def ray_overhead(
         },
         "ray_task_sizes": on_ray["timings"]["ray"],
         "per_episode_equal": equal,
+        "host_aten_add_us_before_after": host,
         "machine": local["versions_and_machine"],
     }
     (out / "overhead.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def append_run(path: Path, report: dict) -> None:
+    """Add ``report`` to the ``runs`` of the JSON at ``path`` (made if missing)."""
+    data = json.loads(path.read_text()) if path.is_file() else {"runs": []}
+    data["runs"].append(report)
+    path.write_text(json.dumps(data, indent=2) + "\n")
 
 
 def main(argv=None) -> int:
@@ -90,6 +121,16 @@ def main(argv=None) -> int:
     p.add_argument("--horizon", type=float, default=3.0)
     p.add_argument("--cpus", type=int, default=2)
     p.add_argument("--chunk", type=int, default=None)
+    p.add_argument(
+        "--ray-first", action="store_true", help="run the Ray evaluation first"
+    )
+    p.add_argument(
+        "--append-to",
+        type=Path,
+        default=None,
+        help="also append the report to the `runs` of this JSON (e.g. "
+        "benchmarks/ray_overhead.json, which the README renders)",
+    )
     p.add_argument(
         "--cache-dir",
         type=Path,
@@ -117,7 +158,10 @@ def main(argv=None) -> int:
         cpus=args.cpus,
         chunk=args.chunk,
         cache_dir=cache,
+        order=("ray", "local") if args.ray_first else ("local", "ray"),
     )
+    if args.append_to is not None:
+        append_run(args.append_to, r)
     print(
         f"--workers {args.cpus}: {r['local_workers_wall_s']:.1f} s; Ray on "
         f"{args.cpus} CPUs: {r['ray_wall_s']:.1f} s wall "

@@ -52,6 +52,7 @@ CELL = Path("benchmarks/cell.json")
 CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
+RAY_OVERHEAD = Path("benchmarks/ray_overhead.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
     METRICS,
@@ -67,6 +68,7 @@ SOURCES = (
     CELL,
     CLUTTER,
     CLUTTER_BOUNDED,
+    RAY_OVERHEAD,
 )
 
 _BLOCK = re.compile(
@@ -540,7 +542,84 @@ def render_perf_realtime(path: Path) -> str:
             f"{lean['library_median_us']:.0f} µs (Python around it "
             f"{lean['python_overhead_us']:.0f} µs)."
         )
+    dyn = rt.get("dynamic_batch")
+    if dyn:
+        lines.append(_dynamic_batch_line(dyn))
     lines.append(f"- The host: {_host(d, rt)}.")
+    return "\n".join(lines)
+
+
+def _dynamic_batch_line(dyn: dict) -> str:
+    """One library for every batch: its calls against the static libraries,
+    and the chunk the cache chose against the sweep."""
+    calls = []
+    for key, row in dyn.items():
+        if not (key.startswith("B") and isinstance(row, dict)):
+            continue
+        text = f"B = {key[1:]} {_ms(row['dynamic_ms'])} ms"
+        if "static_ms" in row:
+            text += f" (static library {_ms(row['static_ms'])} ms)"
+        calls.append(text)
+    (sweep_key,) = [k for k in dyn if k.startswith("chunk_sweep_B")]
+    sweep = dyn[sweep_key]
+    best = max(sweep, key=sweep.get)
+    batch = sweep_key.removeprefix("chunk_sweep_B").removesuffix("_states_per_s")
+    cache_kib = dyn["cache"]["l2_bytes"] // 1024
+    return (
+        "- One library for every batch (`export(..., dynamic_batch=True)`, "
+        f"one thread): {'; '.join(calls)}. At B = {batch} the chunk from the "
+        f"cache ({cache_kib} KiB L2, {dyn['largest_intermediate_bytes_per_element']} "
+        f"B per element of the largest intermediate) is {dyn['chunk_from_cache']}: "
+        f"{_rate(sweep[str(dyn['chunk_from_cache'])])} states/s; the best of the "
+        f"sweep {', '.join(sweep)} is {best} ({_rate(sweep[best])}); against "
+        f"eager {dyn['max_abs_diff_vs_eager']:.1e}."
+    )
+
+
+def render_ray_overhead(path: Path) -> str:
+    """Ray on the local CPUs against ``--workers``, one row per run of
+    scripts/ray_overhead.py (the order of the two evaluations alternated)."""
+    d = json.loads(path.read_text())
+    rows = [
+        "| run (first, then second) | episodes | `--workers 2` [s] | Ray, 2 CPUs [s] "
+        "(inside the cluster) | Ray / workers | GP fits [s] workers / Ray | "
+        "methods [s] workers / Ray | per-episode equal |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in d["runs"]:
+        m = r["method_seconds"]
+        local_methods = sum(v[0] for v in m.values())
+        ray_methods = sum(v[1] for v in m.values())
+        order = ", ".join(r["settings"].get("order", ["local", "ray"]))
+        rows.append(
+            f"| {order} | {r['settings']['episodes']} | {r['local_workers_wall_s']:.0f} | "
+            f"{r['ray_wall_s']:.0f} ({r['ray_inside_cluster_s']:.0f}) | "
+            f"{r['ratio_wall']:.2f} | {r['gp_seconds'][0]:.0f} / {r['gp_seconds'][1]:.0f} | "
+            f"{local_methods:.0f} / {ray_methods:.0f} | "
+            f"{'yes' if r['per_episode_equal'] else 'NO'} |"
+        )
+    machine = d["runs"][0]["machine"]
+    walls = [(r["local_workers_wall_s"], r["ray_wall_s"]) for r in d["runs"]]
+    ratio = sum(w[1] for w in walls) / sum(w[0] for w in walls)
+    method_ratios = [
+        sum(v[1] for v in r["method_seconds"].values())
+        / sum(v[0] for v in r["method_seconds"].values())
+        for r in d["runs"]
+    ]
+    lines = [
+        "\n".join(rows),
+        "",
+        f"- Both runs together: Ray took {ratio:.3f} times the time of "
+        f"`--workers 2` (the target: at most 1.15).",
+        f"- The same method batches took {min(method_ratios):.2f}–"
+        f"{max(method_ratios):.2f} times as long in Ray's workers as in the local "
+        "workers (cause not found: not the workers' niceness, not Ray's own "
+        "processes, measured); the Ray run wins part of it back by fitting the "
+        "four GPs in parallel.",
+        f"- Methods: the sum of the four methods' batch times (the same work in "
+        f"both). The host: {machine['cpu']}, {machine['cores']} cores, one torch "
+        f"thread per process.",
+    ]
     return "\n".join(lines)
 
 
@@ -744,6 +823,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "perf-realtime": render_perf_realtime(root / REALTIME_CELL),
         "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
         "perf-cell": render_perf_cell(root / CELL),
+        "ray-overhead": render_ray_overhead(root / RAY_OVERHEAD),
     }
 
 

@@ -85,11 +85,33 @@ class Controller(nn.Module):
         info: bool = False,
         package_path=None,
         inductor_configs: dict | None = None,
+        dynamic_batch: bool = False,
+        chunk: int | None = None,
     ):
         """Compile the nominal, the shared kinematics pass, the GP mean and the
         filter into one AOTInductor library for the shapes of ``x`` and
         ``inputs`` (float64, CPU), with the checks and fallbacks of
         :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`.
+
+        Args:
+            x, inputs: example state `(B, n)` and further inputs, each with
+                the batch first.
+            info: ``True`` returns ``(u, FilterInfo)``; ``False`` the command
+                alone, the lean call of a control loop.
+            package_path: where to keep the ``.pt2`` package
+                (:meth:`ExportedController.load
+                <torchcbf.fastpath.ExportedController.load>` reloads it).
+            inductor_configs: AOTInductor options.
+            dynamic_batch: one library for every batch size (dimension 0 of
+                every input symbolic): a batch of one runs as two copies
+                (for a 1 kHz loop at ``B = 1`` export that shape instead; it
+                is the faster call), a large batch in chunks. Compiling takes
+                longer (measured on the Panda controller: 5 min against 1.5).
+                Refused, with the reason, for a step that depends on the batch
+                size (e.g. a per-environment parameter).
+            chunk: with ``dynamic_batch``, the chunk a batch runs in; default
+                from this CPU's L2 cache and the library's largest
+                intermediate per element (:mod:`torchcbf.fastpath.batching`).
 
         Returns:
             :class:`~torchcbf.fastpath.ExportedController`: ``exported(x,
@@ -105,4 +127,6 @@ class Controller(nn.Module):
             info=info,
             package_path=package_path,
             inductor_configs=inductor_configs,
+            dynamic_batch=dynamic_batch,
+            chunk=chunk,
         )

@@ -201,6 +201,7 @@ class SafetyFilter(nn.Module):
         info: bool = True,
         package_path=None,
         inductor_configs: dict | None = None,
+        dynamic_batch: bool = False,
     ):
         """Compile the no-grad step ahead of time (``torch.export`` and
         AOTInductor) for the shapes of ``x`` and ``u_nom``.
@@ -224,7 +225,7 @@ class SafetyFilter(nn.Module):
                 large batches whose working set leaves the CPU cache (e.g.
                 ``B = 4096`` in chunks of 1024). Not for filters with
                 per-element tensors (a parameter or buffer with a dimension
-                ``B``).
+                ``B``). With ``dynamic_batch``: the chunk a batch runs in.
             info: ``False`` builds a library that returns the command alone
                 (``exported(x, u_nom) -> u``), as a control loop uses it:
                 fewer outputs, the cheapest call. Checks, the flagged-call
@@ -234,6 +235,13 @@ class SafetyFilter(nn.Module):
                 <torchcbf.fastpath.ExportedFilter.load>` reloads it without
                 compiling, for this filter or an identical one.
             inductor_configs: AOTInductor options.
+            dynamic_batch: one library for every batch size (dimension 0 of
+                ``x`` and ``u_nom`` symbolic): a batch of one runs as two
+                copies (export that shape for a loop at ``B = 1``: the faster
+                call), a batch runs in chunks of ``chunk``, default from this
+                CPU's L2 cache and the library's largest intermediate per
+                element (:mod:`torchcbf.fastpath.batching`). Refused, with the
+                reason, for a step that depends on the batch size.
 
         Returns:
             :class:`~torchcbf.fastpath.ExportedFilter`.
@@ -252,6 +260,7 @@ class SafetyFilter(nn.Module):
             info=info,
             package_path=package_path,
             inductor_configs=inductor_configs,
+            dynamic_batch=dynamic_batch,
         )
 
     def step_compilable(self) -> bool:

@@ -7,6 +7,8 @@ import torch
 
 import torchcbf as tc
 from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
+from torchcbf.fastpath.batching import DYNAMIC_MIN_BATCH
+from torchcbf.fastpath.exported import ExportedController
 from torchcbf.systems import DoubleIntegrator
 
 F64 = torch.float64
@@ -187,3 +189,105 @@ def test_exported_controller_loads_from_its_package(tmp_path):
         type(exported).load(path, other)
     with pytest.raises(ConfigurationError, match="controller, not a filter"):
         tc.fastpath.ExportedFilter.load(path, ctrl.filter)
+
+
+# One library for every batch size (dynamic_batch=True), with a stand-in
+# library; the real dynamic export is the slow test at the end.
+
+
+class _DynamicLibrary:
+    """Stands in for an AOTInductor library with a dynamic batch: refuses a
+    batch below DYNAMIC_MIN_BATCH as the real one does, records the batches
+    it ran, and gives the eager command and the library's stats (flag 2 and a
+    count when an element's nominal was cut)."""
+
+    def __init__(self, ctrl):
+        self.loader = self
+        self.ctrl = ctrl
+        self.batches = []
+
+    def run(self, args):
+        B = args[0].shape[0]
+        assert B >= DYNAMIC_MIN_BATCH, "the library takes batches from 2 on"
+        self.batches.append(B)
+        with torch.no_grad():
+            u, info = self.ctrl.eager_forward(*args)
+        finite = all(bool(torch.isfinite(a).all()) for a in args)
+        cut = float(info.active.any(-1).sum())
+        stats = [0.0 if finite else 1.0, cut, 0.0, 0.0, 0.0]
+        return [u, torch.tensor(stats, dtype=F64)]
+
+
+def _dynamic(chunk=4):
+    ctrl = tc.Controller(_track, _filter())
+    library = _DynamicLibrary(ctrl)
+    shapes = [(None, 2), (None, 1), (None, 1)]
+    return ExportedController(ctrl, shapes, library, chunk=chunk), library, ctrl
+
+
+def test_dynamic_library_runs_any_batch_in_chunks():
+    lean, library, ctrl = _dynamic(chunk=4)
+    for n, pieces in ((1, [2]), (4, [4]), (10, [4, 4, 2]), (9, [4, 4, 2])):
+        library.batches.clear()
+        x, p, k = _states(n, seed=n)
+        u = lean(x, p, k)
+        with torch.no_grad():
+            u_ref, _ = ctrl(x, p, k)
+        assert u.shape == (n, 1)
+        assert torch.equal(u, u_ref)
+        assert library.batches == pieces  # the last piece of 9 is one, padded to 2
+
+
+def test_dynamic_library_checks_shapes_and_values():
+    lean, _, _ = _dynamic()
+    x, p, k = _states(6)
+    with pytest.raises(ShapeError, match=r"inputs\[0\].*\(B, 1\).*B = 6"):
+        lean(x, p[:5], k)
+    with pytest.raises(ShapeError, match=r"`x` of shape \(B, 2\)"):
+        lean(torch.zeros(6, 3, dtype=F64), p, k)
+    with pytest.raises(ShapeError, match="B >= 1"):
+        lean(x[:0], p[:0], k[:0])
+    with pytest.raises(NonFiniteError, match="x"):  # flagged, redone eagerly
+        lean(x.clone().fill_(float("nan")), p, k)
+    with pytest.raises(ConfigurationError, match="dynamic batch"):
+        ExportedController(lean.controller, [x.shape, p.shape, k.shape], None, chunk=4)
+    with pytest.raises(ConfigurationError, match="chunk"):
+        _dynamic(chunk=0)
+
+
+def test_static_export_refuses_a_chunk_for_a_controller():
+    ctrl = tc.Controller(_track, _filter())
+    x, p, k = _states(4)
+    with pytest.raises(ConfigurationError, match="dynamic_batch=True"):
+        ctrl.export(x, p, k, chunk=2)
+
+
+@pytest.mark.slow
+def test_dynamic_export_equals_eager_at_every_batch(tmp_path):
+    ctrl = tc.Controller(_track, _filter())
+    x, p, k = _states(1)  # an example batch of one is tiled for the trace
+    path = tmp_path / "ctrl.pt2"
+    exported = ctrl.export(x, p, k, dynamic_batch=True, chunk=16, package_path=path)
+    assert exported.shapes == ((None, 2), (None, 1), (None, 1))
+    loaded = ExportedController.load(path, ctrl)
+    assert loaded.dynamic and loaded.chunk >= 16  # from this machine's cache
+    for n in (1, 2, 3, 16, 37):
+        x, p, k = _states(n, seed=n)
+        with torch.no_grad():
+            u_ref, _ = ctrl(x, p, k)
+        assert (exported(x, p, k) - u_ref).abs().max().item() <= 1e-10
+        assert (loaded(x, p, k) - u_ref).abs().max().item() <= 1e-10
+    with pytest.raises(NonFiniteError, match="x"):
+        exported(x.clone().fill_(float("nan")), p, k)
+    filt = _filter()
+    x, p, k = _states(5)
+    u_nom = _track(x, p, k)
+    ex_filter = filt.export(x, u_nom, dynamic_batch=True, chunk=4)
+    for n in (1, 7):
+        x, p, k = _states(n, seed=10 + n)
+        u_nom = _track(x, p, k)
+        with torch.no_grad():
+            u_ref, info_ref = filt(x, u_nom)
+        u, info = ex_filter(x, u_nom)
+        assert (u - u_ref).abs().max().item() <= 1e-10
+        assert torch.equal(info.feasible, info_ref.feasible)

@@ -293,11 +293,19 @@ class DynamicsTerms(NamedTuple):
 _ELEMENTWISE_CROSS_MIN_BATCH = 512
 
 
+def _elementwise(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether the 3-vector products below are written out entry by entry:
+    eagerly from a batch of 512 on (measured faster there, slower below), and
+    always when compiled (one fused loop either way; no branch on the batch
+    size, so an export with a dynamic batch has no guard on it)."""
+    return torch.compiler.is_compiling() or max(a.shape[-1], b.shape[-1]) >= (
+        _ELEMENTWISE_CROSS_MIN_BATCH
+    )
+
+
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a × b`` over dim -2 of batch-last `(..., 3, B)` tensors (broadcast)."""
-    if torch.compiler.is_compiling() or max(a.shape[-1], b.shape[-1]) >= (
-        _ELEMENTWISE_CROSS_MIN_BATCH
-    ):
+    if _elementwise(a, b):
         a0, a1, a2 = a.unbind(-2)
         b0, b1, b2 = b.unbind(-2)
         return torch.stack(
@@ -313,7 +321,7 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``A v``: `(..., 3, 3, B)`, `(..., 3, B)` -> `(..., 3, B)`."""
-    if max(A.shape[-1], v.shape[-1]) < _ELEMENTWISE_CROSS_MIN_BATCH:
+    if not _elementwise(A, v):
         return (A * v.unsqueeze(-3)).sum(-2)
     out = A[..., 0, :] * v[..., 0:1, :]
     out = torch.addcmul(out, A[..., 1, :], v[..., 1:2, :])
@@ -322,7 +330,7 @@ def _matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 def _matmul(A: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
     """``A C``: `(..., 3, 3, B)` twice -> `(..., 3, 3, B)`."""
-    if max(A.shape[-1], C.shape[-1]) < _ELEMENTWISE_CROSS_MIN_BATCH:
+    if not _elementwise(A, C):
         return (A.unsqueeze(-2) * C.unsqueeze(-4)).sum(-3)
     out = A[..., :, 0:1, :] * C[..., 0:1, :, :]
     out = torch.addcmul(out, A[..., :, 1:2, :], C[..., 1:2, :, :])

@@ -24,6 +24,13 @@ from torch import nn
 
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
+from torchcbf.fastpath.batching import (
+    DYNAMIC_MIN_BATCH,
+    cache_bytes,
+    chunk_for_cache,
+    largest_intermediate_bytes,
+    run_in_chunks,
+)
 from torchcbf.fastpath.compiled import tracing_autograd
 from torchcbf.info import FilterStep, step_info
 from torchcbf.rows import (
@@ -117,9 +124,50 @@ _SIGNATURE = operator.attrgetter(
 _CONTIGUOUS = torch.Tensor.is_contiguous
 
 
+def _trailing_signature(a: torch.Tensor) -> tuple:
+    """:data:`_SIGNATURE` without the batch: what a library with a dynamic
+    batch compares."""
+    return (a.__class__, a.shape[1:], a.dtype, a.is_cpu, a.requires_grad)
+
+
 def _signature(shapes) -> list:
-    """What :data:`_SIGNATURE` reads from inputs that need no checking."""
-    return [(torch.Tensor, torch.Size(s), torch.float64, True, False) for s in shapes]
+    """What :data:`_SIGNATURE` (or, for shapes with a dynamic batch ``None``,
+    :func:`_trailing_signature`) reads from inputs that need no checking."""
+    dims = [s if s[0] is not None else s[1:] for s in shapes]
+    return [(torch.Tensor, torch.Size(d), torch.float64, True, False) for d in dims]
+
+
+def _lean_ok(args, signature, dynamic: bool) -> bool:
+    """Whether ``args`` pass the lean call's one comparison per input: the
+    exported class, shape (dynamic: trailing shape and one batch), dtype and
+    device, contiguous."""
+    if dynamic:
+        B = args[0].shape[0]
+        same = list(map(_trailing_signature, args)) == signature and B >= 1
+        same = same and all(a.shape[0] == B for a in args)
+    else:
+        same = list(map(_SIGNATURE, args)) == signature
+    return same and all(map(_CONTIGUOUS, args))
+
+
+def _check_shape(value, name: str, shape, batch: int, who: str) -> None:
+    """Raise unless ``value`` has ``shape`` (a ``None`` batch: any batch of
+    at least one, equal to ``batch``, that of ``x``)."""
+    got = tuple(value.shape)
+    if shape[0] is None:
+        if len(got) == len(shape) and got[1:] == tuple(shape[1:]) and got[0] == batch:
+            if batch >= 1:
+                return
+        want = "(B, " + ", ".join(map(str, shape[1:])) + ")"
+        raise ShapeError(
+            f"{who} takes `{name}` of shape {want} with one batch B >= 1 for every "
+            f"input (B = {batch} from `x`), got {got}"
+        )
+    if got != tuple(shape):
+        raise ShapeError(
+            f"{who} takes `{name}` of shape {tuple(shape)}, got {got}; export "
+            f"again for another shape (or with dynamic_batch=True)"
+        )
 
 
 class _Snapshot:
@@ -209,8 +257,30 @@ def _require_float64_cpu(value, name: str, who: str) -> None:
         )
 
 
-def _shape_text(shape) -> str:
-    return ",".join(str(int(d)) for d in shape)
+def _shape_text(shape, dynamic: bool = False) -> str:
+    """``"4,7"``; with a dynamic batch ``"*,7"``."""
+    dims = ["*" if dynamic and k == 0 else str(int(d)) for k, d in enumerate(shape)]
+    return ",".join(dims)
+
+
+def _parse_shape(text: str) -> tuple:
+    return tuple(None if d == "*" else int(d) for d in text.split(",") if d)
+
+
+def _chunk_of(meta: dict, chunk: int | None) -> int | None:
+    """The chunk a dynamic library runs in: ``chunk`` if given, else from this
+    machine's cache and the library's largest intermediate per element."""
+    if chunk is not None:
+        return chunk
+    per_element = int(meta.get("torchcbf_bytes_per_element", "0"))
+    return chunk_for_cache(per_element, cache_bytes()[0])
+
+
+def _check_chunk(chunk) -> None:
+    if chunk is not None and (
+        isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1
+    ):
+        raise ConfigurationError(f"expected `chunk` a positive int, got {chunk!r}")
 
 
 def _load_package(package_path, writer: str):
@@ -247,7 +317,9 @@ class ExportedFilter:
         filter: the filter it was exported from (its eager step handles
             flagged calls).
         x_shape, u_shape: the shapes it takes.
-        chunk: the batch its library was built for, when it runs chunks.
+        chunk: the batch its library was built for, when it runs chunks; for
+            a library exported with ``dynamic_batch=True`` (``x_shape[0]`` is
+            ``None``: any batch) the chunk a batch runs in.
         info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
         package_path: the ``.pt2`` package, when one was kept (reload it with
             :meth:`load`).
@@ -276,8 +348,10 @@ class ExportedFilter:
         self.info = bool(info)
         self.x_shape = tuple(x_shape)
         self.u_shape = tuple(u_shape)
+        self.dynamic = self.x_shape[0] is None
         self.chunk = None if chunk is None or chunk == self.x_shape[0] else int(chunk)
         self.package_path = package_path
+        self._min_batch = DYNAMIC_MIN_BATCH if self.dynamic else 1
         self._run = runner.loader.run
         self._snapshot = _Snapshot(filt)
         self._signature = _signature((self.x_shape, self.u_shape))
@@ -311,14 +385,15 @@ class ExportedFilter:
                 "torch's version); export it again"
             )
 
-        def shape(key):
-            return tuple(int(d) for d in meta[key].split(",") if d)
-
-        chunk = int(meta.get("torchcbf_chunk", "0")) or None
+        x_shape = _parse_shape(meta["torchcbf_x_shape"])
+        if x_shape[0] is None:
+            chunk = _chunk_of(meta, None)
+        else:
+            chunk = int(meta.get("torchcbf_chunk", "0")) or None
         return cls(
             filt,
-            shape("torchcbf_x_shape"),
-            shape("torchcbf_u_shape"),
+            x_shape,
+            _parse_shape(meta["torchcbf_u_shape"]),
             runner,
             path,
             chunk,
@@ -326,17 +401,13 @@ class ExportedFilter:
         )
 
     def _check_inputs(self, x, u_nom) -> None:
+        batch = x.shape[0] if isinstance(x, torch.Tensor) and x.dim() else 0
         for value, name, shape in (
             (x, "x", self.x_shape),
             (u_nom, "u_nom", self.u_shape),
         ):
             check_tensor(value, name)
-            if tuple(value.shape) != shape:
-                raise ShapeError(
-                    f"this exported filter takes `{name}` of shape {shape}, got "
-                    f"{tuple(value.shape)}; export again for another shape or "
-                    f"call the filter"
-                )
+            _check_shape(value, name, shape, batch, "this exported filter")
             _require_float64_cpu(value, name, "this exported filter")
             if value.requires_grad and torch.is_grad_enabled():
                 raise ConfigurationError(
@@ -357,37 +428,17 @@ class ExportedFilter:
             NonFiniteError: (from the filter) NaN/inf in ``x`` or ``u_nom``.
         """
         args = [x, u_nom]
-        if list(map(_SIGNATURE, args)) != self._signature:
+        if not _lean_ok(args, self._signature, self.dynamic):
             self._check_inputs(x, u_nom)  # raises, naming the argument
+            x, u_nom = x.contiguous(), u_nom.contiguous()
+            args = [x, u_nom]
         stale = self._snapshot.stale()
         if stale is not None:
             raise ConfigurationError(
                 f"the filter's tensor `{stale}` was modified or replaced after "
                 f"export(); call export() again"
             )
-        if not all(map(_CONTIGUOUS, args)):
-            x, u_nom = x.contiguous(), u_nom.contiguous()
-            args = [x, u_nom]
-        if self.chunk is None:
-            *out, stats = self._run(args)
-        else:  # one library call per chunk of the batch, then joined
-            c = self.chunk
-            parts = [
-                self._run([x[i : i + c], u_nom[i : i + c]])
-                for i in range(0, x.shape[0], c)
-            ]
-            per_chunk = torch.stack([p[-1] for p in parts])
-            code = 0
-            for part_code in per_chunk[:, 0].tolist():
-                code |= int(part_code)
-            stats = torch.cat(
-                [torch.tensor([float(code)]), per_chunk[:, 1:-1].sum(0)]
-                + [per_chunk[:, -1].amax().reshape(1)]
-            )
-            out = [
-                torch.cat(pieces)
-                for pieces in zip(*(p[:-1] for p in parts), strict=True)
-            ]
+        out, stats = run_in_chunks(self._run, args, self.chunk, self._min_batch)
         return _answer(
             out,
             stats,
@@ -410,7 +461,15 @@ def _chunkable(filt, x, u_nom, chunk: int) -> bool:
 
 
 def export_filter(
-    filt, x, u_nom, *, chunk=None, info=True, package_path=None, inductor_configs=None
+    filt,
+    x,
+    u_nom,
+    *,
+    chunk=None,
+    info=True,
+    package_path=None,
+    inductor_configs=None,
+    dynamic_batch=False,
 ):
     """Export and AOT-compile ``filt``'s no-grad step at the shapes of ``x``
     and ``u_nom``; see :meth:`SafetyFilter.export <torchcbf.SafetyFilter.export>`."""
@@ -431,10 +490,9 @@ def export_filter(
     x = x.detach().contiguous()
     u_nom = u_nom.detach().contiguous()
     full_x, full_u = x.shape, u_nom.shape
-    if chunk is not None:
+    _check_chunk(chunk)
+    if chunk is not None and not dynamic_batch:
         B = x.shape[0]
-        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
-            raise ConfigurationError(f"expected `chunk` a positive int, got {chunk!r}")
         if B % chunk:
             raise ConfigurationError(
                 f"expected `chunk` to divide the batch {B}, got {chunk}"
@@ -455,31 +513,39 @@ def export_filter(
             f"the rows of {type(c).__name__} at `x` need a graph or validation; "
             f"export() needs its no-grad step"
         )
-    if chunk is not None:  # the library is built for one chunk
+    if chunk is not None and not dynamic_batch:  # the library is built for one chunk
         x, u_nom = x[:chunk].contiguous(), u_nom[:chunk].contiguous()
     _, _, box = filt.bounds(u_nom.dtype, u_nom.shape[-1])
     metadata = {
         "torchcbf_fingerprint": fingerprint(filt),
-        "torchcbf_x_shape": _shape_text(full_x),
-        "torchcbf_u_shape": _shape_text(full_u),
-        "torchcbf_chunk": str(chunk or 0),
+        "torchcbf_x_shape": _shape_text(full_x, dynamic_batch),
+        "torchcbf_u_shape": _shape_text(full_u, dynamic_batch),
+        "torchcbf_chunk": str(0 if dynamic_batch else chunk or 0),
         "torchcbf_info": "1" if info else "0",
     }
     step = _Step(filt, box, bool(info))
+    example = _example_batch([x, u_nom], dynamic_batch)
     runner, kept = _aot_package(
-        step, (x, u_nom), metadata, package_path, inductor_configs
+        step, example, metadata, package_path, inductor_configs, dynamic_batch
     )
+    if dynamic_batch:
+        full_x, full_u = (None, *full_x[1:]), (None, *full_u[1:])
+        chunk = _chunk_of(runner.get_metadata(), chunk)
     return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)
 
 
-def _aot_package(step, args, metadata, package_path, inductor_configs):
+def _aot_package(
+    step, args, metadata, package_path, inductor_configs, dynamic_batch=False
+):
     """``torch.export`` of ``step`` at ``args`` and AOTInductor: ``(runner,
-    kept path or None)``."""
+    kept path or None)``. ``dynamic_batch``: dimension 0 of every input is one
+    symbolic batch (from :data:`DYNAMIC_MIN_BATCH` on); the metadata then
+    records the largest intermediate per element, which sets the chunk."""
     configs = dict(inductor_configs or {})
-    configs["aot_inductor.metadata"] = {
-        **configs.get("aot_inductor.metadata", {}),
-        **metadata,
-    }
+    dynamic_shapes = None
+    if dynamic_batch:
+        batch = torch.export.Dim("batch", min=DYNAMIC_MIN_BATCH)
+        dynamic_shapes = (tuple({0: batch} for _ in args),)  # forward(*args)
     with torch.no_grad(), tracing_autograd(), warnings.catch_warnings():
         # torch's own deprecation notices from inside export / AOTInductor
         warnings.filterwarnings(
@@ -488,7 +554,29 @@ def _aot_package(step, args, metadata, package_path, inductor_configs):
         warnings.filterwarnings(
             "ignore", message=".*torch.jit.*deprecated.*", category=DeprecationWarning
         )
-        program = torch.export.export(step, tuple(args), strict=True)
+        try:
+            program = torch.export.export(
+                step, tuple(args), dynamic_shapes=dynamic_shapes, strict=True
+            )
+        except torch._dynamo.exc.UserError as e:
+            if not dynamic_batch:
+                raise
+            reason = str(e).strip().splitlines()
+            raise ConfigurationError(
+                "the step cannot take a dynamic batch (it depends on the batch "
+                "size, e.g. a per-element parameter or a branch on the size): "
+                + " ".join(reason[:2])
+                + "; export with dynamic_batch=False for one batch size"
+            ) from e
+        if dynamic_batch:
+            metadata = {
+                **metadata,
+                "torchcbf_bytes_per_element": str(largest_intermediate_bytes(program)),
+            }
+        configs["aot_inductor.metadata"] = {
+            **configs.get("aot_inductor.metadata", {}),
+            **metadata,
+        }
         with contextlib.ExitStack() as scratch:
             if package_path is None:  # none kept: built in a temporary directory
                 tmp = scratch.enter_context(tempfile.TemporaryDirectory())
@@ -501,6 +589,24 @@ def _aot_package(step, args, metadata, package_path, inductor_configs):
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
     return runner, kept
+
+
+def _example_batch(args: list, dynamic_batch: bool) -> list:
+    """The example inputs an export traces: for a dynamic batch, every input
+    of one batch, a batch of one tiled to :data:`DYNAMIC_MIN_BATCH`."""
+    if not dynamic_batch:
+        return args
+    B = args[0].shape[0]
+    for k, a in enumerate(args):
+        if a.dim() < 1 or a.shape[0] != B:
+            name = "x" if k == 0 else f"inputs[{k - 1}]"
+            raise ShapeError(
+                f"dynamic_batch=True takes every input with the batch of `x` "
+                f"({B}) first, got `{name}` of shape {tuple(a.shape)}"
+            )
+    if B >= DYNAMIC_MIN_BATCH:
+        return args
+    return [a.expand(DYNAMIC_MIN_BATCH, *a.shape[1:]).contiguous() for a in args]
 
 
 class ExportedController:
@@ -518,7 +624,11 @@ class ExportedController:
 
     Attributes:
         controller: the controller it was exported from.
-        shapes: the shapes of ``(x, *inputs)`` it takes.
+        shapes: the shapes of ``(x, *inputs)`` it takes; ``None`` for the
+            batch of a library exported with ``dynamic_batch=True``, which
+            takes any batch (every input with the batch of ``x``).
+        chunk: the chunk a dynamic library runs a batch in (``None``: one
+            call; default from the cache, see :mod:`torchcbf.fastpath.batching`).
         info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
 
     Example:
@@ -535,11 +645,21 @@ class ExportedController:
         [[-2.0]]
     """
 
-    def __init__(self, controller, shapes, runner, package_path=None, info=False):
+    def __init__(
+        self, controller, shapes, runner, package_path=None, info=False, chunk=None
+    ):
         self.controller = controller
         self.shapes = tuple(tuple(s) for s in shapes)
         self.info = bool(info)
         self.package_path = package_path
+        self.dynamic = self.shapes[0][0] is None
+        if chunk is not None and not self.dynamic:
+            raise ConfigurationError(
+                "`chunk` needs a library with a dynamic batch (dynamic_batch=True)"
+            )
+        _check_chunk(chunk)
+        self.chunk = chunk
+        self._min_batch = DYNAMIC_MIN_BATCH if self.dynamic else 1
         self._run = runner.loader.run
         self._snapshot = _Snapshot(controller)
         self._signature = _signature(self.shapes)
@@ -574,11 +694,10 @@ class ExportedController:
                 f"classes, backend, slack penalty, parameters, buffers or torch's "
                 f"version); export it again"
             )
-        shapes = [
-            tuple(int(d) for d in text.split(",") if d)
-            for text in meta["torchcbf_shapes"].split(";")
-        ]
-        return cls(controller, shapes, runner, path, meta["torchcbf_info"] == "1")
+        shapes = [_parse_shape(text) for text in meta["torchcbf_shapes"].split(";")]
+        info = meta["torchcbf_info"] == "1"
+        chunk = _chunk_of(meta, None) if shapes[0][0] is None else None
+        return cls(controller, shapes, runner, path, info, chunk)
 
     def _checked(self, args) -> list:
         """``args`` checked (raises, naming the argument), contiguous."""
@@ -587,14 +706,11 @@ class ExportedController:
                 f"this exported controller takes {len(self.shapes)} tensors "
                 f"(x and {len(self.shapes) - 1} inputs), got {len(args)}"
             )
+        batch = args[0].shape[0] if args[0].dim() else 0
         for k, (value, shape) in enumerate(zip(args, self.shapes, strict=True)):
             name = "x" if k == 0 else f"inputs[{k - 1}]"
             check_tensor(value, name)
-            if tuple(value.shape) != shape:
-                raise ShapeError(
-                    f"this exported controller takes `{name}` of shape {shape}, "
-                    f"got {tuple(value.shape)}; export again for another shape"
-                )
+            _check_shape(value, name, shape, batch, "this exported controller")
             _require_float64_cpu(value, name, "this exported controller")
             if value.requires_grad and torch.is_grad_enabled():
                 raise ConfigurationError(
@@ -619,9 +735,7 @@ class ExportedController:
             NonFiniteError: (from the controller) NaN/inf in an input.
         """
         args = [x, *inputs]
-        if list(map(_SIGNATURE, args)) != self._signature or not all(
-            map(_CONTIGUOUS, args)
-        ):
+        if not _lean_ok(args, self._signature, self.dynamic):
             args = self._checked(args)
         stale = self._snapshot.stale()
         if stale is not None:
@@ -629,7 +743,7 @@ class ExportedController:
                 f"the controller's tensor `{stale}` was modified or replaced "
                 f"after export(); call export() again"
             )
-        *out, stats = self._run(args)
+        out, stats = run_in_chunks(self._run, args, self.chunk, self._min_batch)
         if not self.info and not stats.tolist()[0]:
             return out[0]  # nothing flagged, nothing to report: the command
         ctrl = self.controller
@@ -639,7 +753,15 @@ class ExportedController:
 
 
 def export_controller(
-    controller, x, inputs, *, info=False, package_path=None, inductor_configs=None
+    controller,
+    x,
+    inputs,
+    *,
+    info=False,
+    package_path=None,
+    inductor_configs=None,
+    dynamic_batch=False,
+    chunk=None,
 ) -> ExportedController:
     """Export and AOT-compile ``controller``'s no-grad step at the shapes of
     ``x`` and ``inputs``; see :meth:`Controller.export
@@ -672,12 +794,24 @@ def export_controller(
             f"the rows of {type(c).__name__} at `x` need a graph or validation; "
             f"export() needs its no-grad step"
         )
+    _check_chunk(chunk)
+    if chunk is not None and not dynamic_batch:
+        raise ConfigurationError(
+            "`chunk` needs dynamic_batch=True for a controller (one library for "
+            "every batch, run chunk by chunk)"
+        )
     _, _, box = filt.bounds(u.dtype, u.shape[-1])
     metadata = {
         "torchcbf_fingerprint": fingerprint(filt, controller),
-        "torchcbf_shapes": ";".join(_shape_text(a.shape) for a in args),
+        "torchcbf_shapes": ";".join(_shape_text(a.shape, dynamic_batch) for a in args),
         "torchcbf_info": "1" if info else "0",
     }
     step = _Step(controller, box, bool(info))
-    runner, kept = _aot_package(step, args, metadata, package_path, inductor_configs)
-    return ExportedController(controller, [a.shape for a in args], runner, kept, info)
+    example = _example_batch(args, dynamic_batch)
+    runner, kept = _aot_package(
+        step, example, metadata, package_path, inductor_configs, dynamic_batch
+    )
+    shapes = [(None, *a.shape[1:]) if dynamic_batch else a.shape for a in args]
+    if dynamic_batch:
+        chunk = _chunk_of(runner.get_metadata(), chunk)
+    return ExportedController(controller, shapes, runner, kept, info, chunk)

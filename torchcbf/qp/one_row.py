@@ -23,6 +23,8 @@ from torchcbf.qp import _common as C
 # the general closed form counts ‖a_F‖² ≤ 1e-12 as singular and solves with 1
 _MIN_SLOPE = 1e-12
 # breakpoints x coordinates x batch up to which the direct form is the faster
+# eagerly; compiled, it is one fused loop at any size (and a branch on the
+# batch size would put a guard on a dynamic batch)
 _SMALL = 100_000
 
 
@@ -102,7 +104,7 @@ def solve_one_row(u_nom, A, b, box, rho: float) -> OneRowSolution:
         start = k.zero.expand(*t_lb.shape[:-1], 1)
         t = torch.cat((start, enter, leave), -1).clamp_(min=k.zero)
         # aᵀu(ν) at every breakpoint, `... x 2s+1`
-        if t.numel() * s <= _SMALL:
+        if torch.compiler.is_compiling() or t.numel() * s <= _SMALL:
             w = torch.addcmul(un, t.unsqueeze(-1), A).clamp_(box.lb_row, box.ub_row)
             value = torch.linalg.vecdot(w, A)
         else:  # one pass less: aᵀu + Σ a_i² clamp(ν, enter_i, leave_i), matmul

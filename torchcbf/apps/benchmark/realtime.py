@@ -37,6 +37,7 @@ from torchcbf.apps.benchmark.sizes import BenchmarkSizes
 from torchcbf.apps.benchmark.timing import timed
 from torchcbf.experiments.reproduce import torch_threads
 from torchcbf.fastpath import ExportedController
+from torchcbf.fastpath.batching import cache_bytes
 from torchcbf.sim import ComputedTorquePD, QuinticReference, RealTimeLoop
 from torchcbf.sim.trajectory import PANDA_Q0
 
@@ -66,23 +67,29 @@ def _controller(ctx) -> tc.Controller:
     return tc.Controller(nominal.torque, filt)
 
 
-def _exported(controller, example: list[torch.Tensor], cache: Path, log) -> tuple:
+def _exported(
+    controller, example: list[torch.Tensor], cache: Path, log, dynamic=False
+) -> tuple:
     """``(ExportedController, how)``: loaded from ``cache`` when a package of
-    this controller and these shapes is there, else exported into it."""
+    this controller and these shapes is there, else exported into it
+    (``dynamic``: one library for every batch)."""
     n = example[0].shape[0]
-    path = cache / f"panda_ctrl_N{n}.pt2"
-    shapes = tuple(tuple(a.shape) for a in example)
+    name = "dynamic" if dynamic else f"N{n}"
+    path = cache / f"panda_ctrl_{name}.pt2"
+    shapes = tuple((None, *a.shape[1:]) if dynamic else tuple(a.shape) for a in example)
     if path.is_file():
         try:
             loaded = ExportedController.load(path, controller)
         except tc.errors.ConfigurationError as e:
-            log(f"realtime: not reusing the package for N = {n}: {e}")
+            log(f"realtime: not reusing the package {name}: {e}")
         else:
             if loaded.shapes == shapes and not loaded.info:
                 return loaded, {"package": "loaded"}
-    log(f"realtime: exporting the Panda controller at N = {n} (minutes)")
+    log(f"realtime: exporting the Panda controller ({name}; minutes)")
     t0 = time.perf_counter()
-    exported = controller.export(*example, info=False, package_path=path)
+    exported = controller.export(
+        *example, info=False, package_path=path, dynamic_batch=dynamic
+    )
     return exported, {"package": "exported", "export_s": time.perf_counter() - t0}
 
 
@@ -138,6 +145,61 @@ def _lean_call(exported, example: list[torch.Tensor], n: int) -> dict:
     }
 
 
+def _states_and_reference(q0: torch.Tensor) -> list[torch.Tensor]:
+    """``(x, q_d, q'_d, q''_d)`` at the joint positions ``q0`` `(N, 7)`, at rest,
+    with the reference's first step."""
+    n = q0.shape[0]
+    x = torch.cat([q0, torch.zeros(n, 7, dtype=F64)], -1)
+    return [x, *(r[0].contiguous() for r in _reference(1, 1e-3, n))]
+
+
+DYNAMIC_BATCHES = (1, 256, 4096)
+DYNAMIC_CHUNKS = (64, 128, 256, 512, 1024, 4096)
+
+
+def _median_ms(call, args: list, reps: int) -> float:
+    return 1e3 * statistics.median(timed(lambda: call(*args), reps, 3))
+
+
+def _dynamic_rows(controller, cache: Path, log, static: dict, q0, n_calls: int):
+    """One library for every batch (``dynamic_batch=True``) at one thread:
+    its call at each of :data:`DYNAMIC_BATCHES` (chunks from the cache)
+    against the static library of that batch from the same run, where there
+    is one; the chunk sweep at the largest batch; its answers against the
+    eager controller there."""
+    example = _states_and_reference(q0[:2])
+    dyn, how = _exported(controller, example, cache, log, dynamic=True)
+    rows: dict = {**how, "chunk_from_cache": dyn.chunk}
+    size, source = cache_bytes()
+    rows["cache"] = {"l2_bytes": size, "source": source}
+    rows["largest_intermediate_bytes_per_element"] = int(
+        torch._inductor.aoti_load_package(dyn.package_path)
+        .get_metadata()
+        .get("torchcbf_bytes_per_element", "0")
+    )
+    with torch_threads(1):
+        for n in DYNAMIC_BATCHES:
+            args = _states_and_reference(q0[:n])
+            reps = n_calls if n == 1 else max(5, n_calls // n)
+            row = {"dynamic_ms": _median_ms(dyn, args, reps)}
+            if n in static:
+                row["static_ms"] = _median_ms(static[n], args, reps)
+            row["dynamic_states_per_s"] = n / (row["dynamic_ms"] / 1e3)
+            rows[f"B{n}"] = row
+        args = _states_and_reference(q0)
+        sweep = {}
+        for c in DYNAMIC_CHUNKS:
+            dyn.chunk = c
+            t = statistics.median(timed(lambda: dyn(*args), 5, 1))
+            sweep[str(c)] = args[0].shape[0] / t
+        dyn.chunk = rows["chunk_from_cache"]
+        rows[f"chunk_sweep_B{args[0].shape[0]}_states_per_s"] = sweep
+    with torch.no_grad():
+        u_ref, _ = controller(*args)
+    rows["max_abs_diff_vs_eager"] = float((dyn(*args) - u_ref).abs().max())
+    return rows
+
+
 def _n1_rows(sizes, ctrl, controller, ctx, example, n_steps: int) -> dict:
     """N = 1: the real-time loop at the default threads and at one thread."""
     q0 = torch.tensor(PANDA_Q0, dtype=F64)
@@ -158,8 +220,9 @@ def section_realtime(sizes: BenchmarkSizes, ctx, log) -> dict:
     n_batch = max(sizes.sim_envs)
     gen = torch.Generator().manual_seed(sizes.seed)
     panda = ctx["panda"]
+    n_states = max(n_batch, max(DYNAMIC_BATCHES))  # the first n_batch as before
     q0 = torch.tensor(PANDA_Q0, dtype=F64) + 0.02 * torch.randn(
-        n_batch, 7, generator=gen, dtype=F64
+        n_states, 7, generator=gen, dtype=F64
     )
     q0 = torch.maximum(torch.minimum(q0, panda.q_max), panda.q_min)
     section: dict = {
@@ -170,6 +233,7 @@ def section_realtime(sizes: BenchmarkSizes, ctx, log) -> dict:
         "mujoco_alone": "RealTimeLoop replaying the closed loop's commands (same "
         "trajectory, the controller call replaced by handing back a tensor)",
     }
+    static: dict = {}  # the static library of each batch size
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(os.environ.get(CACHE_ENV) or tmp)
         cache.mkdir(parents=True, exist_ok=True)
@@ -191,5 +255,11 @@ def section_realtime(sizes: BenchmarkSizes, ctx, log) -> dict:
                 rows["max_abs_diff_vs_eager"] = _versus_eager(controller, run, 2)
             path = "exported" if sizes.exported else "eager"
             section[f"N{n}"] = {"path": path, **how, **rows}
+            static[n] = ctrl
+        if sizes.exported:
+            log("realtime: one library for every batch (dynamic_batch=True)")
+            section["dynamic_batch"] = _dynamic_rows(
+                controller, cache, log, static, q0, sizes.filter_steps
+            )
     section["host_aten_add_us"] = {"before": host_before, "after": aten_add_us()}
     return section

@@ -1,0 +1,66 @@
+"""torchcbf.fastpath.batching: the chunk from the cache, the largest
+intermediate of an exported graph, the chunked and padded run of a library
+(the controller's dynamic batch: tests/fastpath/test_controller.py)."""
+
+from __future__ import annotations
+
+import torch
+
+from torchcbf.fastpath.batching import (
+    cache_bytes,
+    chunk_for_cache,
+    largest_intermediate_bytes,
+    run_in_chunks,
+)
+
+F64 = torch.float64
+
+
+def test_chunk_for_cache_is_the_largest_power_of_two_that_fits():
+    assert chunk_for_cache(3200, 1 << 20) == 256  # 256 · 3200 ≤ 1 MiB < 512 · 3200
+    assert chunk_for_cache(1024, 1 << 20) == 1024
+    assert chunk_for_cache(1025, 1 << 20) == 512
+    assert chunk_for_cache(10**9, 1 << 20) == 16  # the floor
+    assert chunk_for_cache(1, 1 << 30) == 1 << 16  # the ceiling
+    size, source = cache_bytes()
+    assert size > 0 and source in ("sysconf", "sysfs", "assumed")
+
+
+def test_largest_intermediate_is_read_per_batch_element():
+    weights = torch.randn(400, dtype=F64)
+
+    class Kernel(torch.nn.Module):
+        def forward(self, x):  # (B, 3) -> a (B, 3, 400) intermediate, then (B,)
+            return torch.exp(x[..., None] * weights).sum((-1, -2))
+
+    batch = torch.export.Dim("batch", min=2)
+    program = torch.export.export(
+        Kernel(), (torch.randn(5, 3, dtype=F64),), dynamic_shapes=({0: batch},)
+    )
+    assert largest_intermediate_bytes(program) == 3 * 400 * 8
+
+
+def test_chunk_stats_are_joined():
+    calls = []
+
+    def run(args):  # flags bit 2 on the chunk holding element 5, counts its elements
+        x = args[0]
+        calls.append(x.shape[0])
+        has5 = bool((x[:, 0] == 5).any())
+        stats = [
+            2.0 if has5 else 0.0,
+            float(x.shape[0]),
+            0.0,
+            0.0,
+            float(x[:, 0].max()),
+        ]
+        return [x * 2, torch.tensor(stats, dtype=F64)]
+
+    x = torch.arange(11, dtype=F64)[:, None]
+    out, stats = run_in_chunks(run, [x], 4, min_batch=2)
+    assert calls == [4, 4, 3]
+    assert torch.equal(out[0], 2 * x)
+    assert stats.tolist() == [2.0, 11.0, 0.0, 0.0, 10.0]
+    calls.clear()
+    out, stats = run_in_chunks(run, [x[:1]], None, min_batch=2)  # padded, cut back
+    assert calls == [2] and out[0].shape == (1, 1) and stats[1].item() == 1.0
