@@ -101,7 +101,9 @@ class Controller(nn.Module):
             package_path: where to keep the ``.pt2`` package
                 (:meth:`ExportedController.load
                 <torchcbf.fastpath.ExportedController.load>` reloads it).
-            inductor_configs: AOTInductor options.
+            inductor_configs: AOTInductor options; they override the
+                default, memory planning on except for a step with a
+                ``while_loop`` (many rows), where inductor cannot take it.
             dynamic_batch: one library for every batch size (dimension 0 of
                 every input symbolic): a batch of one runs as two copies
                 (for a 1 kHz loop at ``B = 1`` export that shape instead; it

@@ -234,7 +234,9 @@ class SafetyFilter(nn.Module):
                 kept); :meth:`ExportedFilter.load
                 <torchcbf.fastpath.ExportedFilter.load>` reloads it without
                 compiling, for this filter or an identical one.
-            inductor_configs: AOTInductor options.
+            inductor_configs: AOTInductor options; they override the
+                default, memory planning on except for a step with a
+                ``while_loop`` (many rows), where inductor cannot take it.
             dynamic_batch: one library for every batch size (dimension 0 of
                 ``x`` and ``u_nom`` symbolic): a batch of one runs as two
                 copies (export that shape for a loop at ``B = 1``: the faster

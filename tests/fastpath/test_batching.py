@@ -64,3 +64,31 @@ def test_chunk_stats_are_joined():
     calls.clear()
     out, stats = run_in_chunks(run, [x[:1]], None, min_batch=2)  # padded, cut back
     assert calls == [2] and out[0].shape == (1, 1) and stats[1].item() == 1.0
+
+
+def test_memory_planning_is_off_only_for_a_while_loop():
+    """Exports plan memory (few pools instead of an allocation per buffer),
+    except a graph with a ``while_loop``, whose C++ inductor cannot build so."""
+    from torch._higher_order_ops.while_loop import while_loop
+
+    from torchcbf.fastpath.exported import _default_configs
+
+    class Straight(torch.nn.Module):
+        def forward(self, x):
+            return (x * 2).sum()
+
+    class Loop(torch.nn.Module):
+        def forward(self, x):
+            def cond(i, y):
+                return i < 3
+
+            def body(i, y):
+                return i + 1, y * 2
+
+            return while_loop(cond, body, (torch.zeros((), dtype=torch.int64), x))
+
+    x = torch.ones(3, dtype=F64)
+    straight = torch.export.export(Straight(), (x,))
+    loop = torch.export.export(Loop(), (x,))
+    assert _default_configs(straight) == {"memory_planning": True}
+    assert _default_configs(loop) == {"memory_planning": False}

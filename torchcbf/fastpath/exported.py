@@ -534,6 +534,19 @@ def export_filter(
     return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)
 
 
+def _default_configs(program: torch.export.ExportedProgram) -> dict:
+    """Inductor options of an export unless the caller's say otherwise.
+
+    Memory planning: the library's buffers come from a few pools made per call
+    instead of one allocation each (the Panda controller at B = 1: 129
+    allocations, most of its time, down to 3; measured 2.4x faster on its
+    own). Not for a graph with a ``while_loop`` (the many-row QP): inductor's
+    C++ code for the loop's body then does not compile (torch 2.13)."""
+    loops = torch.ops.higher_order.while_loop
+    has_loop = any(node.target is loops for node in program.graph.nodes)
+    return {"memory_planning": not has_loop}
+
+
 def _aot_package(
     step, args, metadata, package_path, inductor_configs, dynamic_batch=False
 ):
@@ -541,7 +554,6 @@ def _aot_package(
     kept path or None)``. ``dynamic_batch``: dimension 0 of every input is one
     symbolic batch (from :data:`DYNAMIC_MIN_BATCH` on); the metadata then
     records the largest intermediate per element, which sets the chunk."""
-    configs = dict(inductor_configs or {})
     dynamic_shapes = None
     if dynamic_batch:
         batch = torch.export.Dim("batch", min=DYNAMIC_MIN_BATCH)
@@ -573,6 +585,7 @@ def _aot_package(
                 **metadata,
                 "torchcbf_bytes_per_element": str(largest_intermediate_bytes(program)),
             }
+        configs = {**_default_configs(program), **(inductor_configs or {})}
         configs["aot_inductor.metadata"] = {
             **configs.get("aot_inductor.metadata", {}),
             **metadata,
