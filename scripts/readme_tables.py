@@ -17,9 +17,13 @@ and is rendered from one committed file:
 - ``clutter``: ``results/clutter/evaluation.json`` and
   ``results/clutter/bounded/evaluation.json`` (``torchcbf evaluate --scene
   clutter``);
-- ``perf-realtime``: ``benchmarks/realtime_cell.json`` (``torchcbf benchmark
-  --only realtime,cell``); ``perf-cell``: ``benchmarks/cell.json``
-  (``torchcbf benchmark --only cell``, a later run on an idle host);
+- ``perf-realtime``: ``benchmarks/realtime.json`` (``torchcbf benchmark
+  --only realtime --out benchmarks/realtime.json``); ``perf-cell``:
+  ``benchmarks/cell.json`` (``torchcbf benchmark --only cell``);
+- ``memory-planning``: ``benchmarks/memory_planning_ab.json`` (``python
+  scripts/memory_planning_ab.py``);
+- ``ray-overhead``: ``benchmarks/ray_overhead.json`` (``python
+  scripts/ray_overhead.py ... --append-to benchmarks/ray_overhead.json``);
 - ``perf-peer-side-by-side`` (and the peer's target): ``benchmarks/peer.json``
   (``python scripts/peer/side_by_side.py``, CBFpy in its own venv).
 
@@ -47,12 +51,13 @@ TUNING_EVALUATION = Path("results/tuning/evaluation/evaluation.json")
 TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
 PEER = Path("benchmarks/peer.json")
-REALTIME_CELL = Path("benchmarks/realtime_cell.json")
+REALTIME = Path("benchmarks/realtime.json")
 CELL = Path("benchmarks/cell.json")
 CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
 RAY_OVERHEAD = Path("benchmarks/ray_overhead.json")
+MEMORY_PLANNING = Path("benchmarks/memory_planning_ab.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
     METRICS,
@@ -64,11 +69,12 @@ SOURCES = (
     POLICY,
     SAFE_RL,
     PEER,
-    REALTIME_CELL,
+    REALTIME,
     CELL,
     CLUTTER,
     CLUTTER_BOUNDED,
     RAY_OVERHEAD,
+    MEMORY_PLANNING,
 )
 
 _BLOCK = re.compile(
@@ -623,6 +629,20 @@ def render_ray_overhead(path: Path) -> str:
     return "\n".join(lines)
 
 
+def render_memory_planning(path: Path) -> str:
+    """The exported library with and without memory planning, one process."""
+    d = json.loads(path.read_text())
+    m = d["median_us"]
+    rounds = len(d["library_us_per_round"]["with"])
+    return (
+        f"- Memory planning, timed alternately in one process "
+        f"(`scripts/memory_planning_ab.py`, {rounds} rounds, one thread): the "
+        f"Panda controller's library at B = 1 takes {m['without']:.0f} µs without "
+        f"and {m['with']:.0f} µs with it ({d['speedup']:.2f}× faster; host "
+        f"`a + b` {d['host_aten_add_us']:.1f} µs)."
+    )
+
+
 def render_perf_cell(path: Path) -> str:
     """The cell section: 42 rows of whole-arm safety."""
     d = json.loads(path.read_text())
@@ -820,10 +840,11 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
             bench, json.loads((root / PEER).read_text())
         ),
         "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
-        "perf-realtime": render_perf_realtime(root / REALTIME_CELL),
+        "perf-realtime": render_perf_realtime(root / REALTIME),
         "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
         "perf-cell": render_perf_cell(root / CELL),
         "ray-overhead": render_ray_overhead(root / RAY_OVERHEAD),
+        "memory-planning": render_memory_planning(root / MEMORY_PLANNING),
     }
 
 

@@ -539,8 +539,7 @@ def _default_configs(program: torch.export.ExportedProgram) -> dict:
 
     Memory planning: the library's buffers come from a few pools made per call
     instead of one allocation each (the Panda controller at B = 1: 129
-    allocations, most of its time, down to 3; measured 2.4x faster on its
-    own). Not for a graph with a ``while_loop`` (the many-row QP): inductor's
+    allocations down to 3; 1.33x faster, benchmarks/memory_planning_ab.json). Not for a graph with a ``while_loop`` (the many-row QP): inductor's
     C++ code for the loop's body then does not compile (torch 2.13)."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
