@@ -237,6 +237,7 @@ def test_export_needs_one_row_method():
         filt.export(x, u, chunk=1)
 
 
+@pytest.mark.slow  # 33 s of compiling: the cold-cache CI budget (10 min) is met without it
 def test_compiled_autograd_chain_equals_eager(assert_close):
     """``filter.compile()`` of a barrier whose chain is built by autograd (no
     analytic terms): the whole step traces as one graph and equals eager."""
