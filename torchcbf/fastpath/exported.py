@@ -155,9 +155,8 @@ def _check_shape(value, name: str, shape, batch: int, who: str) -> None:
     at least one, equal to ``batch``, that of ``x``)."""
     got = tuple(value.shape)
     if shape[0] is None:
-        if len(got) == len(shape) and got[1:] == tuple(shape[1:]) and got[0] == batch:
-            if batch >= 1:
-                return
+        if got == (batch, *shape[1:]) and batch >= 1:
+            return
         want = "(B, " + ", ".join(map(str, shape[1:])) + ")"
         raise ShapeError(
             f"{who} takes `{name}` of shape {want} with one batch B >= 1 for every "
