@@ -2,8 +2,8 @@
 backend on the evaluation, and the task sizes the scaling estimate of
 docs/distributed.md is built from.
 
-Both runs read the GP collections from one cache (``--cache-dir``; filled by
-the first run when empty), so what is compared is the fits and the methods.
+Both runs read the GP collections from one cache (``--cache-dir``), filled
+before either run is timed, so what is compared is the fits and the methods.
 The two runs must give equal per-episode numbers; the script checks it.
 
     python scripts/ray_overhead.py --out /tmp/ray_overhead                # default evaluation
@@ -61,6 +61,9 @@ def ray_overhead(
             out / "ray", address="local", num_cpus=cpus, cache_dir=cache, **common
         )
 
+    # Untimed: the GP collections into the cache, so that neither timed run
+    # collects (a run that collected would carry minutes the other does not).
+    _fill_collection_cache(cache, episodes=episodes, horizon=horizon, progress=progress)
     # The host's speed drifts over minutes; which run goes first is recorded
     # so that two runs in either order can be set side by side.
     results, walls, host = {}, {}, {}
@@ -77,6 +80,7 @@ def ray_overhead(
         for k, m in local["methods"].items()
     )
     report = {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
         "settings": {
             **common,
             "cpus": cpus,
@@ -105,6 +109,31 @@ def ray_overhead(
     }
     (out / "overhead.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def _fill_collection_cache(cache: Path, **evaluation) -> None:
+    """Collect (and fit, untimed) the default evaluation's GP groups, so that
+    their collections are in ``cache`` before the timed runs."""
+    from torchcbf.apps.evaluation.study import checked_study
+    from torchcbf.experiments import randomisation as rnd
+    from torchcbf.experiments.reproduce import torch_threads
+    from torchcbf.robots import Panda
+
+    progress = evaluation.pop("progress")
+    study = checked_study(cache_dir=cache, **evaluation)
+    with torch_threads(1):
+        rnd.fit_gps(
+            study.scenario,
+            Panda(),
+            study.gp_scales(),
+            study.seed,
+            study.randomisation,
+            horizon=study.explore_horizon,
+            variations=study.variations,
+            stepper=study.stepper,
+            progress=progress,
+            cache_dir=cache,
+        )
 
 
 def append_run(path: Path, report: dict) -> None:
@@ -142,7 +171,7 @@ def main(argv=None) -> int:
         type=Path,
         default=None,
         help="copy the gp_transitions_*.pt of this directory into the cache first "
-        "(e.g. results/evaluation), so that neither run collects",
+        "(e.g. results/evaluation), so that the untimed fill need not collect",
     )
     args = p.parse_args(argv)
     cache = args.cache_dir or args.out / "cache"

@@ -587,44 +587,48 @@ def render_ray_overhead(path: Path) -> str:
     scripts/ray_overhead.py (the order of the two evaluations alternated)."""
     d = json.loads(path.read_text())
     rows = [
-        "| run (first, then second) | episodes | `--workers 2` [s] | Ray, 2 CPUs [s] "
-        "(inside the cluster) | Ray / workers | GP fits [s] workers / Ray | "
-        "methods [s] workers / Ray | per-episode equal |",
-        "|---|---|---|---|---|---|---|---|",
+        "| date (UTC) | run (first, then second) | episodes | `--workers 2` [s] | "
+        "Ray, 2 CPUs [s] (inside the cluster) | Ray / workers | GP fits [s] "
+        "workers / Ray | methods [s] workers / Ray | per-episode equal |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    method_ratios = []
     for r in d["runs"]:
         m = r["method_seconds"]
         local_methods = sum(v[0] for v in m.values())
         ray_methods = sum(v[1] for v in m.values())
+        method_ratios.append(ray_methods / local_methods)
         order = ", ".join(r["settings"].get("order", ["local", "ray"]))
         rows.append(
-            f"| {order} | {r['settings']['episodes']} | {r['local_workers_wall_s']:.0f} | "
+            f"| {r.get('date_utc', '')} | {order} | {r['settings']['episodes']} | "
+            f"{r['local_workers_wall_s']:.0f} | "
             f"{r['ray_wall_s']:.0f} ({r['ray_inside_cluster_s']:.0f}) | "
             f"{r['ratio_wall']:.2f} | {r['gp_seconds'][0]:.0f} / {r['gp_seconds'][1]:.0f} | "
             f"{local_methods:.0f} / {ray_methods:.0f} | "
             f"{'yes' if r['per_episode_equal'] else 'NO'} |"
         )
     machine = d["runs"][0]["machine"]
+    ratios = [r["ratio_wall"] for r in d["runs"]]
     walls = [(r["local_workers_wall_s"], r["ray_wall_s"]) for r in d["runs"]]
-    ratio = sum(w[1] for w in walls) / sum(w[0] for w in walls)
-    method_ratios = [
-        sum(v[1] for v in r["method_seconds"].values())
-        / sum(v[0] for v in r["method_seconds"].values())
-        for r in d["runs"]
-    ]
+    pooled = sum(w[1] for w in walls) / sum(w[0] for w in walls)
+    within = sum(x <= 1.15 for x in ratios)
+    cached = sum(all(r["gp_transitions_cached"]) for r in d["runs"])
     lines = [
         "\n".join(rows),
         "",
-        f"- Both runs together: Ray took {ratio:.3f} times the time of "
-        f"`--workers 2` (the target: at most 1.15).",
-        f"- The same method batches took {min(method_ratios):.2f}–"
+        f"- Ray / workers per run: {', '.join(f'{x:.2f}' for x in ratios)} "
+        f"({within} of {len(ratios)} within the target of 1.15); all runs' wall "
+        f"times together: {pooled:.3f}.",
+        f"- The same method batches (the sum of the four methods' batch times, "
+        f"the same work in both) took {min(method_ratios):.2f}–"
         f"{max(method_ratios):.2f} times as long in Ray's workers as in the local "
-        "workers (cause not found: not the workers' niceness, not Ray's own "
-        "processes, measured); the Ray run wins part of it back by fitting the "
-        "four GPs in parallel.",
-        f"- Methods: the sum of the four methods' batch times (the same work in "
-        f"both). The host: {machine['cpu']}, {machine['cores']} cores, one torch "
-        f"thread per process.",
+        "workers. The Ray run fits the four GPs in parallel; the local run fits "
+        "them one after another before its workers start.",
+        f"- {cached} of {len(ratios)} runs read every GP collection from the "
+        f"cache in both evaluations"
+        + ("" if cached == len(ratios) else " (the rest collected in one)")
+        + ". The host: "
+        f"{machine['cpu']}, {machine['cores']} cores, one torch thread per process.",
     ]
     return "\n".join(lines)
 

@@ -3,11 +3,13 @@
 Default run (no Ray cluster): a method cut into batches covers each episode
 exactly once, and the worker-side code (the Ray tasks' bodies, their results
 written to disk and read back as a resumed run reads them) reproduces the
-local run's numbers exactly. Slow (a Ray cluster of 2 CPUs, started as
-``ray.init(num_cpus=2)``): a Ray evaluation equals the local one per episode
-exactly (one batch per method, and chunked); a worker killed mid-run has its
-batch retried and every episode counted once; a small sweep on Ray equals the
-local sweep.
+local run's numbers exactly. On a Ray cluster of 2 CPUs (started as
+``ray.init(num_cpus=2)``), in the default run: a worker killed mid-run has
+its batch retried, every episode is counted once, and the run equals the
+local one. Slow: a Ray evaluation equals the local one per episode exactly
+(one batch per method, and chunked, the collections and fits as Ray tasks);
+a resumed run submits only the missing batches; a small sweep on Ray equals
+the local sweep.
 """
 
 from __future__ import annotations
@@ -256,7 +258,8 @@ def test_ray_evaluation_equals_the_local_run(ray_cluster, local_runs, tmp_path):
     assert len(list((tmp_path / "chunked" / "batches").glob("*.json"))) == 8
 
 
-@pytest.mark.slow
+# In the default run (about 10 s with the cluster's start): a Ray evaluation
+# on ray.init(num_cpus=2), with a worker killed mid-run, equals the local run.
 def test_killed_worker_is_retried_and_nothing_counted_twice(
     ray_cluster, local_runs, gps, tmp_path
 ):
