@@ -20,8 +20,8 @@ and is rendered from one committed file:
 - ``perf-realtime``: ``benchmarks/realtime.json`` (``torchcbf benchmark
   --only realtime --out benchmarks/realtime.json``); ``perf-cell``:
   ``benchmarks/cell.json`` (``torchcbf benchmark --only cell``);
-- ``memory-planning``: ``benchmarks/memory_planning_ab.json`` (``python
-  scripts/memory_planning_ab.py``);
+- ``export-options``: ``benchmarks/export_options_ab.json`` (``python
+  scripts/export_options_ab.py``);
 - ``ray-overhead``: ``benchmarks/ray_overhead.json`` (``python
   scripts/ray_overhead.py ... --append-to benchmarks/ray_overhead.json``);
 - ``perf-peer-side-by-side`` (and the peer's target): ``benchmarks/peer.json``
@@ -57,7 +57,7 @@ CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
 RAY_OVERHEAD = Path("benchmarks/ray_overhead.json")
-MEMORY_PLANNING = Path("benchmarks/memory_planning_ab.json")
+EXPORT_OPTIONS = Path("benchmarks/export_options_ab.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
     METRICS,
@@ -74,7 +74,7 @@ SOURCES = (
     CLUTTER,
     CLUTTER_BOUNDED,
     RAY_OVERHEAD,
-    MEMORY_PLANNING,
+    EXPORT_OPTIONS,
 )
 
 _BLOCK = re.compile(
@@ -587,7 +587,7 @@ def render_ray_overhead(path: Path) -> str:
     scripts/ray_overhead.py (the order of the two evaluations alternated)."""
     d = json.loads(path.read_text())
     rows = [
-        "| date (UTC) | run (first, then second) | episodes | `--workers 2` [s] | "
+        "| date (UTC), machine | run (first, then second) | episodes | `--workers 2` [s] | "
         "Ray, 2 CPUs [s] (inside the cluster) | Ray / workers | GP fits [s] "
         "workers / Ray | methods [s] workers / Ray | per-episode equal |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -600,14 +600,14 @@ def render_ray_overhead(path: Path) -> str:
         method_ratios.append(ray_methods / local_methods)
         order = ", ".join(r["settings"].get("order", ["local", "ray"]))
         rows.append(
-            f"| {r.get('date_utc', '')} | {order} | {r['settings']['episodes']} | "
+            f"| {r.get('date_utc', '')}, {r['machine']['cpu']} ({r['machine']['cores']} "
+            f"cores) | {order} | {r['settings']['episodes']} | "
             f"{r['local_workers_wall_s']:.0f} | "
             f"{r['ray_wall_s']:.0f} ({r['ray_inside_cluster_s']:.0f}) | "
             f"{r['ratio_wall']:.2f} | {r['gp_seconds'][0]:.0f} / {r['gp_seconds'][1]:.0f} | "
             f"{local_methods:.0f} / {ray_methods:.0f} | "
             f"{'yes' if r['per_episode_equal'] else 'NO'} |"
         )
-    machine = d["runs"][0]["machine"]
     ratios = [r["ratio_wall"] for r in d["runs"]]
     walls = [(r["local_workers_wall_s"], r["ray_wall_s"]) for r in d["runs"]]
     pooled = sum(w[1] for w in walls) / sum(w[0] for w in walls)
@@ -627,23 +627,35 @@ def render_ray_overhead(path: Path) -> str:
         f"- {cached} of {len(ratios)} runs read every GP collection from the "
         f"cache in both evaluations"
         + ("" if cached == len(ratios) else " (the rest collected in one)")
-        + ". The host: "
-        f"{machine['cpu']}, {machine['cores']} cores, one torch thread per process.",
+        + "; one torch thread per process.",
     ]
     return "\n".join(lines)
 
 
-def render_memory_planning(path: Path) -> str:
-    """The exported library with and without memory planning, one process."""
+def render_export_options(path: Path) -> str:
+    """The exported library with the default inductor options and with each
+    turned the other way, one process."""
     d = json.loads(path.read_text())
-    m = d["median_us"]
-    rounds = len(d["library_us_per_round"]["with"])
-    return (
-        f"- Memory planning, timed alternately in one process "
-        f"(`scripts/memory_planning_ab.py`, {rounds} rounds, one thread): the "
-        f"Panda controller's library at B = 1 takes {m['without']:.0f} µs without "
-        f"and {m['with']:.0f} µs with it ({d['speedup']:.2f}× faster; host "
-        f"`a + b` {d['host_aten_add_us']:.1f} µs)."
+    rows = [
+        "| batch | variant | library µs per call (median of rounds) | "
+        "vs default | max abs diff vs default |",
+        "|---|---|---|---|---|",
+    ]
+    for key in ("B1", "B256"):
+        part = d[key]
+        med = part["median_us"]
+        for name, us in med.items():
+            rows.append(
+                f"| {key[1:]} | {name} | {us:.0f} | {us / med['default']:.2f}× | "
+                f"{part['max_abs_diff_vs_default'][name]:.1e} |"
+            )
+    m, host = d["machine"], d["host_aten_add_us"]
+    rounds = len(next(iter(d["B1"]["library_us_per_round"].values())))
+    return "\n".join(rows) + (
+        f"\n\n`scripts/export_options_ab.py`: {rounds} rounds, the variants "
+        f"alternating, one thread, on {m['cpu']} ({m['cores']} cores; host `a + b` "
+        f"{host['before']:.1f} / {host['after']:.1f} µs before / after). Pointwise "
+        f"concatenation is the default up to B = {d['pointwise_cat_max_batch']}."
     )
 
 
@@ -848,7 +860,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
         "perf-cell": render_perf_cell(root / CELL),
         "ray-overhead": render_ray_overhead(root / RAY_OVERHEAD),
-        "memory-planning": render_memory_planning(root / MEMORY_PLANNING),
+        "export-options": render_export_options(root / EXPORT_OPTIONS),
     }
 
 

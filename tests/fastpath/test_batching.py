@@ -66,12 +66,13 @@ def test_chunk_stats_are_joined():
     assert calls == [2] and out[0].shape == (1, 1) and stats[1].item() == 1.0
 
 
-def test_memory_planning_is_off_only_for_a_while_loop():
+def test_default_export_options():
     """Exports plan memory (few pools instead of an allocation per buffer),
-    except a graph with a ``while_loop``, whose C++ inductor cannot build so."""
+    except a graph with a ``while_loop``, whose C++ inductor cannot build so;
+    a small static batch concatenates with pointwise kernels (no views)."""
     from torch._higher_order_ops.while_loop import while_loop
 
-    from torchcbf.fastpath.exported import _default_configs
+    from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH, _default_configs
 
     class Straight(torch.nn.Module):
         def forward(self, x):
@@ -90,5 +91,17 @@ def test_memory_planning_is_off_only_for_a_while_loop():
     x = torch.ones(3, dtype=F64)
     straight = torch.export.export(Straight(), (x,))
     loop = torch.export.export(Loop(), (x,))
-    assert _default_configs(straight) == {"memory_planning": True}
-    assert _default_configs(loop) == {"memory_planning": False}
+    # a dynamic batch: memory planning alone
+    assert _default_configs(straight, None) == {"memory_planning": True}
+    assert _default_configs(loop, None) == {"memory_planning": False}
+    # a small static batch: pointwise concatenation too, up to the limit
+    small = {"memory_planning": True, "force_pointwise_cat": True}
+    assert _default_configs(straight, 1) == small
+    assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH) == small
+    assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH + 1) == {
+        "memory_planning": True
+    }
+    assert _default_configs(loop, 1) == {
+        "memory_planning": False,
+        "force_pointwise_cat": True,
+    }

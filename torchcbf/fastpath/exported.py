@@ -533,16 +533,31 @@ def export_filter(
     return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)
 
 
-def _default_configs(program: torch.export.ExportedProgram) -> dict:
-    """Inductor options of an export unless the caller's say otherwise.
+#: The largest static batch whose export writes concatenated results with
+#: pointwise kernels rather than into views of one buffer: each view is a
+#: tensor object made and freed on every call. The Panda controller's library
+#: at B = 1 takes half the time so; at B = 256 it is a few per cent slower
+#: (scripts/export_options_ab.py -> benchmarks/export_options_ab.json).
+POINTWISE_CAT_MAX_BATCH = 64
+
+
+def _default_configs(program: torch.export.ExportedProgram, batch: int | None) -> dict:
+    """Inductor options of an export unless the caller's say otherwise
+    (``batch``: the static batch, ``None`` for a dynamic one).
 
     Memory planning: the library's buffers come from a few pools made per call
     instead of one allocation each (the Panda controller at B = 1: 129
-    allocations down to 3; 1.33x faster, benchmarks/memory_planning_ab.json). Not for a graph with a ``while_loop`` (the many-row QP): inductor's
-    C++ code for the loop's body then does not compile (torch 2.13)."""
+    allocations down to 3). Not for a graph with a ``while_loop`` (the
+    many-row QP): inductor's C++ code for the loop's body then does not
+    compile (torch 2.13). Pointwise concatenation up to
+    :data:`POINTWISE_CAT_MAX_BATCH`. Both measured in
+    benchmarks/export_options_ab.json."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
-    return {"memory_planning": not has_loop}
+    configs = {"memory_planning": not has_loop}
+    if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
+        configs["force_pointwise_cat"] = True
+    return configs
 
 
 def _aot_package(
@@ -583,7 +598,11 @@ def _aot_package(
                 **metadata,
                 "torchcbf_bytes_per_element": str(largest_intermediate_bytes(program)),
             }
-        configs = {**_default_configs(program), **(inductor_configs or {})}
+        static_batch = None if dynamic_batch else int(args[0].shape[0])
+        configs = {
+            **_default_configs(program, static_batch),
+            **(inductor_configs or {}),
+        }
         configs["aot_inductor.metadata"] = {
             **configs.get("aot_inductor.metadata", {}),
             **metadata,

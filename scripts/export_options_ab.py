@@ -1,0 +1,114 @@
+"""The Panda controller's exported library with the export's default
+inductor options and with each of them turned the other way, timed
+alternately in one process (one thread): what memory planning and pointwise
+concatenation buy, at B = 1 and B = 256. Writes
+``benchmarks/export_options_ab.json``.
+
+    python scripts/export_options_ab.py [--out benchmarks/export_options_ab.json]
+
+Five exports (about a minute each on a fast host, several on a slow one). The
+host's speed drifts between processes by tens of percent, so the libraries are
+compared only within this one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+#: per batch: the variants timed, as inductor options over the defaults
+VARIANTS = {
+    1: {
+        "default": {},
+        "without pointwise cat": {"force_pointwise_cat": False},
+        "without memory planning": {"memory_planning": False},
+    },
+    256: {
+        "default": {},
+        "with pointwise cat": {"force_pointwise_cat": True},
+    },
+}
+
+
+def _example(rt, batch: int, gen: torch.Generator) -> list[torch.Tensor]:
+    from torchcbf.sim.trajectory import PANDA_Q0
+
+    q0 = torch.tensor(PANDA_Q0, dtype=torch.float64).expand(batch, 7)
+    q0 = q0 + 0.01 * torch.randn(batch, 7, generator=gen, dtype=torch.float64)
+    return rt._states_and_reference(q0)
+
+
+def _time_variants(controller, example, variants, rounds, tmp, timed) -> dict:
+    runs = {}
+    for name, options in variants.items():
+        print(f"B = {example[0].shape[0]}: exporting ({name})", flush=True)
+        exported = controller.export(
+            *example,
+            package_path=Path(tmp) / f"{len(runs)}.pt2",
+            inductor_configs=options,
+        )
+        runs[name] = torch._inductor.aoti_load_package(exported.package_path).loader.run
+    first = next(iter(runs.values()))(example)[0]
+    diff = {n: float((run(example)[0] - first).abs().max()) for n, run in runs.items()}
+    calls = max(20, 1000 // example[0].shape[0])
+    us = {name: [] for name in runs}
+    for _ in range(rounds):
+        for name, run in runs.items():
+            times = timed(lambda run=run: run(example), calls, 5)
+            us[name].append(1e6 * statistics.median(times))
+    return {
+        "options": variants,
+        "calls_per_round": calls,
+        "library_us_per_round": us,
+        "median_us": {name: statistics.median(v) for name, v in us.items()},
+        "max_abs_diff_vs_default": diff,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--out", type=Path, default=Path("benchmarks/export_options_ab.json")
+    )
+    p.add_argument("--rounds", type=int, default=8)
+    args = p.parse_args(argv)
+
+    from torchcbf.apps.benchmark import realtime as rt
+    from torchcbf.apps.benchmark.panda import panda_context
+    from torchcbf.apps.benchmark.sizes import BenchmarkSizes
+    from torchcbf.apps.benchmark.timing import timed
+    from torchcbf.experiments.reproduce import machine_info
+    from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH
+
+    torch.set_num_threads(1)
+    gen = torch.Generator().manual_seed(0)
+    ctx = panda_context(BenchmarkSizes(), gen)
+    controller = rt._controller(ctx)
+    report = {
+        "what": "Controller.export(info=False) of the benchmark's Panda controller, "
+        "library call alone (loader.run), one thread; median µs per call in each "
+        "round, the variants alternating within a round",
+        "pointwise_cat_max_batch": POINTWISE_CAT_MAX_BATCH,
+        "host_aten_add_us": {"before": rt.aten_add_us()},
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        for batch, variants in VARIANTS.items():
+            example = _example(rt, batch, gen)
+            report[f"B{batch}"] = _time_variants(
+                controller, example, variants, args.rounds, tmp, timed
+            )
+            print(json.dumps(report[f"B{batch}"]["median_us"]), flush=True)
+    report["host_aten_add_us"]["after"] = rt.aten_add_us()
+    report["machine"] = machine_info()
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
