@@ -102,8 +102,10 @@ class Controller(nn.Module):
                 (:meth:`ExportedController.load
                 <torchcbf.fastpath.ExportedController.load>` reloads it).
             inductor_configs: AOTInductor options; they override the
-                default, memory planning on except for a step with a
-                ``while_loop`` (many rows), where inductor cannot take it.
+                defaults: memory planning on except for a step with a
+                ``while_loop`` (many rows), where inductor cannot take it,
+                and pointwise concatenation for a static batch up to
+                :data:`~torchcbf.fastpath.exported.POINTWISE_CAT_MAX_BATCH`.
             dynamic_batch: one library for every batch size (dimension 0 of
                 every input symbolic): a batch of one runs as two copies
                 (for a 1 kHz loop at ``B = 1`` export that shape instead; it

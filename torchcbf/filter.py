@@ -235,8 +235,10 @@ class SafetyFilter(nn.Module):
                 <torchcbf.fastpath.ExportedFilter.load>` reloads it without
                 compiling, for this filter or an identical one.
             inductor_configs: AOTInductor options; they override the
-                default, memory planning on except for a step with a
-                ``while_loop`` (many rows), where inductor cannot take it.
+                defaults: memory planning on except for a step with a
+                ``while_loop`` (many rows), where inductor cannot take it,
+                and pointwise concatenation for a static batch up to
+                :data:`~torchcbf.fastpath.exported.POINTWISE_CAT_MAX_BATCH`.
             dynamic_batch: one library for every batch size (dimension 0 of
                 ``x`` and ``u_nom`` symbolic): a batch of one runs as two
                 copies (export that shape for a loop at ``B = 1``: the faster
