@@ -52,6 +52,7 @@ TORQUE_STUDY = Path("results/torque0.3/metrics.json")
 POLICY = Path("results/policy/policy.json")
 PEER = Path("benchmarks/peer.json")
 REALTIME = Path("benchmarks/realtime.json")
+REALTIME_REPEAT = Path("benchmarks/realtime_repeat.json")
 CELL = Path("benchmarks/cell.json")
 CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
@@ -70,6 +71,7 @@ SOURCES = (
     SAFE_RL,
     PEER,
     REALTIME,
+    REALTIME_REPEAT,
     CELL,
     CLUTTER,
     CLUTTER_BOUNDED,
@@ -508,6 +510,35 @@ def _host(d: dict, section: dict) -> str:
     return f"{m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}{add}"
 
 
+def render_realtime_repeat(path: Path, repeat: Path) -> str:
+    """The same real-time section run again on the same code: how far one run
+    of the host is from another (MuJoCo alone is the host's yardstick)."""
+
+    def summary(p: Path) -> dict:
+        rt = json.loads(p.read_text())["realtime"]
+        n1, n256 = rt["N1"], rt["N256"]
+        return {
+            "rtf": n1["closed_loop"]["real_time_factor"],
+            "rtf_1": n1["1_thread"]["closed_loop"]["real_time_factor"],
+            "alone": n1["mujoco_alone"]["real_time_factor"],
+            "ctrl": n1["closed_loop"]["controller_median_ms"],
+            "share": n256["closed_loop"]["rate_over_mujoco_alone"],
+        }
+
+    a, b = summary(path), summary(repeat)
+    cpu = json.loads(repeat.read_text())["machine"]["cpu"]
+    return (
+        f"- The same section run again on the same code and machine ({cpu}; "
+        f"`benchmarks/realtime_repeat.json`): at N = 1 a real-time factor of "
+        f"{b['rtf']:.2f} ({b['rtf_1']:.2f} at one thread; the table: "
+        f"{a['rtf']:.2f}), the controller's median {_ms(b['ctrl'])} ms (the table: "
+        f"{_ms(a['ctrl'])} ms), while MuJoCo alone ran at {b['alone']:.1f} times "
+        f"real time (the table: {a['alone']:.1f}); at N = 256 "
+        f"{100 * b['share']:.0f}% of MuJoCo alone (the table: "
+        f"{100 * a['share']:.0f}%)."
+    )
+
+
 def render_perf_realtime(path: Path) -> str:
     """The whole controller in a real-time MuJoCo loop (N = 1) and batched."""
     d = json.loads(path.read_text())
@@ -857,6 +888,9 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         ),
         "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
         "perf-realtime": render_perf_realtime(root / REALTIME),
+        "perf-realtime-repeat": render_realtime_repeat(
+            root / REALTIME, root / REALTIME_REPEAT
+        ),
         "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
         "perf-cell": render_perf_cell(root / CELL),
         "ray-overhead": render_ray_overhead(root / RAY_OVERHEAD),
