@@ -53,6 +53,7 @@ POLICY = Path("results/policy/policy.json")
 PEER = Path("benchmarks/peer.json")
 REALTIME = Path("benchmarks/realtime.json")
 REALTIME_REPEAT = Path("benchmarks/realtime_repeat.json")
+RL = Path("benchmarks/rl.json")
 CELL = Path("benchmarks/cell.json")
 CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
@@ -72,6 +73,7 @@ SOURCES = (
     PEER,
     REALTIME,
     REALTIME_REPEAT,
+    RL,
     CELL,
     CLUTTER,
     CLUTTER_BOUNDED,
@@ -510,6 +512,22 @@ def _host(d: dict, section: dict) -> str:
     return f"{m['cpu']}, {m['cores']} cores, torch threads {m['torch_threads']}{add}"
 
 
+def render_perf_rl(path: Path) -> str:
+    """The Gymnasium vector environment's env-steps/s (``torchcbf benchmark
+    --only rl``)."""
+    d = json.loads(path.read_text())
+    r, m = d["rl"], d["machine"]
+    return (
+        f"- The filtered vector environment (`torchcbf benchmark --only rl --out "
+        f"benchmarks/rl.json`; {r['what']}): {_rate(r['filtered_env_steps_per_s'])} "
+        f"env-steps/s at N = {r['n_envs']} with the `SafetyFilterWrapper`, "
+        f"{_rate(r['unfiltered_env_steps_per_s'])} without it; the target "
+        f"{_rate(r['target_env_steps_per_s'])} is "
+        f"{'met' if r['met'] else 'not met'}. On {m['cpu']}, {m['cores']} cores, "
+        f"torch threads {m['torch_threads']}."
+    )
+
+
 def render_realtime_repeat(path: Path, repeat: Path) -> str:
     """The same real-time section run again on the same code: how far one run
     of the host is from another (MuJoCo alone is the host's yardstick)."""
@@ -888,6 +906,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         ),
         "perf-peer-side-by-side": render_peer_side_by_side(root / PEER),
         "perf-realtime": render_perf_realtime(root / REALTIME),
+        "perf-rl": render_perf_rl(root / RL),
         "perf-realtime-repeat": render_realtime_repeat(
             root / REALTIME, root / REALTIME_REPEAT
         ),

@@ -393,7 +393,7 @@ def _add_benchmark(sub) -> None:
         default=None,
         metavar="SECTIONS",
         help="comma-separated sections to run (startup, panda_filter, "
-        "qp_backends, closed_loop, realtime, gp, peer_problem, cell); "
+        "qp_backends, closed_loop, realtime, rl, gp, peer_problem, cell); "
         "default: all",
     )
 

@@ -86,6 +86,30 @@ def test_measure_vector_throughput_runs(gp):
     assert np.isfinite(rate) and rate > 0
 
 
+def test_benchmark_rl_section_and_its_line():
+    """``torchcbf benchmark --only rl``: both rates, the target's verdict
+    from them, and the printed line."""
+    from torchcbf.apps.benchmark.rl import RL_TARGET_ENV_STEPS_PER_S, section_rl
+    from torchcbf.apps.benchmark.sizes import BenchmarkSizes
+    from torchcbf.apps.benchmark.table import format_table
+
+    logged = []
+    out = section_rl(
+        BenchmarkSizes(sim_envs=(1, 3), sim_horizon=0.002), None, logged.append
+    )
+    assert out["n_envs"] == 3 and out["vector_steps_timed"] == 2
+    for key in ("filtered_env_steps_per_s", "unfiltered_env_steps_per_s"):
+        assert np.isfinite(out[key]) and out[key] > 0
+    assert out["met"] == (out["filtered_env_steps_per_s"] >= RL_TARGET_ENV_STEPS_PER_S)
+    assert len(logged) == 2
+    machine = dict(
+        torchcbf="0", torch="0", mujoco="0", cpu="cpu", cores=2, torch_threads=1
+    )
+    text = format_table({"machine": machine, "rl": out, "total_wall_s": 1.0})
+    verdict = "met" if out["met"] else "not met"
+    assert "3c. Gymnasium vector env, N = 3" in text and f"{verdict})" in text
+
+
 @pytest.mark.slow
 def test_no_argument_env_is_the_scenario():
     from torchcbf.envs import PandaObstacleEnv, SafetyFilterWrapper

@@ -17,6 +17,7 @@ from torchcbf.apps.benchmark.panda import panda_context, section_panda
 from torchcbf.apps.benchmark.peer import section_peer
 from torchcbf.apps.benchmark.qp import section_qp
 from torchcbf.apps.benchmark.realtime import section_realtime
+from torchcbf.apps.benchmark.rl import section_rl
 from torchcbf.apps.benchmark.sizes import BenchmarkSizes
 from torchcbf.apps.benchmark.startup import section_startup
 from torchcbf.errors import ConfigurationError
@@ -30,6 +31,7 @@ __all__ = ["PANDA_SECTIONS", "SECTION_NAMES", "check_sections", "run_benchmark"]
 PANDA_SECTIONS = [
     ("closed_loop", section_sim),
     ("realtime", section_realtime),
+    ("rl", section_rl),
 ]
 
 

@@ -193,6 +193,20 @@ def _realtime(results: dict) -> list[str]:
     return lines
 
 
+def _rl(results: dict) -> list[str]:
+    r = results["rl"]
+    if "skipped" in r:
+        return ["", f"3c. Gymnasium vector env: skipped ({r['skipped']})"]
+    return [
+        "",
+        f"3c. Gymnasium vector env, N = {r['n_envs']}, random actions: "
+        f"{_rate(r['filtered_env_steps_per_s'])} env-steps with the "
+        f"SafetyFilterWrapper, {_rate(r['unfiltered_env_steps_per_s'])} without "
+        f"(target {_rate(r['target_env_steps_per_s'])}: "
+        f"{'met' if r['met'] else 'not met'})",
+    ]
+
+
 def _cell(results: dict) -> list[str]:
     c = results["cell"]
     cfg, eager = c["config"], c["eager"]
@@ -304,6 +318,7 @@ def format_table(results: dict) -> str:
         ("qp_backends", _qp),
         ("closed_loop", _closed_loop),
         ("realtime", _realtime),
+        ("rl", _rl),
         ("gp", _gp),
         ("peer_problem", _peer),
         ("cell", _cell),
