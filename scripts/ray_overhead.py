@@ -112,28 +112,14 @@ def ray_overhead(
 
 
 def _fill_collection_cache(cache: Path, **evaluation) -> None:
-    """Collect (and fit, untimed) the default evaluation's GP groups, so that
-    their collections are in ``cache`` before the timed runs."""
-    from torchcbf.apps.evaluation.study import checked_study
-    from torchcbf.experiments import randomisation as rnd
+    """Collect (and fit, untimed) the evaluation's GP groups, so that their
+    collections are in ``cache`` before the timed runs."""
+    from torchcbf.apps.evaluation.study import checked_study, study_gps
     from torchcbf.experiments.reproduce import torch_threads
     from torchcbf.robots import Panda
 
-    progress = evaluation.pop("progress")
-    study = checked_study(cache_dir=cache, **evaluation)
     with torch_threads(1):
-        rnd.fit_gps(
-            study.scenario,
-            Panda(),
-            study.gp_scales(),
-            study.seed,
-            study.randomisation,
-            horizon=study.explore_horizon,
-            variations=study.variations,
-            stepper=study.stepper,
-            progress=progress,
-            cache_dir=cache,
-        )
+        study_gps(checked_study(cache_dir=cache, **evaluation), Panda(), cache)
 
 
 def append_run(path: Path, report: dict) -> None:

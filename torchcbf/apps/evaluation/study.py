@@ -58,6 +58,7 @@ __all__ = [
     "initial_result",
     "record_method",
     "run_evaluation",
+    "study_gps",
 ]
 
 _SCALE_MODE_MEANS = {
@@ -235,10 +236,10 @@ def initial_result(study: Study) -> dict:
     }
 
 
-def _fit_study_gps(study: Study, panda: Panda, out: Path, result: dict) -> list:
-    """The groups' GPs (their collections cached in ``out``), timed."""
-    t0 = time.perf_counter()
-    models = fit_gps(
+def study_gps(study: Study, panda: Panda, cache_dir: Path) -> list:
+    """The groups' GPs (:func:`~torchcbf.experiments.randomisation.fit_gps`),
+    their collections cached in ``cache_dir``."""
+    return fit_gps(
         study.scenario,
         panda,
         study.gp_scales(),
@@ -248,7 +249,15 @@ def _fit_study_gps(study: Study, panda: Panda, out: Path, result: dict) -> list:
         variations=study.variations,
         stepper=study.stepper,
         progress=study.progress,
-        cache_dir=out if study.cache_dir is None else study.cache_dir,
+        cache_dir=cache_dir,
+    )
+
+
+def _fit_study_gps(study: Study, panda: Panda, out: Path, result: dict) -> list:
+    """The groups' GPs (their collections cached in ``out``), timed."""
+    t0 = time.perf_counter()
+    models = study_gps(
+        study, panda, out if study.cache_dir is None else study.cache_dir
     )
     result["timings"]["gp_seconds"] = time.perf_counter() - t0
     result["timings"]["gp_transitions_cached"] = all(m.cached for m in models)
