@@ -25,6 +25,12 @@ class Controller(nn.Module):
             :meth:`ComputedTorquePD.torque <torchcbf.sim.ComputedTorquePD.torque>`
             ``(x, q_d, q'_d, q''_d)``.
         filter: the :class:`~torchcbf.SafetyFilter`.
+        extras: optional ``extras(x, *inputs) -> Tensor | tuple[Tensor, ...]``,
+            each with the batch first: what else the loop needs at ``x``
+            (e.g. the disturbance a simulation applies, or a position for a
+            termination test), returned after the command and compiled into
+            the same library by :meth:`export` (a kinematics pass it shares
+            with the nominal and the filter is traced once with them).
 
     A system that keeps its kinematics pass (``SharedPassSystem``, e.g. the
     Panda) makes it once per call: the nominal's pass at ``x`` is the one the
@@ -46,7 +52,7 @@ class Controller(nn.Module):
         ([[-2.0]], [True])
     """
 
-    def __init__(self, nominal, filter: SafetyFilter) -> None:
+    def __init__(self, nominal, filter: SafetyFilter, extras=None) -> None:
         super().__init__()
         if not callable(nominal):
             raise ConfigurationError(
@@ -57,18 +63,30 @@ class Controller(nn.Module):
             raise ConfigurationError(
                 f"expected `filter` a SafetyFilter, got {type(filter).__name__}"
             )
+        if extras is not None and not callable(extras):
+            raise ConfigurationError(
+                f"expected `extras` a callable extras(x, *inputs) or None, got "
+                f"{type(extras).__name__}"
+            )
         self.nominal = nominal
         self.filter = filter
+        self.extras = extras
 
     def forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """``(u, FilterInfo)``: the filter (compiled, when compiled) applied to
-        the nominal at ``x``."""
-        return self.filter(x, self.nominal(x, *inputs))
+        the nominal at ``x``; with ``extras``, ``(u, FilterInfo, extras)``."""
+        u, info = self.filter(x, self.nominal(x, *inputs))
+        if self.extras is None:
+            return u, info
+        return u, info, self.extras(x, *inputs)
 
     def eager_forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """:meth:`forward` with the filter's eager step (the exported
         controller hands it the calls it flags)."""
-        return self.filter.eager_forward(x, self.nominal(x, *inputs))
+        u, info = self.filter.eager_forward(x, self.nominal(x, *inputs))
+        if self.extras is None:
+            return u, info
+        return u, info, self.extras(x, *inputs)
 
     def step(self, x: torch.Tensor, *inputs: torch.Tensor, box) -> FilterStep:
         """The controller's pure no-grad step: the nominal, then
@@ -87,6 +105,7 @@ class Controller(nn.Module):
         inductor_configs: dict | None = None,
         dynamic_batch: bool = False,
         chunk: int | None = None,
+        live: tuple[str, ...] = (),
     ):
         """Compile the nominal, the shared kinematics pass, the GP mean and the
         filter into one AOTInductor library for the shapes of ``x`` and
@@ -116,11 +135,18 @@ class Controller(nn.Module):
             chunk: with ``dynamic_batch``, the chunk a batch runs in; default
                 from this CPU's L2 cache and the library's largest
                 intermediate per element (:mod:`torchcbf.fastpath.batching`).
+            live: names of the controller's parameters or buffers (as in
+                ``named_buffers()``, e.g. ``"filter.constraint_modules.0.h.center"``)
+                that the library reads at every call instead of baking them
+                in: an obstacle that moves, or one per environment redrawn at
+                reset. Modifying them in place is then expected (no stale
+                refusal); their shape and dtype stay those of the export.
+                Static batch only.
 
         Returns:
             :class:`~torchcbf.fastpath.ExportedController`: ``exported(x,
             *inputs) -> u`` (``info=False``, the lean call of a control loop)
-            or ``(u, FilterInfo)``.
+            or ``(u, FilterInfo)``; with ``extras``, the extras after them.
         """
         from torchcbf.fastpath.exported import export_controller
 
@@ -133,4 +159,5 @@ class Controller(nn.Module):
             inductor_configs=inductor_configs,
             dynamic_batch=dynamic_batch,
             chunk=chunk,
+            live=live,
         )

@@ -6,7 +6,12 @@ import pytest
 import torch
 
 import torchcbf as tc
-from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
+from torchcbf.errors import (
+    ConfigurationError,
+    NonFiniteError,
+    NumericalWarning,
+    ShapeError,
+)
 from torchcbf.fastpath.batching import DYNAMIC_MIN_BATCH
 from torchcbf.fastpath.exported import ExportedController
 from torchcbf.systems import DoubleIntegrator
@@ -291,3 +296,78 @@ def test_dynamic_export_equals_eager_at_every_batch(tmp_path):
         u, info = ex_filter(x, u_nom)
         assert (u - u_ref).abs().max().item() <= 1e-10
         assert torch.equal(info.feasible, info_ref.feasible)
+
+
+# Extras (what else the loop needs at x, from the same library) and live
+# tensors (read at every call instead of baked in).
+
+
+def _wall_filter():
+    """The double integrator kept below a wall ``p <= w`` whose position ``w``
+    is a buffer (live in the tests below)."""
+    wall = torch.nn.Module()
+    wall.register_buffer("w", torch.ones(1, dtype=F64))
+    h = tc.Barrier(lambda x: wall.w - x[..., 0], relative_degree=2)
+    h.wall = wall  # a submodule: its buffer is the filter's
+    cbf = tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))
+    return tc.SafetyFilter([cbf], u_min=-5.0, u_max=5.0, warn_infeasible=False)
+
+
+def _speed_and_gap(x, p_ref, gain):
+    return x[..., 1:], p_ref - x[..., :1]
+
+
+WALL = "filter.constraint_modules.0.h.wall.w"
+
+
+def test_extras_come_back_after_the_command():
+    ctrl = tc.Controller(_track, _filter(), extras=_speed_and_gap)
+    x, p, k = _states()
+    u, info, (speed, gap) = ctrl(x, p, k)
+    assert torch.equal(u, ctrl.filter(x, _track(x, p, k))[0])
+    assert torch.equal(speed, x[:, 1:]) and torch.equal(gap, p - x[:, :1])
+    with pytest.raises(ConfigurationError, match="extras"):
+        tc.Controller(_track, _filter(), extras=3)
+
+
+def test_live_names_are_checked():
+    ctrl = tc.Controller(_track, _wall_filter())
+    x, p, k = _states(4)
+    with pytest.raises(ConfigurationError, match="live.*no parameter or buffer"):
+        ctrl.export(x, p, k, live=("filter.constraint_modules.0.h.nothing",))
+    with pytest.raises(ConfigurationError, match="static batch"):
+        ctrl.export(x, p, k, live=(WALL,), dynamic_batch=True)
+
+
+@pytest.mark.slow
+def test_exported_extras_and_live_tensor_equal_eager(tmp_path):
+    ctrl = tc.Controller(_track, _wall_filter(), extras=_speed_and_gap)
+    x, p, k = _states(6)
+    path = tmp_path / "wall.pt2"
+    for info in (False, True):
+        exported = ctrl.export(x, p, k, info=info, live=(WALL,), package_path=path)
+        for w in (1.0, 0.4, 2.0):  # the wall moves in place: no stale refusal
+            ctrl.filter.constraint_modules[0].h.wall.w.fill_(w)
+            with torch.no_grad():
+                u_ref, info_ref, (s_ref, g_ref) = ctrl(x, p, k)
+            out = exported(x, p, k)
+            u, (speed, gap) = (out[0], out[2]) if info else out
+            assert (u - u_ref).abs().max().item() <= 1e-10
+            assert torch.equal(speed, s_ref) and torch.equal(gap, g_ref)
+            if info:
+                assert torch.equal(out[1].active, info_ref.active)
+        assert bool(info_ref.active.any())  # the wall at 0.4 cuts commands
+    loaded = ExportedController.load(path, ctrl)  # the wall's value is not baked in
+    assert loaded.live == (WALL,)
+    assert (loaded(x, p, k)[0] - u_ref).abs().max().item() <= 1e-10
+    # a NaN live tensor is flagged and redone eagerly: rows repaired, warned
+    ctrl.filter.constraint_modules[0].h.wall.w.fill_(float("nan"))
+    with pytest.warns(NumericalWarning, match="repaired"):
+        u = exported(x, p, k)[0]  # the last export: info=True
+    with torch.no_grad(), pytest.warns(NumericalWarning):
+        u_ref, info_ref, _ = ctrl(x, p, k)
+    assert torch.equal(u, u_ref) and bool(info_ref.rows_repaired.all())
+    # its shape stays the exported one
+    ctrl.filter.constraint_modules[0].h.wall.w = torch.ones(2, dtype=F64)
+    with pytest.raises(ShapeError, match="live `filter"):
+        exported(x, p, k)

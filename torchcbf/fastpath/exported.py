@@ -52,21 +52,47 @@ _RERUN = 1  # flag bit: non-finite input or QP check, or an ε check failed
 _REPORT = 2  # flag bit: some element infeasible, uncertified or with a repaired row
 
 
+class _OwnerStep(nn.Module):
+    """``owner.step`` and the owner's extras (a :class:`~torchcbf.Controller`'s
+    ``extras``; a filter has none) on the given inputs."""
+
+    def __init__(self, owner, box) -> None:
+        super().__init__()
+        self.owner = owner
+        self.box = box
+
+    def forward(self, *args: torch.Tensor):
+        step = self.owner.step(*args, box=self.box)
+        extras = getattr(self.owner, "extras", None)
+        return step, () if extras is None else _as_tuple(extras(*args))
+
+
+def _as_tuple(extras) -> tuple:
+    return tuple(extras) if isinstance(extras, (tuple, list)) else (extras,)
+
+
 class _Step(nn.Module):
     """The step of ``owner`` (:meth:`SafetyFilter.step
     <torchcbf.SafetyFilter.step>`, or :meth:`Controller.step
     <torchcbf.Controller.step>` with its nominal) as flat tensors, its checks
     folded into ``stats`` = ``[flag, infeasible, uncertified, repaired, largest
-    slack]`` (float64; the middle three are counts of elements)."""
+    slack]`` (float64; the middle three are counts of elements). The last
+    ``len(live)`` inputs are the values of the owner's ``live`` tensors
+    (names as in ``named_buffers()``), used in their place."""
 
-    def __init__(self, owner, box, info: bool) -> None:
+    def __init__(self, owner, box, info: bool, live: tuple = ()) -> None:
         super().__init__()
-        self.owner = owner
-        self.box = box
+        self.call = _OwnerStep(owner, box)
         self.info = info
+        self.live = tuple(f"owner.{name}" for name in live)
 
     def forward(self, *args: torch.Tensor):
-        step = self.owner.step(*args, box=self.box)
+        n = len(args) - len(self.live)
+        if self.live:  # the live tensors' values are inputs, not constants
+            values = dict(zip(self.live, args[n:], strict=True))
+            step, extras = torch.func.functional_call(self.call, values, args[:n])
+        else:
+            step, extras = self.call(*args)
         finite = torch.stack([torch.isfinite(a).all() for a in args]).all()
         rerun = ~(finite & torch.isfinite(step.check).all())
         if step.rows.checks.gamma_violated is not None:
@@ -77,8 +103,8 @@ class _Step(nn.Module):
         stats = torch.stack([flag, *counts]).to(step.slack.dtype)
         stats = torch.cat([stats, step.slack.amax().reshape(1)])
         if not self.info:
-            return (step.u, stats)
-        return (step.u, *_flatten(step), stats)
+            return (step.u, *extras, stats)
+        return (step.u, *_flatten(step), *extras, stats)
 
 
 def _flatten(step: FilterStep) -> tuple:
@@ -176,12 +202,14 @@ class _Snapshot:
     tensors on the Panda controller, ~50 µs on the 6x-slow development host;
     ``map`` is no faster than a loop there, the reads themselves cost)."""
 
-    def __init__(self, module: nn.Module) -> None:
+    def __init__(self, module: nn.Module, skip: tuple = ()) -> None:
+        # skip: (store, name) pairs the library reads at every call (live)
+        skipped = {(id(store), name) for store, name in skip}
         self.stores, self.names, self.tensors = [], [], []
         for mod in module.modules():
             for store in (mod._parameters, mod._buffers):
                 for name, t in store.items():
-                    if t is not None:
+                    if t is not None and (id(store), name) not in skipped:
                         self.stores.append(store)
                         self.names.append(name)
                         self.tensors.append(t)
@@ -224,11 +252,12 @@ def _answer(out, stats, filt, info: bool, rerun):
     return out[0], full
 
 
-def fingerprint(filt, owner: nn.Module | None = None) -> str:
+def fingerprint(filt, owner: nn.Module | None = None, live: tuple = ()) -> str:
     """SHA-256 of what an exported step bakes in: ``filt``'s backend and slack
     penalty, and the classes and every parameter and buffer (name, dtype,
     shape, values) of ``owner`` (the exported module: ``filt`` itself, or the
-    controller holding it). Tensors that are neither (e.g. captured by a
+    controller holding it); of the ``live`` ones (read at every call) the
+    name, dtype and shape only. Tensors that are neither (e.g. captured by a
     barrier's closure, or a nominal's plain attributes) are not covered."""
     owner = filt if owner is None else owner
     digest = hashlib.sha256()
@@ -245,6 +274,8 @@ def fingerprint(filt, owner: nn.Module | None = None) -> str:
         shape = tuple(t.shape)
         t = t.detach().cpu().contiguous().reshape(-1)
         digest.update(f"{name}:{t.dtype}:{shape}".encode() + b"\0")
+        if name in live:
+            continue
         digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return digest.hexdigest()
 
@@ -579,6 +610,8 @@ def _aot_package(
         warnings.filterwarnings(
             "ignore", message=".*torch.jit.*deprecated.*", category=DeprecationWarning
         )
+        # dynamo's notice about functional_call swapping in the live tensors
+        warnings.filterwarnings("ignore", message=".*side effects happened.*")
         try:
             program = torch.export.export(
                 step, tuple(args), dynamic_shapes=dynamic_shapes, strict=True
@@ -639,6 +672,48 @@ def _example_batch(args: list, dynamic_batch: bool) -> list:
     return [a.expand(DYNAMIC_MIN_BATCH, *a.shape[1:]).contiguous() for a in args]
 
 
+def _live_stores(module: nn.Module, names: tuple) -> list:
+    """``(store, key)`` of each named parameter or buffer of ``module`` (the
+    dict that holds it, so that a replaced tensor is found too)."""
+    pairs = []
+    for name in names:
+        prefix, _, key = name.rpartition(".")
+        try:
+            mod = module.get_submodule(prefix)
+        except AttributeError:
+            mod = None
+        store = None
+        for candidate in () if mod is None else (mod._buffers, mod._parameters):
+            if candidate.get(key) is not None:
+                store = candidate
+        if store is None:
+            raise ConfigurationError(
+                f"`live` names {name!r}, which is no parameter or buffer of the "
+                f"controller; expected names as in named_buffers() or "
+                f"named_parameters(), e.g. 'filter.constraint_modules.0.h.center'"
+            )
+        pairs.append((store, key))
+    return pairs
+
+
+def _extras_layout(eager_out) -> str:
+    """How a controller's extras come back: ``"none"``, ``"tensor"`` or
+    ``"tuple:K"`` (the library's last ``K`` outputs), from its eager output."""
+    if len(eager_out) < 3:
+        return "none"
+    extras = eager_out[2]
+    if isinstance(extras, torch.Tensor):
+        return "tensor"
+    if isinstance(extras, (tuple, list)) and all(
+        isinstance(e, torch.Tensor) for e in extras
+    ):
+        return f"tuple:{len(extras)}"
+    raise ConfigurationError(
+        f"expected the controller's `extras` to return a tensor or a tuple of "
+        f"tensors, got {type(extras).__name__}"
+    )
+
+
 class ExportedController:
     """A :class:`~torchcbf.Controller` compiled ahead of time as one library:
     the nominal, the shared kinematics pass, the GP mean and the filter, for
@@ -650,7 +725,8 @@ class ExportedController:
     another shape, dtype or device raise, and so does a call after a parameter
     or buffer of the controller changed; a call whose inputs or QP checks are
     not finite, or whose ε check fails, is redone by the controller's eager
-    step, which raises the precise error.
+    step, which raises the precise error. A controller with ``extras``
+    returns them last; tensors exported as ``live`` are read at every call.
 
     Attributes:
         controller: the controller it was exported from.
@@ -660,6 +736,7 @@ class ExportedController:
         chunk: the chunk a dynamic library runs a batch in (``None``: one
             call; default from the cache, see :mod:`torchcbf.fastpath.batching`).
         info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
+        live: the names of the controller's tensors read at every call.
 
     Example:
         >>> import torch
@@ -676,7 +753,15 @@ class ExportedController:
     """
 
     def __init__(
-        self, controller, shapes, runner, package_path=None, info=False, chunk=None
+        self,
+        controller,
+        shapes,
+        runner,
+        package_path=None,
+        info=False,
+        chunk=None,
+        live=(),
+        extras="none",
     ):
         self.controller = controller
         self.shapes = tuple(tuple(s) for s in shapes)
@@ -689,10 +774,22 @@ class ExportedController:
             )
         _check_chunk(chunk)
         self.chunk = chunk
+        self.live = tuple(live)
+        self._live = _live_stores(controller, self.live)
+        self._extras = extras  # "none", "tensor" or "tuple:K" (the library's last K)
+        self._n_extras = 0 if extras == "none" else int(extras.partition(":")[2] or 1)
         self._min_batch = DYNAMIC_MIN_BATCH if self.dynamic else 1
         self._run = runner.loader.run
-        self._snapshot = _Snapshot(controller)
-        self._signature = _signature(self.shapes)
+        self._snapshot = _Snapshot(controller, skip=self._live)
+        live_shapes = [tuple(store[key].shape) for store, key in self._live]
+        self._all_shapes = (*self.shapes, *live_shapes)
+        self._signature = _signature(self._all_shapes)
+        n_inputs = len(self.shapes) - 1
+        self._names = (
+            "x",
+            *(f"inputs[{k}]" for k in range(n_inputs)),
+            *(f"live `{name}`" for name in self.live),
+        )
 
     @classmethod
     def load(cls, package_path, controller) -> ExportedController:
@@ -718,7 +815,10 @@ class ExportedController:
                 f"`package_path` {path!r} holds an exported filter, not a "
                 f"controller; load it with ExportedFilter.load"
             )
-        if meta["torchcbf_fingerprint"] != fingerprint(controller.filter, controller):
+        live = tuple(n for n in meta.get("torchcbf_live", "").split(";") if n)
+        if meta["torchcbf_fingerprint"] != fingerprint(
+            controller.filter, controller, live
+        ):
             raise ConfigurationError(
                 f"`controller` differs from the one exported to {path!r} (its "
                 f"classes, backend, slack penalty, parameters, buffers or torch's "
@@ -727,18 +827,20 @@ class ExportedController:
         shapes = [_parse_shape(text) for text in meta["torchcbf_shapes"].split(";")]
         info = meta["torchcbf_info"] == "1"
         chunk = _chunk_of(meta, None) if shapes[0][0] is None else None
-        return cls(controller, shapes, runner, path, info, chunk)
+        live = tuple(n for n in meta.get("torchcbf_live", "").split(";") if n)
+        extras = meta.get("torchcbf_extras", "none")
+        return cls(controller, shapes, runner, path, info, chunk, live, extras)
 
-    def _checked(self, args) -> list:
-        """``args`` checked (raises, naming the argument), contiguous."""
-        if len(args) != len(self.shapes):
+    def _checked(self, args, n_given: int) -> list:
+        """``args`` (the ``n_given`` the caller passed, then the live
+        tensors' values) checked (raises, naming the argument), contiguous."""
+        if n_given != len(self.shapes):
             raise TypeError(
                 f"this exported controller takes {len(self.shapes)} tensors "
-                f"(x and {len(self.shapes) - 1} inputs), got {len(args)}"
+                f"(x and {len(self.shapes) - 1} inputs), got {n_given}"
             )
         batch = args[0].shape[0] if args[0].dim() else 0
-        for k, (value, shape) in enumerate(zip(args, self.shapes, strict=True)):
-            name = "x" if k == 0 else f"inputs[{k - 1}]"
+        for value, shape, name in zip(args, self._all_shapes, self._names, strict=True):
             check_tensor(value, name)
             _check_shape(value, name, shape, batch, "this exported controller")
             _require_float64_cpu(value, name, "this exported controller")
@@ -750,7 +852,8 @@ class ExportedController:
         return [a if a.is_contiguous() else a.contiguous() for a in args]
 
     def __call__(self, x: torch.Tensor, *inputs: torch.Tensor):
-        """The command (``info=False``) or ``(u, FilterInfo)`` at ``x``.
+        """The command (``info=False``) or ``(u, FilterInfo)`` at ``x``; with
+        the controller's ``extras``, those last.
 
         The lean path of a control loop: inputs of the exported type, shape,
         dtype and device, contiguous, pass one comparison; the stale-parameter
@@ -764,9 +867,10 @@ class ExportedController:
                 since the export.
             NonFiniteError: (from the controller) NaN/inf in an input.
         """
-        args = [x, *inputs]
+        live = [store.get(key) for store, key in self._live]
+        args = [x, *inputs, *(t if t is None else t.detach() for t in live)]
         if not _lean_ok(args, self._signature, self.dynamic):
-            args = self._checked(args)
+            args = self._checked(args, 1 + len(inputs))
         stale = self._snapshot.stale()
         if stale is not None:
             raise ConfigurationError(
@@ -774,12 +878,27 @@ class ExportedController:
                 f"after export(); call export() again"
             )
         out, stats = run_in_chunks(self._run, args, self.chunk, self._min_batch)
-        if not self.info and not stats.tolist()[0]:
+        if not self._n_extras and not self.info and not stats.tolist()[0]:
             return out[0]  # nothing flagged, nothing to report: the command
+        return self._answer(out, stats, args[: len(args) - len(live)])
+
+    def _answer(self, out, stats, given):
+        """:func:`_answer` of the library's outputs, the extras after it (the
+        eager step's, when the call was redone)."""
         ctrl = self.controller
-        return _answer(
-            out, stats, ctrl.filter, self.info, lambda: ctrl.eager_forward(*args)
-        )
+        k = len(out) - self._n_extras
+        extras = list(out[k:])
+
+        def rerun():
+            u, info, *rest = ctrl.eager_forward(*given)
+            extras[:] = _as_tuple(rest[0]) if rest else []
+            return u, info
+
+        answer = _answer(out[:k], stats, ctrl.filter, self.info, rerun)
+        if not self._n_extras:
+            return answer
+        extras = extras[0] if self._extras == "tensor" else tuple(extras)
+        return (*answer, extras) if self.info else (answer, extras)
 
 
 def export_controller(
@@ -792,6 +911,7 @@ def export_controller(
     inductor_configs=None,
     dynamic_batch=False,
     chunk=None,
+    live=(),
 ) -> ExportedController:
     """Export and AOT-compile ``controller``'s no-grad step at the shapes of
     ``x`` and ``inputs``; see :meth:`Controller.export
@@ -814,11 +934,18 @@ def export_controller(
             f"expected `x` of shape (B, n) with a batch dimension, got "
             f"{tuple(args[0].shape)}"
         )
+    live = tuple(live)
+    stores = _live_stores(controller, live)
+    if live and dynamic_batch:
+        raise ConfigurationError(
+            "`live` tensors need a static batch (dynamic_batch=False)"
+        )
     c = filt.constraint_modules[0]
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", InfeasibleQPWarning)  # only an example
-        u, _ = controller.eager_forward(*args)  # checks, validates the method
+        eager = controller.eager_forward(*args)  # checks, validates the method
         applies = c.hot_path_applies(args[0])
+    u, extras = eager[0], _extras_layout(eager)
     if not applies:
         raise ConfigurationError(
             f"the rows of {type(c).__name__} at `x` need a graph or validation; "
@@ -832,16 +959,21 @@ def export_controller(
         )
     _, _, box = filt.bounds(u.dtype, u.shape[-1])
     metadata = {
-        "torchcbf_fingerprint": fingerprint(filt, controller),
+        "torchcbf_fingerprint": fingerprint(filt, controller, live),
         "torchcbf_shapes": ";".join(_shape_text(a.shape, dynamic_batch) for a in args),
         "torchcbf_info": "1" if info else "0",
+        "torchcbf_live": ";".join(live),
+        "torchcbf_extras": extras,
     }
-    step = _Step(controller, box, bool(info))
-    example = _example_batch(args, dynamic_batch)
+    step = _Step(controller, box, bool(info), live)
+    values = [store[key].detach().contiguous() for store, key in stores]
+    example = _example_batch(args, dynamic_batch) + values
     runner, kept = _aot_package(
         step, example, metadata, package_path, inductor_configs, dynamic_batch
     )
     shapes = [(None, *a.shape[1:]) if dynamic_batch else a.shape for a in args]
     if dynamic_batch:
         chunk = _chunk_of(runner.get_metadata(), chunk)
-    return ExportedController(controller, shapes, runner, kept, info, chunk)
+    return ExportedController(
+        controller, shapes, runner, kept, info, chunk, live, extras
+    )
