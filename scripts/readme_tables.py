@@ -517,12 +517,29 @@ def render_perf_rl(path: Path) -> str:
     --only rl``)."""
     d = json.loads(path.read_text())
     r, m = d["rl"], d["machine"]
-    return (
+
+    def rounds(name: str) -> str:
+        values = r.get(f"{name}_rounds")
+        if not values:
+            return ""
+        return " (runs: " + ", ".join(_rate(v) for v in values) + ")"
+
+    exported = r.get("exported_env_steps_per_s")
+    head = (
         f"- The filtered vector environment (`torchcbf benchmark --only rl --out "
-        f"benchmarks/rl.json`; {r['what']}): {_rate(r['filtered_env_steps_per_s'])} "
-        f"env-steps/s at N = {r['n_envs']} with the `SafetyFilterWrapper`, "
-        f"{_rate(r['unfiltered_env_steps_per_s'])} without it; the target "
-        f"{_rate(r['target_env_steps_per_s'])} is "
+        f"benchmarks/rl.json`; {r['what']}), env-steps/s at N = {r['n_envs']}, "
+        f"the median of interleaved runs: "
+    )
+    if exported is not None:
+        head += (
+            f"**{_rate(exported)}** with `SafetyFilterWrapper(export=True)`"
+            f"{rounds('exported')}, "
+        )
+    return head + (
+        f"{_rate(r['filtered_env_steps_per_s'])} with the eager "
+        f"`SafetyFilterWrapper`{rounds('filtered')}, "
+        f"{_rate(r['unfiltered_env_steps_per_s'])} without it{rounds('unfiltered')}; "
+        f"the target {_rate(r['target_env_steps_per_s'])} is "
         f"{'met' if r['met'] else 'not met'}. On {m['cpu']}, {m['cores']} cores, "
         f"torch threads {m['torch_threads']}."
     )

@@ -25,12 +25,12 @@ class Controller(nn.Module):
             :meth:`ComputedTorquePD.torque <torchcbf.sim.ComputedTorquePD.torque>`
             ``(x, q_d, q'_d, q''_d)``.
         filter: the :class:`~torchcbf.SafetyFilter`.
-        extras: optional ``extras(x, *inputs) -> Tensor | tuple[Tensor, ...]``,
-            each with the batch first: what else the loop needs at ``x``
-            (e.g. the disturbance a simulation applies, or a position for a
-            termination test), returned after the command and compiled into
-            the same library by :meth:`export` (a kinematics pass it shares
-            with the nominal and the filter is traced once with them).
+        extras: optional ``extras(x, u_nom, *inputs) -> Tensor | tuple[Tensor,
+            ...]``, each with the batch first: what else the loop needs at
+            ``x``, given the nominal's command ``u_nom`` (e.g. the intervention
+            ``u - u_nom``'s reference, the disturbance a simulation applies, or
+            a position for a termination test), returned after the command
+            and compiled into the same library by :meth:`export`.
 
     A system that keeps its kinematics pass (``SharedPassSystem``, e.g. the
     Panda) makes it once per call: the nominal's pass at ``x`` is the one the
@@ -75,26 +75,37 @@ class Controller(nn.Module):
     def forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """``(u, FilterInfo)``: the filter (compiled, when compiled) applied to
         the nominal at ``x``; with ``extras``, ``(u, FilterInfo, extras)``."""
-        u, info = self.filter(x, self.nominal(x, *inputs))
+        u_nom = self.nominal(x, *inputs)
+        u, info = self.filter(x, u_nom)
         if self.extras is None:
             return u, info
-        return u, info, self.extras(x, *inputs)
+        return u, info, self.extras(x, u_nom, *inputs)
 
     def eager_forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """:meth:`forward` with the filter's eager step (the exported
         controller hands it the calls it flags)."""
-        u, info = self.filter.eager_forward(x, self.nominal(x, *inputs))
+        u_nom = self.nominal(x, *inputs)
+        u, info = self.filter.eager_forward(x, u_nom)
         if self.extras is None:
             return u, info
-        return u, info, self.extras(x, *inputs)
+        return u, info, self.extras(x, u_nom, *inputs)
 
     def step(self, x: torch.Tensor, *inputs: torch.Tensor, box) -> FilterStep:
         """The controller's pure no-grad step: the nominal, then
         :meth:`SafetyFilter.step <torchcbf.SafetyFilter.step>` on the
         kinematics pass the nominal made (what :meth:`export` compiles)."""
+        return self.step_and_extras(x, *inputs, box=box)[0]
+
+    def step_and_extras(self, x: torch.Tensor, *inputs: torch.Tensor, box) -> tuple:
+        """``(FilterStep, extras)``: :meth:`step` and the ``extras`` at the
+        same nominal command, as a tuple of tensors (empty without them)."""
         u_nom = self.nominal(x, *inputs)
         system = self.filter.constraint_modules[0].system
-        return self.filter.step(x, u_nom, box, shared_terms(system, x))
+        step = self.filter.step(x, u_nom, box, shared_terms(system, x))
+        if self.extras is None:
+            return step, ()
+        extras = self.extras(x, u_nom, *inputs)
+        return step, tuple(extras) if isinstance(extras, (tuple, list)) else (extras,)
 
     def export(
         self,
@@ -106,6 +117,7 @@ class Controller(nn.Module):
         dynamic_batch: bool = False,
         chunk: int | None = None,
         live: tuple[str, ...] = (),
+        reuse: bool = False,
     ):
         """Compile the nominal, the shared kinematics pass, the GP mean and the
         filter into one AOTInductor library for the shapes of ``x`` and
@@ -142,6 +154,10 @@ class Controller(nn.Module):
                 reset. Modifying them in place is then expected (no stale
                 refusal); their shape and dtype stay those of the export.
                 Static batch only.
+            reuse: load the package at ``package_path`` instead of compiling
+                when it was exported from this controller (:func:`fingerprint
+                <torchcbf.fastpath.exported.fingerprint>`) with these shapes,
+                ``info`` and ``live``; else export into it as usual.
 
         Returns:
             :class:`~torchcbf.fastpath.ExportedController`: ``exported(x,
@@ -160,4 +176,5 @@ class Controller(nn.Module):
             dynamic_batch=dynamic_batch,
             chunk=chunk,
             live=live,
+            reuse=reuse,
         )

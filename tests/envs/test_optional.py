@@ -95,13 +95,16 @@ def test_benchmark_rl_section_and_its_line():
 
     logged = []
     out = section_rl(
-        BenchmarkSizes(sim_envs=(1, 3), sim_horizon=0.002), None, logged.append
+        BenchmarkSizes(sim_envs=(1, 3), sim_horizon=0.002, exported=False),
+        None,
+        logged.append,
     )
     assert out["n_envs"] == 3 and out["vector_steps_timed"] == 2
     for key in ("filtered_env_steps_per_s", "unfiltered_env_steps_per_s"):
         assert np.isfinite(out[key]) and out[key] > 0
     assert out["met"] == (out["filtered_env_steps_per_s"] >= RL_TARGET_ENV_STEPS_PER_S)
-    assert len(logged) == 2
+    assert "exported_env_steps_per_s" not in out  # no export asked for
+    assert len(out["filtered_rounds"]) == 3 and len(logged) == 6
     machine = dict(
         torchcbf="0", torch="0", mujoco="0", cpu="cpu", cores=2, torch_threads=1
     )

@@ -14,6 +14,7 @@ from torchcbf.envs import (
     PandaObstacleVectorEnv,
     SafetyFilterWrapper,
     VectorSafetyFilterWrapper,
+    sampled_gp,
     scenario_filter,
 )
 from torchcbf.errors import ConfigurationError
@@ -132,3 +133,84 @@ def test_one_filter_per_environment(gp):
     own = scenario_filter(PandaObstacleEnv(gp=gp))
     wrapped = SafetyFilterWrapper(PandaObstacleEnv(gp=gp), filter=own)
     assert wrapped.filter is own
+
+
+def test_substep_controller_is_the_eager_substep(gp):
+    """What SafetyFilterWrapper(export=True) compiles: the controller of the
+    substep gives the eager substep's command, C q' + G, TCP and records."""
+    config = _near_obstacle()
+    envs = SafetyFilterWrapper(PandaObstacleVectorEnv(3, config, gp=gp, frame_skip=1))
+    envs.reset(seed=4)
+    batch = envs.unwrapped.batch
+    controller = batch.substep_controller(envs.filter)
+    a = torch.from_numpy(np.random.default_rng(2).uniform(-1, 1, (3, 7)))
+    t = batch.times()
+    with torch.no_grad():
+        u_ref, bias_ref, tcp_ref, rec_ref = batch._eager_substep(batch.x, t, a)
+        u, info, (u_cmd, bias, tcp) = controller(batch.x, *batch.reference(t), a)
+    # equal to rounding, not bit for bit, where the filter acts
+    assert (u - u_ref).abs().max() <= 1e-12
+    assert torch.equal(bias, bias_ref) and torch.equal(tcp, tcp_ref)
+    intervention = (u - u_cmd).norm(dim=-1).numpy()
+    assert np.abs(intervention - rec_ref["intervention"]).max() <= 1e-12
+    assert rec_ref["intervention"].max() > 1.0  # the filter acts here
+
+
+def test_export_arguments_are_checked(gp):
+    with pytest.raises(ConfigurationError, match="export"):
+        SafetyFilterWrapper(PandaObstacleEnv(gp=gp), export="yes")
+    with pytest.raises(ConfigurationError, match="package_path"):
+        SafetyFilterWrapper(PandaObstacleEnv(gp=gp), package_path="step.pt2")
+
+
+@pytest.mark.slow
+def test_exported_wrapper_equals_safety_filter_across_resets(gp, tmp_path, monkeypatch):
+    config = _near_obstacle()
+    path = tmp_path / "substep.pt2"
+    envs = SafetyFilterWrapper(
+        PandaObstacleVectorEnv(3, config, gp=gp, frame_skip=1),
+        export=True,
+        package_path=path,
+    )
+    rng = np.random.default_rng(5)
+    centres, interventions = [], []
+    for seed in (0, 1):  # a reset redraws the obstacles: the library follows
+        envs.reset(seed=seed)
+        centres.append(envs.unwrapped.batch.center.clone())
+        for _ in range(3):
+            a = rng.uniform(-1, 1, (3, 7)).astype(np.float32)
+            batch = envs.unwrapped.batch
+            u_ref, u_cmd, info_ref = _reference_command(gp, config, envs, batch.x, a)
+            _, _, _, _, info = envs.step(a)
+            assert (batch.last_command - u_ref).abs().max() <= 1e-10
+            assert (
+                np.abs(
+                    info["intervention"] - (u_ref - u_cmd).norm(dim=-1).numpy()
+                ).max()
+                <= 1e-9
+            )
+            assert np.abs(info["h"] - info_ref.diag[0].h.numpy()).max() <= 1e-10
+            assert info["feasible"].tolist() == info_ref.feasible.tolist()
+            interventions.append(info["intervention"].max())
+    assert not torch.equal(centres[0], centres[1])
+    assert max(interventions) > 1.0  # the filter did change commands
+    # the kept package is loaded for the same filter and batch, not compiled
+    import torchcbf.fastpath.exported as exported
+
+    def no_compiling(*args, **kwargs):
+        raise AssertionError("compiled again instead of loading the package")
+
+    monkeypatch.setattr(exported, "_aot_package", no_compiling)
+    again = SafetyFilterWrapper(
+        PandaObstacleVectorEnv(3, config, gp=gp, frame_skip=1),
+        export=True,
+        package_path=path,
+    )
+    again.reset(seed=0)
+    again.step(np.zeros((3, 7), np.float32))
+    with pytest.raises(AssertionError, match="compiled again"):  # another GP
+        SafetyFilterWrapper(
+            PandaObstacleVectorEnv(3, config, gp=sampled_gp(n_points=60, seed=4)),
+            export=True,
+            package_path=path,
+        )

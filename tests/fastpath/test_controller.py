@@ -313,7 +313,7 @@ def _wall_filter():
     return tc.SafetyFilter([cbf], u_min=-5.0, u_max=5.0, warn_infeasible=False)
 
 
-def _speed_and_gap(x, p_ref, gain):
+def _speed_and_gap(x, u_nom, p_ref, gain):
     return x[..., 1:], p_ref - x[..., :1]
 
 
@@ -326,6 +326,12 @@ def test_extras_come_back_after_the_command():
     u, info, (speed, gap) = ctrl(x, p, k)
     assert torch.equal(u, ctrl.filter(x, _track(x, p, k))[0])
     assert torch.equal(speed, x[:, 1:]) and torch.equal(gap, p - x[:, :1])
+    seen = []
+    ctrl = tc.Controller(
+        _track, _filter(), extras=lambda x, u_nom, p, k: seen.append(u_nom)
+    )
+    ctrl(x, p, k)
+    assert torch.equal(seen[0], _track(x, p, k))  # extras get the nominal's command
     with pytest.raises(ConfigurationError, match="extras"):
         tc.Controller(_track, _filter(), extras=3)
 

@@ -19,11 +19,14 @@ import mujoco
 import numpy as np
 import torch
 from mujoco import rollout as mj_rollout
+from torch import nn
 
+from torchcbf.controller import Controller
 from torchcbf.errors import ConfigurationError, NonFiniteError
 from torchcbf.experiments.config import FrankaScenario
 from torchcbf.experiments.franka import reference
 from torchcbf.experiments.randomisation import GPModel, Randomisation
+from torchcbf.fastpath.compiled import compile_fn
 from torchcbf.robots import Panda
 from torchcbf.sim import ComputedTorquePD
 
@@ -35,9 +38,11 @@ _CLOCK = 1.0  # held; a MuJoCo reset (bad state) sets it to 0
 _MAXVAL = 1e10
 
 
-class SharedMean:
+class SharedMean(nn.Module):
     """``mean(x)`` of a GP, computed once per state tensor: the nominal and
-    the filter's rows on the same ``x`` share one GP pass.
+    the filter's rows on the same ``x`` share one GP pass. A GP that is an
+    ``nn.Module`` is a submodule (its tensors are the filter's: an exported
+    step's fingerprint and stale check cover them).
 
     Example:
         >>> import torch
@@ -54,12 +59,15 @@ class SharedMean:
     """
 
     def __init__(self, gp) -> None:
+        super().__init__()
         self.gp = gp
         self._last: tuple | None = None
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         # the same memory, layout and version: the same states (a view of the
         # state tensor, as the filter's rows take, included)
+        if torch.compiler.is_compiling():  # a traced graph keeps no cache
+            return self.gp.mean(x)
         key = (x.data_ptr(), tuple(x.shape), x.stride(), x.dtype, x._version)
         last = self._last
         if last is not None and last[0] == key:
@@ -69,7 +77,8 @@ class SharedMean:
             self._last = (key, x, mu)  # holding x keeps its memory unreused
         return mu
 
-    __call__ = mean
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mean(x)
 
 
 @dataclass
@@ -139,6 +148,12 @@ class PandaBatch:
         self.radius = float(c.obstacle_radius)
         self.center = torch.tensor(self._c0).expand(self.n, 3).clone()
         self.command_filter = None  # (x, u_cmd, u_nom) -> (u, records)
+        # (x, t, a) -> (u, C q' + G, TCP, records): the whole substep compiled
+        # (SafetyFilterWrapper(export=True)); replaces the eager one
+        self.compiled_substep = None
+        self._end: tuple | None = None  # (x, q_d, q'_d, TCP) after a step
+        self._end_terms_fn = self._end_terms  # compiled with the substep
+        self._last_reference: tuple | None = None  # (t, (q_d, q'_d, q''_d))
         self._init_mujoco(threads)
 
     def _init_mujoco(self, threads: int | None) -> None:
@@ -190,10 +205,14 @@ class PandaBatch:
 
     def observation(self, rows=slice(None)) -> np.ndarray:
         """`(n, 35)` float32 observations of ``rows``."""
-        x = self.x[rows]
-        t = self.times()[rows]
-        q_d, qd_d, _ = self.reference(t)
-        tcp = self.panda.ee_position(x[:, :7])
+        end = self._end
+        everything = isinstance(rows, slice) and rows == slice(None)
+        if end is not None and end[0] is self.x and everything:
+            x, q_d, qd_d, tcp = end  # what the step just computed at these states
+        else:
+            x = self.x[rows]
+            q_d, qd_d, _ = self.reference(self.times()[rows])
+            tcp = self.panda.ee_position(x[:, :7])
         phase = (torch.as_tensor(self.steps[rows]) / self.max_steps).to(x)
         obs = torch.cat([x, q_d, qd_d, self.center[rows], tcp, phase.unsqueeze(-1)], -1)
         return obs.to(torch.float32).numpy()
@@ -246,37 +265,79 @@ class PandaBatch:
         )
 
     def _barrier_and_error(self) -> tuple[np.ndarray, np.ndarray]:
-        """``h`` and ``‖q − q_d‖`` at the current states (the pass made here
-        is the one the next step's nominal and filter reuse)."""
-        x = self.x
-        terms = self.panda.second_order_terms(x)
-        d = terms.ee.p - self.center
+        """``h`` and ``‖q − q_d‖`` at the current states (kept, with the
+        reference and the TCP, for the observation and the next substep)."""
+        x, t = self.x, self.times()
+        tcp, reference = self._end_terms_fn(x, t)
+        self._last_reference = (t, reference)
+        d = tcp - self.center
         h = ((d * d).sum(-1) - self.radius**2).numpy()
-        t = torch.from_numpy(self.steps * (self.frame_skip * self.dt))
-        q_d, _, _ = self.reference(t)
+        q_d, qd_d, _ = reference
         err = (x[:, :7] - q_d).norm(dim=-1).numpy()
+        self._end = (x, q_d, qd_d, tcp)
         return h, err
+
+    def _end_terms(self, x: torch.Tensor, t: torch.Tensor) -> tuple:
+        """The TCP at ``x`` and the reference ``(q_d, q'_d, q''_d)`` at ``t``."""
+        return self.panda.ee_position(x[:, :7]), self.reference(t)
+
+    def reference_at(self, t: torch.Tensor) -> tuple:
+        """The reference at the `(N,)` times ``t``; the end of the last period's
+        when ``t`` equals its times (one evaluation per period at
+        ``frame_skip = 1``)."""
+        last = self._last_reference
+        if last is not None and torch.equal(last[0], t):
+            return last[1]
+        return self.reference(t)
+
+    def use_compiled_substep(self, substep) -> None:
+        """Step with ``substep`` ``(x, t, a) -> (u, C q' + G, TCP, records)``
+        (one compiled library) and ``torch.compile`` the period's end terms
+        (TCP and reference) with it: the eager ops around the library then
+        cost little beside it."""
+        self.compiled_substep = substep
+        self._end_terms_fn = compile_fn(self._end_terms, {"dynamic": False})
 
     def _substep(self, a: torch.Tensor, records: list) -> np.ndarray:
         """One MuJoCo step of every environment; `(N,)` ``h(x) < 0`` at its
         start state."""
         x = self.x
-        terms = self.panda.second_order_terms(x)
-        d = terms.ee.p - self.center
-        hit = ((d * d).sum(-1) < self.radius**2).numpy()
         sub = self.steps * self.frame_skip + len(records)
         t = torch.from_numpy(sub * self.dt)
+        substep = self.compiled_substep or self._eager_substep
+        u, bias, tcp, rec = substep(x, t, a)
+        d = tcp - self.center
+        hit = ((d * d).sum(-1) < self.radius**2).numpy()
+        records.append(rec)
+        self.last_command = u
+        self._mj_step(u.numpy(), bias.numpy())
+        return hit
+
+    def _eager_substep(self, x: torch.Tensor, t: torch.Tensor, a: torch.Tensor):
+        """``(u, C q' + G, TCP, records)`` at ``x``: one kinematics pass, the
+        nominal, the command and the command filter (if any)."""
+        terms = self.panda.second_order_terms(x)
         u_nom = self.nominal(t, x)
         u_cmd = self.command(a, u_nom)
-        u = u_cmd
-        if self.command_filter is not None:
-            u, rec = self.command_filter(x, u_cmd, u_nom)
-            records.append(rec)
-        else:
-            records.append({})
-        self.last_command = u
-        self._mj_step(u.numpy(), terms.bias.numpy())
-        return hit
+        if self.command_filter is None:
+            return u_cmd, terms.bias, terms.ee.p, {}
+        u, rec = self.command_filter(x, u_cmd, u_nom)
+        return u, terms.bias, terms.ee.p, rec
+
+    # ------------------------------------------------- the substep, compiled
+    def substep_controller(self, filt) -> Controller:
+        """The substep as one :class:`~torchcbf.Controller` of ``(x, q_d, q'_d,
+        q''_d, a)``: ``u = filt(x, u_cmd)`` with the command ``u_cmd`` the held
+        action ``a`` asks for, and as extras ``(u_cmd, C q' + G, TCP)`` at ``x``
+        (what :meth:`_substep` needs besides ``u``)."""
+        return Controller(self._command_at, filt, extras=self._substep_extras)
+
+    def _command_at(self, x, q_d, qd_d, qdd_d, a) -> torch.Tensor:
+        return self.command(a, self.nominal.torque(x, q_d, qd_d, qdd_d))
+
+    def _substep_extras(self, x, u_cmd, *inputs) -> tuple:
+        terms = self.panda.second_order_terms(x, validate=False)
+        return u_cmd, terms.bias, terms.ee.p
 
     def _mj_step(self, u: np.ndarray, bias: np.ndarray) -> None:
         if not np.isfinite(u).all():  # never handed to MuJoCo
@@ -284,7 +345,9 @@ class PandaBatch:
         c = self._control
         c[:, 0, :7] = u
         np.multiply(bias, -self.scale, out=c[:, 0, 7:])
-        c[~self.alive] = 0.0
+        every = self.alive.all()
+        if not every:
+            c[~self.alive] = 0.0
         self._pool.rollout(
             self._models,
             self._datas,
@@ -299,10 +362,15 @@ class PandaBatch:
         out = self._out[:, 0]
         x_next = out[:, 1:15]
         bad = (out[:, 0] < 0.5 * _CLOCK) | ~(np.abs(x_next) <= _MAXVAL).all(axis=1)
-        ok = self.alive & ~bad
-        self.warm[ok] = (x_next[ok, 7:] - self.S[ok, 8:15]) / self.dt
         out[:, 0] = _CLOCK
-        self.S[ok] = out[ok]
+        if every and not bad.any():  # the common case: no row to pick
+            np.subtract(x_next[:, 7:], self.S[:, 8:15], out=self.warm)
+            self.warm /= self.dt
+            self.S[:] = out
+        else:
+            ok = self.alive & ~bad
+            self.warm[ok] = (x_next[ok, 7:] - self.S[ok, 8:15]) / self.dt
+            self.S[ok] = out[ok]
         self.alive &= ~bad  # a diverged environment is frozen at its state
         self.x = torch.from_numpy(self.S[:, 1:15].copy())
 
@@ -311,6 +379,8 @@ def _merge(records: list[dict]) -> dict:
     """The command filter's records over a control period: the worst step."""
     if not records or not records[0]:
         return {}
+    if len(records) == 1:
+        return records[0]
     out = {}
     for key in records[0]:
         vals = np.stack([r[key] for r in records])

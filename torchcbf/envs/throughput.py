@@ -15,6 +15,8 @@ def measure_vector_throughput(
     *,
     frame_skip: int = 1,
     filtered: bool = True,
+    export: bool = False,
+    package_path=None,
     gp=None,
     warmup: int = 3,
     seed: int = 0,
@@ -26,7 +28,9 @@ def measure_vector_throughput(
     of 1 ms, each with one nominal and (``filtered``) one
     :class:`~torchcbf.envs.SafetyFilterWrapper` filter call (default
     ``frame_skip=1``: one physics step and one filter call per env-step;
-    physics steps/s are env-steps/s times ``frame_skip``). ``warmup`` steps
+    physics steps/s are env-steps/s times ``frame_skip``). ``export``: the
+    wrapper's substep compiled as one library (``SafetyFilterWrapper(export=
+    True, package_path=...)``; the export is not timed). ``warmup`` steps
     are run first and not timed. ``gp``: default :func:`~torchcbf.envs.sampled_gp`
     (no simulation needed; the cost per step does not depend on which GP of
     ``M`` points it is).
@@ -46,7 +50,7 @@ def measure_vector_throughput(
     gp = sampled_gp(n_points=400) if gp is None else gp
     envs = PandaObstacleVectorEnv(n_envs, gp=gp, frame_skip=frame_skip)
     if filtered:
-        envs = SafetyFilterWrapper(envs)
+        envs = SafetyFilterWrapper(envs, export=export, package_path=package_path)
     envs.reset(seed=seed)
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, (warmup + steps, n_envs, 7)).astype(np.float32)

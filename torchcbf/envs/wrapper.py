@@ -47,31 +47,42 @@ def scenario_filter(env) -> SafetyFilter:
     return filt
 
 
+def _records(u, u_cmd, info, nonfinite: np.ndarray) -> dict:
+    """What the wrappers report of one filtered MuJoCo step (`(N,)` arrays)."""
+    return {
+        "intervention": (u - u_cmd).norm(dim=-1).numpy(),
+        "feasible": info.feasible.numpy().copy(),
+        "slack": info.slack.detach().to(torch.float64).numpy().copy(),
+        "h": info.diag[0].h.detach().to(torch.float64).numpy().copy(),
+        "certified": info.certified.numpy().copy(),
+        "action_nonfinite": nonfinite.copy(),
+    }
+
+
 class _CommandFilter:
     """The command filter the wrappers install in the environment's batch:
-    called at every MuJoCo step with ``(x, u_cmd, u_nom)``."""
+    called at every MuJoCo step with ``(x, u_cmd, u_nom)``; with ``export``
+    the whole substep runs as one library instead (:class:`_CompiledSubstep`)."""
 
-    def __init__(self, env, filt: SafetyFilter | None) -> None:
+    def __init__(self, env, filt: SafetyFilter | None, export, package_path) -> None:
         batch = env.unwrapped.batch
         if batch.command_filter is not None:
             raise ConfigurationError("this environment already has a safety filter")
+        if not isinstance(export, bool):
+            raise ConfigurationError(f"expected `export` a bool, got {export!r}")
+        if package_path is not None and not export:
+            raise ConfigurationError("`package_path` needs export=True")
         self.filter = scenario_filter(env) if filt is None else filt
         self.nonfinite = np.zeros(batch.n, dtype=bool)
-        batch.command_filter = self
         self.batch = batch
+        if export:
+            batch.use_compiled_substep(_CompiledSubstep(self, package_path))
+        batch.command_filter = self
 
     def __call__(self, x: torch.Tensor, u_cmd: torch.Tensor, u_nom: torch.Tensor):
         u, info = self.filter(x, u_cmd)
         u = u.detach()
-        rec = {
-            "intervention": (u - u_cmd).norm(dim=-1).numpy(),
-            "feasible": info.feasible.numpy().copy(),
-            "slack": info.slack.detach().to(torch.float64).numpy().copy(),
-            "h": info.diag[0].h.detach().to(torch.float64).numpy().copy(),
-            "certified": info.certified.numpy().copy(),
-            "action_nonfinite": self.nonfinite.copy(),
-        }
-        return u, rec
+        return u, _records(u, u_cmd, info, self.nonfinite)
 
     def sanitise(self, action) -> np.ndarray:
         """``action`` with each NaN/inf row replaced by 0 (the nominal in the
@@ -81,6 +92,37 @@ class _CommandFilter:
         a[bad] = 0.0
         self.nonfinite = bad
         return a
+
+
+class _CompiledSubstep:
+    """The batch's substep (nominal, command, filter, ``C q' + G`` and the TCP
+    from one kinematics pass) as one AOTInductor library for the batch's ``N``
+    (:meth:`Controller.export <torchcbf.Controller.export>` with ``info``).
+    The filter's buffers that hold the environments' obstacle centres are
+    exported ``live``: the centres drawn at each reset are the ones used."""
+
+    def __init__(self, command_filter: _CommandFilter, package_path) -> None:
+        batch = command_filter.batch
+        self.command_filter = command_filter
+        self.reference = batch.reference_at
+        controller = batch.substep_controller(command_filter.filter)
+        live = tuple(
+            name for name, t in controller.named_buffers() if t is batch.center
+        )
+        zero_action = torch.zeros(batch.n, 7, dtype=torch.float64)
+        self.exported = controller.export(
+            batch.x,
+            *self.reference(batch.times()),
+            zero_action,
+            info=True,
+            live=live,
+            package_path=package_path,
+            reuse=package_path is not None,
+        )
+
+    def __call__(self, x: torch.Tensor, t: torch.Tensor, a: torch.Tensor):
+        u, info, (u_cmd, bias, tcp) = self.exported(x, *self.reference(t), a)
+        return u, bias, tcp, _records(u, u_cmd, info, self.command_filter.nonfinite)
 
 
 class SafetyFilterWrapper(gym.Wrapper):
@@ -106,6 +148,14 @@ class SafetyFilterWrapper(gym.Wrapper):
             bounded ε, the environment's GP and η̄). A filter of your own with
             a fixed obstacle does not follow the randomised centres: build it
             with ``center=env.unwrapped.batch.center``, or pass ``randomise=False``.
+        export: compile the whole MuJoCo substep (the nominal, the command,
+            this filter, the disturbance's ``C q' + G`` and the TCP, from one
+            kinematics pass) into one AOTInductor library for this
+            environment's batch (:meth:`Controller.export
+            <torchcbf.Controller.export>`): minutes once, then several times
+            faster per step; the answers equal the eager filter's to 1e-10.
+        package_path: with ``export``, where to keep the library; a package
+            there of this very filter and batch is loaded instead of compiled.
 
     Example:
         >>> import numpy as np
@@ -117,14 +167,25 @@ class SafetyFilterWrapper(gym.Wrapper):
         (True, True, True)
     """
 
-    def __new__(cls, env, filter: SafetyFilter | None = None):
+    def __new__(
+        cls, env, filter: SafetyFilter | None = None, *, export=False, package_path=None
+    ):
         if isinstance(env, gym.vector.VectorEnv):
-            return VectorSafetyFilterWrapper(env, filter)
+            return VectorSafetyFilterWrapper(
+                env, filter, export=export, package_path=package_path
+            )
         return super().__new__(cls)
 
-    def __init__(self, env, filter: SafetyFilter | None = None) -> None:
+    def __init__(
+        self,
+        env,
+        filter: SafetyFilter | None = None,
+        *,
+        export=False,
+        package_path=None,
+    ) -> None:
         super().__init__(env)
-        self.command_filter = _CommandFilter(env, filter)
+        self.command_filter = _CommandFilter(env, filter, export, package_path)
 
     @property
     def filter(self) -> SafetyFilter:
@@ -154,9 +215,16 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         ([True, True, True], (3,))
     """
 
-    def __init__(self, env, filter: SafetyFilter | None = None) -> None:
+    def __init__(
+        self,
+        env,
+        filter: SafetyFilter | None = None,
+        *,
+        export=False,
+        package_path=None,
+    ) -> None:
         super().__init__(env)
-        self.command_filter = _CommandFilter(env, filter)
+        self.command_filter = _CommandFilter(env, filter, export, package_path)
 
     @property
     def filter(self) -> SafetyFilter:

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from torchcbf import __version__ as torchcbf_version
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
 from torchcbf.fastpath.batching import (
@@ -32,6 +33,7 @@ from torchcbf.fastpath.batching import (
     run_in_chunks,
 )
 from torchcbf.fastpath.compiled import tracing_autograd
+from torchcbf.fastpath.trace_memo import close_trace, open_trace
 from torchcbf.info import FilterStep, step_info
 from torchcbf.rows import (
     ConstraintRows,
@@ -53,18 +55,24 @@ _REPORT = 2  # flag bit: some element infeasible, uncertified or with a repaired
 
 
 class _OwnerStep(nn.Module):
-    """``owner.step`` and the owner's extras (a :class:`~torchcbf.Controller`'s
-    ``extras``; a filter has none) on the given inputs."""
+    """``owner.step`` on the given inputs and the owner's extras (those of
+    :meth:`Controller.step_and_extras <torchcbf.Controller.step_and_extras>`;
+    a filter has none)."""
 
     def __init__(self, owner, box) -> None:
         super().__init__()
         self.owner = owner
         self.box = box
+        self.with_extras = hasattr(type(owner), "step_and_extras")  # a controller
 
     def forward(self, *args: torch.Tensor):
-        step = self.owner.step(*args, box=self.box)
-        extras = getattr(self.owner, "extras", None)
-        return step, () if extras is None else _as_tuple(extras(*args))
+        open_trace()  # one kinematics pass and GP mean per x in the graph
+        try:
+            if not self.with_extras:
+                return self.owner.step(*args, box=self.box), ()
+            return self.owner.step_and_extras(*args, box=self.box)
+        finally:
+            close_trace()
 
 
 def _as_tuple(extras) -> tuple:
@@ -253,16 +261,18 @@ def _answer(out, stats, filt, info: bool, rerun):
 
 
 def fingerprint(filt, owner: nn.Module | None = None, live: tuple = ()) -> str:
-    """SHA-256 of what an exported step bakes in: ``filt``'s backend and slack
-    penalty, and the classes and every parameter and buffer (name, dtype,
-    shape, values) of ``owner`` (the exported module: ``filt`` itself, or the
-    controller holding it); of the ``live`` ones (read at every call) the
-    name, dtype and shape only. Tensors that are neither (e.g. captured by a
-    barrier's closure, or a nominal's plain attributes) are not covered."""
+    """SHA-256 of what an exported step bakes in: torch's and torchcbf's
+    versions, ``filt``'s backend and slack penalty, and the classes and every
+    parameter and buffer (name, dtype, shape, values) of ``owner`` (the
+    exported module: ``filt`` itself, or the controller holding it); of the
+    ``live`` ones (read at every call) the name, dtype and shape only.
+    Tensors that are neither (e.g. captured by a barrier's closure, or a
+    nominal's plain attributes) are not covered."""
     owner = filt if owner is None else owner
     digest = hashlib.sha256()
     parts = [
         torch.__version__,
+        torchcbf_version,
         filt.backend,
         repr(float(filt.slack_penalty)),
         *(type(m).__qualname__ for m in owner.modules()),
@@ -901,6 +911,21 @@ class ExportedController:
         return (*answer, extras) if self.info else (answer, extras)
 
 
+def _reusable(controller, args, package_path, info, live):
+    """The controller kept at ``package_path`` if it was exported from
+    ``controller`` for the shapes of ``args`` (static batch), ``info`` and
+    ``live``; else ``None``."""
+    if not Path(package_path).is_file():
+        return None
+    try:
+        kept = ExportedController.load(package_path, controller)
+    except (ConfigurationError, RuntimeError):  # another controller, a bad file
+        return None
+    shapes = tuple(tuple(a.shape) for a in args)
+    same = (kept.shapes, kept.info, kept.live) == (shapes, bool(info), tuple(live))
+    return kept if same else None
+
+
 def export_controller(
     controller,
     x,
@@ -912,10 +937,17 @@ def export_controller(
     dynamic_batch=False,
     chunk=None,
     live=(),
+    reuse=False,
 ) -> ExportedController:
     """Export and AOT-compile ``controller``'s no-grad step at the shapes of
     ``x`` and ``inputs``; see :meth:`Controller.export
     <torchcbf.Controller.export>`."""
+    if reuse:
+        if package_path is None:
+            raise ConfigurationError("`reuse=True` needs a `package_path`")
+        kept = _reusable(controller, (x, *inputs), package_path, info, live)
+        if kept is not None:
+            return kept
     filt = controller.filter
     if not filt.step_compilable():
         raise ConfigurationError(

@@ -29,6 +29,7 @@ from torchcbf._validation import (
     check_tensor,
 )
 from torchcbf.errors import ConfigurationError, NumericalWarning, ShapeError
+from torchcbf.fastpath.trace_memo import once
 
 __all__ = ["DisturbanceGP", "estimate_rkhs_bound"]
 
@@ -465,10 +466,18 @@ class DisturbanceGP(nn.Module):
         Raises:
             ShapeError: ``x`` is not `... x d`.
         """
+        if torch.compiler.is_compiling():  # traced once per x (trace_memo)
+            return once(self, x, lambda: self._traced_mean(x))
         xf, batch = self._flat(x)
-        mu = None if torch.compiler.is_compiling() else self._factorised_mean(xf)
+        mu = self._factorised_mean(xf)
         if mu is None:
             mu = self._kernel_vector(xf) @ self._alpha
+        return mu.reshape(*batch, self.output_dim).to(x.dtype)
+
+    def _traced_mean(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`mean` by the direct formula (what a compiled graph takes)."""
+        xf, batch = self._flat(x)
+        mu = self._kernel_vector(xf) @ self._alpha
         return mu.reshape(*batch, self.output_dim).to(x.dtype)
 
     # Largest exponent the factorised mean may meet: e^{±300} is far from the

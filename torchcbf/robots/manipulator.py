@@ -35,6 +35,7 @@ from torchcbf.dynamics.rigid_body import (
 )
 from torchcbf.errors import ConfigurationError, ModelError, ShapeError
 from torchcbf.fastpath.compiled import compile_fn
+from torchcbf.fastpath.trace_memo import once
 from torchcbf.systems.control_affine import ControlAffineSystem
 
 if TYPE_CHECKING:
@@ -649,6 +650,8 @@ class Manipulator(ControlAffineSystem):
             # x is finite here: a non-finite M⁻¹ means M is not positive definite
             if check and not bool(torch.isfinite(out.B).all()):
                 self._cholesky(out.mass_matrix, True)  # raises, naming the count
+        elif compiling:  # traced once per x in an exported step (trace_memo)
+            out = once(self, x, lambda: self._second_order_pass(x, check))
         else:
             out = self._second_order_pass(x, check)
         if not compiling:

@@ -197,10 +197,12 @@ def _rl(results: dict) -> list[str]:
     r = results["rl"]
     if "skipped" in r:
         return ["", f"3c. Gymnasium vector env: skipped ({r['skipped']})"]
+    exported = r.get("exported_env_steps_per_s")
+    with_export = "" if exported is None else f"{_rate(exported)} exported, "
     return [
         "",
         f"3c. Gymnasium vector env, N = {r['n_envs']}, random actions: "
-        f"{_rate(r['filtered_env_steps_per_s'])} env-steps with the "
+        f"{with_export}{_rate(r['filtered_env_steps_per_s'])} env-steps with the "
         f"SafetyFilterWrapper, {_rate(r['unfiltered_env_steps_per_s'])} without "
         f"(target {_rate(r['target_env_steps_per_s'])}: "
         f"{'met' if r['met'] else 'not met'})",
