@@ -101,9 +101,10 @@ def test_compiled_filter_equals_eager(
     eager, comp = make(), make()
     assert comp.compile(dynamic=False) is comp
     assert comp._compiled_step is not None
+    # record each run of the compiled graph: was a shared pass handed in?
     calls = []
-    step = comp._compiled_step
-    comp._compiled_step = lambda *a: (calls.append(a[-1] is not None), step(*a))[1]
+    compiled, graph = comp._compiled_step, comp._compiled_step._step
+    compiled._step = lambda *a: (calls.append(a[-1] is not None), graph(*a))[1]
     for f in (eager, comp):
         f(x[:1], u_nom[:1])  # validated first calls (eager)
     assert not calls
