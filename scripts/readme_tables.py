@@ -748,9 +748,17 @@ def render_perf_cell(path: Path) -> str:
             f"; at one thread {_rate(v['states_per_s'])} states/s"
             for v in ex.get("batched_1_thread", {}).values()
         )
+        loops = c.get("closed_loop_exported", {})
+        loop_cell = (
+            "; ".join(
+                f"N = {k}: {_rate(v['env_steps_per_s'])} env-steps/s (the controller)"
+                for k, v in loops.items()
+            )
+            or "—"
+        )
         rows.append(
             f"| exported (command only; B = 1 on one thread) | {_ms(b1['median_ms'])} ms "
-            f"({_ms(b1['p99_ms'])}) | {cells} | — |"
+            f"({_ms(b1['p99_ms'])}) | {cells} | {loop_cell} |"
         )
     lines = [
         "\n".join(rows),

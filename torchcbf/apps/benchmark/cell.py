@@ -163,4 +163,29 @@ def section_cell(sizes: BenchmarkSizes, ctx, gen, log) -> dict:
                 robot, lambda t, x: filt(x, nominal(t, x))[0], N, sizes.sim_horizon
             )
         }
+        if sizes.exported:
+            log(f"cell: closed loop, N = {N}, exported controller (minutes)")
+            section["closed_loop_exported"] = {
+                str(N): _exported_loop_rate(robot, nominal, filt, N, sizes)
+            }
     return section
+
+
+def _exported_loop_rate(robot, nominal, filt, N: int, sizes: BenchmarkSizes) -> dict:
+    """The closed loop with ``tc.Controller(nominal.torque, filt)`` exported
+    for ``N`` (the command alone): the reference is evaluated at each step and
+    handed to the library with the state."""
+    reference = nominal.reference
+    controller = tc.Controller(nominal.torque, filt)
+    x0, _ = _draw(robot, N, torch.Generator().manual_seed(0))
+    t0 = torch.zeros(N, dtype=F64)
+    t_start = time.perf_counter()
+    exported = controller.export(x0, *reference(t0), info=False)
+    export_s = time.perf_counter() - t_start
+    times = torch.empty(N, dtype=F64)
+
+    def command(t, x):
+        times.fill_(t)
+        return exported(x.contiguous(), *reference(times))
+
+    return {**_loop_rate(robot, command, N, sizes.sim_horizon), "export_s": export_s}

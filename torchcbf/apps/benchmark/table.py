@@ -235,6 +235,11 @@ def _cell(results: dict) -> list[str]:
             lines.append(f"   exported   B = {B}, 1 thread: {_rate(r['states_per_s'])}")
     for N, r in c["closed_loop"].items():
         lines.append(f"   closed loop N = {N}: {_rate(r['env_steps_per_s'])} env-steps")
+    for N, r in c.get("closed_loop_exported", {}).items():
+        lines.append(
+            f"   closed loop N = {N}, exported controller: "
+            f"{_rate(r['env_steps_per_s'])} env-steps"
+        )
     return lines
 
 
