@@ -125,7 +125,28 @@ class _CompiledSubstep:
         return u, bias, tcp, _records(u, u_cmd, info, self.command_filter.nonfinite)
 
 
-class SafetyFilterWrapper(gym.Wrapper):
+class _Filtering:
+    """What both wrappers share: a :class:`_CommandFilter` installed in the
+    environment's batch (then the Gymnasium wrapper's own ``__init__``)."""
+
+    def __init__(
+        self,
+        env,
+        filter: SafetyFilter | None = None,
+        *,
+        export=False,
+        package_path=None,
+    ) -> None:
+        super().__init__(env)
+        self.command_filter = _CommandFilter(env, filter, export, package_path)
+
+    @property
+    def filter(self) -> SafetyFilter:
+        """The filter in use."""
+        return self.command_filter.filter
+
+
+class SafetyFilterWrapper(_Filtering, gym.Wrapper):
     """Replace the policy's command by the safety filter's.
 
     At every MuJoCo step of the control period the filter gets the state and
@@ -176,27 +197,11 @@ class SafetyFilterWrapper(gym.Wrapper):
             )
         return super().__new__(cls)
 
-    def __init__(
-        self,
-        env,
-        filter: SafetyFilter | None = None,
-        *,
-        export=False,
-        package_path=None,
-    ) -> None:
-        super().__init__(env)
-        self.command_filter = _CommandFilter(env, filter, export, package_path)
-
-    @property
-    def filter(self) -> SafetyFilter:
-        """The filter in use."""
-        return self.command_filter.filter
-
     def step(self, action):
         return self.env.step(self.command_filter.sanitise(action)[0])
 
 
-class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
+class VectorSafetyFilterWrapper(_Filtering, gym.vector.VectorWrapper):
     """:class:`SafetyFilterWrapper` for a
     :class:`~torchcbf.envs.PandaObstacleVectorEnv`: one filter call over all
     sub-environments per MuJoCo step; the info keys are `(N,)` arrays (and in
@@ -214,22 +219,6 @@ class VectorSafetyFilterWrapper(gym.vector.VectorWrapper):
         >>> info["feasible"].tolist(), info["intervention"].shape
         ([True, True, True], (3,))
     """
-
-    def __init__(
-        self,
-        env,
-        filter: SafetyFilter | None = None,
-        *,
-        export=False,
-        package_path=None,
-    ) -> None:
-        super().__init__(env)
-        self.command_filter = _CommandFilter(env, filter, export, package_path)
-
-    @property
-    def filter(self) -> SafetyFilter:
-        """The filter in use."""
-        return self.command_filter.filter
 
     def step(self, actions):
         return self.env.step(self.command_filter.sanitise(actions))
