@@ -175,10 +175,14 @@ def test_small_chain_on_welded_base_matches_mujoco(assert_close):
 
 
 def test_elementwise_spd_solve_equals_lapack(rb, assert_close):
-    """``spd_solve`` (the compiled graphs' Cholesky) equals LAPACK's
+    """The compiled graphs' elementwise Cholesky and solve (``_linalg``) equals LAPACK's
     ``cholesky_solve`` on Panda mass matrices and random SPD matrices, flags
     matrices that are not positive definite, and differentiates (gradcheck)."""
-    from torchcbf.dynamics.rigid_body import spd_solve
+    from torchcbf._linalg import cholesky_elementwise, cholesky_solve_elementwise
+
+    def spd_solve(M, rhs):
+        L, ok = cholesky_elementwise(M)
+        return cholesky_solve_elementwise(rhs, L), ok
 
     g = torch.Generator().manual_seed(4)
     q = torch.randn(600, 7, generator=g, dtype=torch.float64)

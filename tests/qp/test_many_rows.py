@@ -267,7 +267,12 @@ def test_agrees_with_qpth_on_a_subset(assert_close):
 
 def test_traced_path_equals_eager(monkeypatch):
     """What torch.compile / torch.export trace (both problems on every element,
-    the loop as ``torch.while_loop``) gives the eager answer, bit for bit."""
+    the loop as ``torch.while_loop``, the small Cholesky solves elementwise)
+    gives the eager answer: the same verdicts, and the same solution to
+    rounding (amplified by the relaxed problem's ρ = 1e6). The multipliers are
+    certified on both paths but are compared only where unique: on degenerate
+    problems a rounding difference can end the loop on another working set of
+    the same optimum."""
     parts = [FAMILIES[name](20, 42, 7, seed=k) for k, name in enumerate(FAMILIES, 50)]
     u_nom, A, b = (torch.cat(x) for x in zip(*parts, strict=True))
     lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
@@ -275,8 +280,12 @@ def test_traced_path_equals_eager(monkeypatch):
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     monkeypatch.setattr(torch, "while_loop", _python_while_loop)
     traced = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
-    for x, y in zip(eager, traced, strict=True):
-        assert torch.equal(x, y)
+    assert torch.equal(eager.feasible, traced.feasible)
+    assert torch.equal(eager.certified, traced.certified)
+    assert float((eager.u - traced.u).abs().amax()) <= 1e-10 * U
+    assert float((eager.slack - traced.slack).abs().amax()) <= 1e-10
+    unique = slice(0, 20)  # the family "feasible": no degenerate vertex
+    assert float((eager.nu - traced.nu)[unique].abs().amax()) <= 1e-10
     assert bool(eager.certified.all()) and int((~eager.feasible).sum()) == 20
 
 

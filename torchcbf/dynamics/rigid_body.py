@@ -199,55 +199,6 @@ def chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     }
 
 
-def spd_solve(M: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``M⁻¹ rhs`` for symmetric positive definite ``M`` by Cholesky, written as
-    elementwise operations over the batch (no per-matrix LAPACK call).
-
-    For compiled graphs: the factor is formed column by column and the two
-    triangular solves row by row, about ``n² + 3n`` vector operations in all,
-    which a compiler fuses into one loop over the batch. Eager, LAPACK's
-    batched Cholesky is as fast. Differentiable.
-
-    Args:
-        M: `(..., n, n)` (only the lower triangle is read).
-        rhs: `(..., n, k)`.
-
-    Returns:
-        ``(X, ok)``: `(..., n, k)` and `(...)` bool, ``False`` where ``M`` is not
-        positive definite (or not finite); ``X`` is not meaningful there.
-    """
-    batch = M.shape[:-2]
-    n, k = M.shape[-1], rhs.shape[-1]
-    A = M.reshape(-1, n, n).permute(1, 2, 0)  # (n, n, B), a view
-    R = rhs.reshape(-1, n, k).permute(1, 2, 0)  # (n, k, B)
-    cols: list[torch.Tensor] = []  # cols[j]: L[j:, j], (n - j, B)
-    diag: list[torch.Tensor] = []
-    ok = torch.ones(A.shape[-1], dtype=torch.bool, device=M.device)
-    for j in range(n):
-        s = A[j:, j]
-        for i, c in enumerate(cols):  # − Σ_{i<j} L[j:, i] L[j, i]
-            s = torch.addcmul(s, c[j - i :], c[j - i], value=-1.0)
-        ok = ok & (s[0] > 0)
-        d = s[0].sqrt()
-        diag.append(d)
-        cols.append(s / d)
-    # L Y = R, then Lᵀ X = Y, one row at a time
-    Y: list[torch.Tensor] = []
-    for i in range(n):
-        y = R[i]
-        for j in range(i):
-            y = torch.addcmul(y, cols[j][i - j], Y[j], value=-1.0)
-        Y.append(y / diag[i])
-    X: list[torch.Tensor] = [R[0]] * n
-    for i in range(n - 1, -1, -1):
-        x = Y[i]
-        for j in range(i + 1, n):
-            x = torch.addcmul(x, cols[i][j - i], X[j], value=-1.0)
-        X[i] = x / diag[i]
-    out = torch.stack(X, 0).permute(2, 0, 1)  # (B, n, k)
-    return out.reshape(*batch, n, k), ok.reshape(batch)
-
-
 class SiteTerms(NamedTuple):
     """Kinematics of a site, per joint ``k`` (rows follow the joints).
 

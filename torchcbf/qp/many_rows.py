@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import torch
 
+from torchcbf import _linalg
 from torchcbf.qp import _common as C
 
 __all__ = ["ManyRowSolution", "solve_many_rows"]
@@ -343,11 +344,13 @@ def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
     af = st.act.to(st.z.dtype)
     q_w = _q_of(cons, st.idx) * af
     M = st.W.transpose(-1, -2) @ st.W + torch.diag_embed(q_w + (1.0 - af))
-    L, info = torch.linalg.cholesky_ex(M)
-    ok = info == 0
+    L, ok = _linalg.cholesky(M)  # the identity where not ok (kept below)
     eye = torch.eye(K, dtype=M.dtype, device=M.device)
-    L = torch.where(ok[:, None, None], L, eye)  # (kept below) no inverse of 0
-    H = torch.cholesky_inverse(L) * af.unsqueeze(-1) * af.unsqueeze(-2)
+    H = (
+        _linalg.cholesky_solve(eye.expand_as(M), L)
+        * af.unsqueeze(-1)
+        * af.unsqueeze(-2)
+    )
     # the point of the working set plus the pending constraint's share so far
     n_p = cons.normals.gather(1, st.p.view(-1, 1, 1).expand(-1, 1, n)).squeeze(1)
     base = z_nom + (st.lam_p * st.has_p).unsqueeze(-1) * n_p
@@ -363,7 +366,61 @@ def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
 
 
 def closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
-    """Solution and row multipliers on a working set, differentiably.
+    """Solution and row multipliers on a working set, differentiably: the
+    hard problem's ``K``-slot form, or the relaxed problem's ``n x n`` one.
+
+    Returns:
+        ``(z `N x n`, ν `N x r` row multipliers, ok `N` bool)``.
+    """
+    if q_rows == 0.0:
+        return _hard_closed_form(z_nom, A, b, lb, ub, idx, act)
+    return _relaxed_closed_form(z_nom, A, b, lb, ub, idx, act, 1.0 / q_rows)
+
+
+def _relaxed_closed_form(z_nom, A, b, lb, ub, idx, act, rho: float):
+    """The relaxed problem's solution on a working set, as an ``n x n`` solve.
+
+    Its working set has up to ``n + r`` slots, but the slack of an active row
+    is ``σᵢ = νᵢ/ρ``: eliminating it leaves ``min ½‖z − z_nom‖² +
+    ½ρ Σ_R (bᵢ − aᵢz)²`` with the working bounds fixed. With ``g`` the free
+    coordinates and ``A_g`` the working rows on them, ``(I + ρ A_gᵀA_g) z_g =
+    g z_nom + ρ A_gᵀ (b_R − A_R z_fixed)`` and ``ν = ρ (b − A z)`` on the
+    working rows: the same point and multipliers as the ``K``-slot system,
+    at ``O(n³ + r n²)`` instead of ``O((n + r)³)`` (which dominated a
+    compiled step, where every element runs it). The matrix's eigenvalues
+    are at least 1, so ``ok`` only fails on non-finite input.
+    """
+    N, r, n = A.shape
+    af = act.to(A.dtype)
+    is_row = act & (idx < r)
+    row_w = torch.zeros(N, r + 1, dtype=A.dtype, device=A.device)
+    row_w = row_w.scatter_add(1, torch.where(is_row, idx, r), is_row.to(A.dtype))
+    row_w = (row_w[:, :r] > 0).to(A.dtype)
+    # bound slots: lower ``r + j`` fixes z_j = lb_j, upper ``r + n + j`` at ub_j
+    j = (idx - r) % n
+    low = act & (idx >= r) & (idx < r + n)
+    high = act & (idx >= r + n)
+    fixed = torch.zeros(N, n + 1, dtype=A.dtype, device=A.device)
+    fixed = fixed.scatter_add(1, torch.where(low | high, j, n), af)[:, :n] > 0
+    at_upper = torch.zeros(N, n + 1, dtype=A.dtype, device=A.device)
+    at_upper = at_upper.scatter_add(1, torch.where(high, j, n), af)[:, :n] > 0
+    g = (~fixed).to(A.dtype)
+    z_fixed = torch.where(fixed, torch.where(at_upper, ub, lb), 0.0)
+    Ag = A * row_w.unsqueeze(-1) * g.unsqueeze(-2)
+    S = torch.eye(n, dtype=A.dtype, device=A.device) + rho * Ag.mT @ Ag
+    rhs = g * z_nom + rho * C.rmatvec(Ag, row_w * (b - C.matvec(A, z_fixed)))
+    L, ok = _linalg.cholesky(S)  # the identity where not ok
+    zg = _linalg.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+    # one step of iterative refinement (zero in exact arithmetic)
+    res = (rhs - C.matvec(S, zg)).unsqueeze(-1)
+    zg = zg + _linalg.cholesky_solve(res, L).squeeze(-1)
+    z = zg * g + z_fixed
+    nu = rho * row_w * (b - C.matvec(A, z))
+    return torch.where(z > ub, ub, torch.where(z < lb, lb, z)), nu, ok
+
+
+def _hard_closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
+    """Solution and row multipliers on the hard problem's working set.
 
     ``λ = M⁻¹ (c_W − N_Wᵀ z_nom)`` with ``M = N_WᵀN_W + q I_rows`` and
     ``z = z_nom + N_W λ`` (the projection onto the working constraints), clipped
@@ -383,20 +440,20 @@ def closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
     c_w = cons.rhs.gather(1, idx) * af
     q_w = _q_of(cons, idx) * af
     M = Wt @ Wt.transpose(-1, -2) + torch.diag_embed(q_w + (1.0 - af))
+    L, ok = _linalg.cholesky(M)
     with torch.no_grad():
-        L, info = torch.linalg.cholesky_ex(M)
         dg = L.diagonal(dim1=-2, dim2=-1) ** 2
-        ok = (info == 0) & (dg.amin(-1) > COND_TOL * dg.amax(-1))
+        ok = ok & (dg.amin(-1) > COND_TOL * dg.amax(-1))
     eye = torch.eye(K, dtype=A.dtype, device=A.device)
-    M = torch.where(ok[:, None, None], M, eye)
+    L = torch.where(ok[:, None, None], L, eye)
     rhs = c_w - C.matvec(Wt, z_nom) * af
-    lam = torch.linalg.solve(M, rhs)
+    lam = _linalg.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
     # one step of iterative refinement with the residual read off z (O(1)
     # terms, where M λ has terms of size ‖λ‖ ~ ρσ on relaxed rows); in exact
     # arithmetic the step is zero, so the gradient is unchanged
     z = z_nom + C.rmatvec(Wt, lam)
     res = (c_w - C.matvec(Wt, z) - q_w * lam) * af
-    lam = lam + torch.linalg.solve(M, res)
+    lam = lam + _linalg.cholesky_solve(res.unsqueeze(-1), L).squeeze(-1)
     z = z_nom + C.rmatvec(Wt, lam)
     z = torch.where(z > ub, ub, torch.where(z < lb, lb, z))
     rows = act & (idx < r)

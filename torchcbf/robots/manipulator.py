@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 import torch
 
+from torchcbf import _linalg
 from torchcbf._validation import check_finite, check_last_dim
 from torchcbf.dynamics.rigid_body import (
     LinkPoints,
@@ -31,7 +32,6 @@ from torchcbf.dynamics.rigid_body import (
     SitePosition,
     SiteTerms,
     chain_from_model,
-    spd_solve,
 )
 from torchcbf.errors import ConfigurationError, ModelError, ShapeError
 from torchcbf.fastpath.compiled import compile_fn
@@ -543,26 +543,30 @@ class Manipulator(ControlAffineSystem):
             check_finite(value, name)
         return value
 
-    def _cholesky(self, M: torch.Tensor, check: bool | None = None) -> torch.Tensor:
-        # cholesky_ex does not raise: with checks off a non-finite state yields
-        # NaN in its own batch element instead of failing the whole batch.
-        L, info = torch.linalg.cholesky_ex(M)
+    def _cholesky(self, M: torch.Tensor, check: bool | None = None):
+        """``(L, ok)`` of ``M``; raises where it is not positive definite
+        (with checks on, outside a compiled graph: there they run around it)."""
+        L, ok = _linalg.cholesky(M)
         check = self.validate_inputs if check is None else check
-        if check and bool((info != 0).any()):
+        if check and not torch.compiler.is_compiling() and not bool(ok.all()):
             raise ModelError(
-                f"the mass matrix is not positive definite at {int((info != 0).sum())} "
+                f"the mass matrix is not positive definite at {int((~ok).sum())} "
                 "state(s); check the model's inertias and armature"
             )
-        return L
+        return L, ok
+
+    def _solve_mass(self, M, rhs, check: bool | None = None) -> torch.Tensor:
+        """``M⁻¹ rhs``; NaN in the batch elements whose ``M`` is not positive
+        definite (with checks off), instead of failing the whole batch."""
+        L, ok = self._cholesky(M, check)
+        sol = _linalg.cholesky_solve(rhs, L)
+        return torch.where(ok[..., None, None], sol, torch.nan)
 
     def _drift_and_gain(self, M, bias, check: bool | None = None):
         """``(−M⁻¹ bias, M⁻¹)`` from one Cholesky factorisation of ``M``."""
         eye = torch.eye(self.nq, dtype=M.dtype, device=M.device).expand_as(M)
         rhs = torch.cat([-bias.unsqueeze(-1), eye], dim=-1)
-        if torch.compiler.is_compiling():  # fused into the graph's loops
-            sol, _ = spd_solve(M, rhs)  # callers check the state beforehand
-        else:
-            sol = torch.cholesky_solve(rhs, self._cholesky(M, check))
+        sol = self._solve_mass(M, rhs, check)
         return sol[..., 0], sol[..., 1:]
 
     # ------------------------------------------------------------------ state
@@ -675,7 +679,7 @@ class Manipulator(ControlAffineSystem):
         Returns:
             ``self``.
         """
-        # checks run around the graph; inside, the Cholesky is the fused spd_solve
+        # checks run around the graph; inside, the Cholesky is elementwise (_linalg)
         pass_ = functools.partial(self._second_order_pass, check=False)
         self._compiled_terms = compile_fn(pass_, options)
         return self
@@ -705,7 +709,7 @@ class Manipulator(ControlAffineSystem):
         """Drift ``[q'; −M^{-1}(C q' + G)]``: `(..., 2 nq)` -> `(..., 2 nq)`."""
         q, qd = self.split_state(x)
         M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
-        qdd = -torch.cholesky_solve(b.unsqueeze(-1), self._cholesky(M)).squeeze(-1)
+        qdd = -self._solve_mass(M, b.unsqueeze(-1)).squeeze(-1)
         return torch.cat([qd, qdd], dim=-1)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
@@ -713,9 +717,7 @@ class Manipulator(ControlAffineSystem):
         q, _ = self.split_state(x)
         M = self.rigid_body.mass_matrix(q)
         eye = torch.eye(self.nq, dtype=x.dtype, device=x.device).expand_as(M)
-        return torch.cat(
-            [torch.zeros_like(M), torch.cholesky_solve(eye, self._cholesky(M))], -2
-        )
+        return torch.cat([torch.zeros_like(M), self._solve_mass(M, eye)], -2)
 
     def D(self, x: torch.Tensor) -> torch.Tensor:
         """Disturbance map ``[0; I_nq]``: `(..., 2 nq)` -> `(..., 2 nq, nq)`."""
@@ -736,7 +738,7 @@ class Manipulator(ControlAffineSystem):
         M, b = self.rigid_body.mass_matrix_and_bias(q, qd)
         rhs = (u - b).unsqueeze(-1)
         M = M.expand(*rhs.shape[:-2], self.nq, self.nq)
-        return torch.cholesky_solve(rhs, self._cholesky(M))[..., 0]
+        return self._solve_mass(M, rhs)[..., 0]
 
     def dynamics(
         self, x: torch.Tensor, u: torch.Tensor, delta: torch.Tensor | None = None

@@ -1,0 +1,56 @@
+"""``torchcbf._linalg``: the small SPD factorisation both paths share."""
+
+from __future__ import annotations
+
+import torch
+
+from torchcbf import _linalg
+
+F64 = torch.float64
+
+
+def _batch(seed: int, n: int = 5):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(6, n, n, generator=g, dtype=F64)
+    M = A @ A.mT + 0.1 * torch.eye(n, dtype=F64)
+    M[2] = -M[2]  # not positive definite
+    rhs = torch.randn(6, n, 3, generator=g, dtype=F64)
+    return M, rhs
+
+
+def test_both_paths_equal_lapack_and_flag_the_same_elements(monkeypatch):
+    M, rhs = _batch(0)
+    eager_L, eager_ok = _linalg.cholesky(M)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    traced_L, traced_ok = _linalg.cholesky(M)  # the elementwise path
+    traced_X = _linalg.cholesky_solve(rhs, traced_L)
+    assert (
+        eager_ok.tolist() == traced_ok.tolist() == [True, True, False, True, True, True]
+    )
+    good = eager_ok
+    ref = torch.cholesky_solve(rhs[good], torch.linalg.cholesky(M[good]))
+    assert torch.allclose(traced_X[good], ref, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(eager_L[good], traced_L[good], rtol=1e-12, atol=1e-12)
+    eye = torch.eye(M.shape[-1], dtype=F64)
+    assert torch.equal(eager_L[2], eye) and torch.equal(traced_L[2], eye)
+
+
+def test_a_failed_element_leaves_no_nan_in_the_gradient(monkeypatch):
+    """LAPACK's backward through a failed factor is NaN even under a zero
+    gradient; neither path lets it reach the matrix's gradient."""
+    for compiling in (False, True):
+        monkeypatch.setattr(torch.compiler, "is_compiling", lambda c=compiling: c)
+        M, rhs = _batch(1)
+        M.requires_grad_(True)
+        L, ok = _linalg.cholesky(M)
+        X = _linalg.cholesky_solve(rhs, L)
+        torch.where(ok[:, None, None], X, 0.0).sum().backward()
+        assert torch.isfinite(M.grad).all(), compiling
+        assert float(M.grad[2].abs().max()) == 0.0
+
+
+def test_gradcheck_through_the_elementwise_path(monkeypatch):
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    M, rhs = _batch(2, n=3)
+    M, rhs = M[:2].clone().requires_grad_(True), rhs[:2].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: _linalg.spd_solve(a, b)[0], (M, rhs))
