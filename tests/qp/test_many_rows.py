@@ -279,6 +279,7 @@ def test_traced_path_equals_eager(monkeypatch):
     eager = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     monkeypatch.setattr(torch, "while_loop", _python_while_loop)
+    monkeypatch.setattr(torch, "cond", _python_cond)
     traced = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
     assert torch.equal(eager.feasible, traced.feasible)
     assert torch.equal(eager.certified, traced.certified)
@@ -287,6 +288,19 @@ def test_traced_path_equals_eager(monkeypatch):
     unique = slice(0, 20)  # the family "feasible": no degenerate vertex
     assert float((eager.nu - traced.nu)[unique].abs().amax()) <= 1e-10
     assert bool(eager.certified.all()) and int((~eager.feasible).sum()) == 20
+    # a batch the hard problem certifies whole skips the relaxed one (the
+    # other branch of the traced torch.cond): the same answer
+    feasible = slice(0, 20)
+    alone = many_rows.solve_many_rows(
+        u_nom[feasible], A[feasible], b[feasible], lb[feasible], ub[feasible], rho=RHO
+    )
+    assert torch.equal(alone.u, traced.u[feasible]) and bool(alone.certified.all())
+    assert not bool(alone.slack.any())
+
+
+def _python_cond(pred, true_fn, false_fn, operands):
+    """``torch.cond``'s semantics, run eagerly."""
+    return true_fn(*operands) if bool(pred) else false_fn(*operands)
 
 
 def _python_while_loop(cond, body, carried):

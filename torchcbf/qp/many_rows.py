@@ -19,8 +19,8 @@ which adds ``q = 1/ρ`` to their Gram diagonal and makes them always independent
 ``ρ`` many rows end up violated by a hair at once).
 
 The answer is then recomputed by the closed form on the final working set
-(a small solve, the only step autograd sees), and certified by its KKT
-residual. Infeasibility is proven by a Farkas certificate (the loop's dual
+(a small solve, the only step autograd sees; for the relaxed problem an
+``n x n`` one, its slacks eliminated), and certified by its KKT residual. Infeasibility is proven by a Farkas certificate (the loop's dual
 ray, or the relaxed slacks), feasibility by a certified hard solution.
 """
 
@@ -158,11 +158,14 @@ def _initial_state(z_nom, lb, ub, r: int, K: int) -> _State:
 def _pick(cons: _Constraints, st: _State, tol):
     """The constraint to add: the pending one, else the most violated one
     (normalised); elements with none violated are done."""
-    N, m = cons.rhs.shape
-    in_w = torch.zeros(N, m, dtype=st.z.dtype, device=st.z.device)
-    in_w = in_w.scatter_add(1, st.idx, st.act.to(st.z.dtype)) > 0
+    # the step's products are broadcasts and sums rather than scatters and
+    # batched matmuls: a compiled step fuses them, where each scatter or bmm
+    # is an external call with its own output buffer, per iteration
+    m = cons.rhs.shape[-1]
+    k = torch.arange(m, device=st.z.device)
+    in_w = ((st.idx.unsqueeze(-1) == k) & st.act.unsqueeze(-1)).any(-2)
     z = st.z
-    rows = (C.matvec(cons.A, z) - cons.b) * cons.inv_norms
+    rows = ((cons.A * z.unsqueeze(-2)).sum(-1) - cons.b) * cons.inv_norms
     viol = torch.cat([rows, z - cons.lb, cons.ub - z], 1)
     score = torch.where(in_w, torch.full_like(viol, torch.inf), viol)
     best, p_new = score.min(-1)
@@ -180,8 +183,8 @@ def _directions(cons: _Constraints, st: _State, p):
     c_p = cons.rhs.gather(1, p.view(-1, 1)).squeeze(1)
     q_p = _q_of(cons, p)
     w = (st.W * n_p.unsqueeze(-1)).sum(-2)  # Wᵀ n_p, N x K
-    r = (st.H @ w.unsqueeze(-1)).squeeze(-1)
-    d = n_p - (st.W @ r.unsqueeze(-1)).squeeze(-1)
+    r = (st.H * w.unsqueeze(-2)).sum(-1)  # H w (see _pick)
+    d = n_p - (st.W * r.unsqueeze(-2)).sum(-1)
     delta = (d * n_p).sum(-1) + q_p
     return n_p, c_p, q_p, r, d, delta
 
@@ -355,8 +358,8 @@ def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
     n_p = cons.normals.gather(1, st.p.view(-1, 1, 1).expand(-1, 1, n)).squeeze(1)
     base = z_nom + (st.lam_p * st.has_p).unsqueeze(-1) * n_p
     c_w = cons.rhs.gather(1, st.idx) * af
-    lam = (H @ (c_w - (st.W * base.unsqueeze(-1)).sum(-2)).unsqueeze(-1)).squeeze(-1)
-    z = base + (st.W @ lam.unsqueeze(-1)).squeeze(-1)
+    lam = (H * (c_w - (st.W * base.unsqueeze(-1)).sum(-2)).unsqueeze(-2)).sum(-1)
+    z = base + (st.W * lam.unsqueeze(-2)).sum(-1)
     keep = ~ok | st.done
     return st._replace(
         z=torch.where(keep.unsqueeze(-1), st.z, z),
@@ -558,9 +561,10 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
 
     ``u_nom``, ``lb``, ``ub`` `N x s`, ``A`` `N x r x s`, ``b`` `N x r`, float64.
     Differentiable through the closed form on the active set. Under
-    ``torch.compile`` / ``torch.export`` every element runs both problems in
-    fixed shapes; eagerly the relaxed one runs only where the hard one is not
-    certified. Feasibility: a certified hard solution proves it; a Farkas
+    ``torch.compile`` / ``torch.export`` the shapes are fixed: the relaxed
+    problem runs on the whole batch when some element needs it (a
+    ``torch.cond``; certified elements skip its loop) and not at all
+    otherwise; eagerly it runs only where the hard one is not certified. Feasibility: a certified hard solution proves it; a Farkas
     certificate (the active-set loop's dual ray, or the relaxed slacks ``σ``),
     or a row the box cannot meet, proves infeasibility. Elements with neither,
     or whose relaxed solution is not certified, are ``certified=False`` (the
@@ -576,10 +580,18 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     z, nu, good, ray = solve_hard(u_nom, A, b, lb, ub, scale, iters)
     good = good & ~row_bad
     if torch.compiler.is_compiling():
-        # fixed shapes: every element, but the loop skips the certified ones
-        # (it ends at once when all are: the relaxed loop has n + r slots)
-        ur, nur, sigma, good_r = solve_relaxed(
-            u_nom, A, b, lb, ub, rho, scale, iters, skip=good
+        # fixed shapes: every element, but the loop skips the certified ones,
+        # and a batch whose elements all are skips the relaxed problem whole
+        def relaxed(u_nom, A, b, lb, ub, scale, good, z, nu):
+            out = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, iters, skip=good)
+            return tuple(t.contiguous() for t in out)  # cond: equal strides
+
+        def not_needed(u_nom, A, b, lb, ub, scale, good, z, nu):
+            return z.clone(), nu.clone(), torch.zeros_like(nu), torch.zeros_like(good)
+
+        operands = (u_nom, A, b, lb, ub, scale, good, z, nu)
+        ur, nur, sigma, good_r = torch.cond(
+            (~good).any(), relaxed, not_needed, operands
         )
     else:
         # eagerly, only the uncertified elements (few) need the relaxed problem
