@@ -296,6 +296,15 @@ def test_traced_path_equals_eager(monkeypatch):
     )
     assert torch.equal(alone.u, traced.u[feasible]) and bool(alone.certified.all())
     assert not bool(alone.slack.any())
+    # a batch of one (the traced cond runs on two copies of it), both branches
+    for k in (0, 60):  # a feasible element, an infeasible one
+        one = slice(k, k + 1)
+        single = many_rows.solve_many_rows(
+            u_nom[one], A[one], b[one], lb[one], ub[one], rho=RHO
+        )
+        assert float((single.u - traced.u[one]).abs().amax()) <= 1e-10 * U
+        assert torch.equal(single.feasible, eager.feasible[one])
+        assert bool(single.certified.all())
 
 
 def _python_cond(pred, true_fn, false_fn, operands):

@@ -590,9 +590,13 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
             return z.clone(), nu.clone(), torch.zeros_like(nu), torch.zeros_like(good)
 
         operands = (u_nom, A, b, lb, ub, scale, good, z, nu)
-        ur, nur, sigma, good_r = torch.cond(
-            (~good).any(), relaxed, not_needed, operands
-        )
+        # torch 2.13 fails to trace this cond (KeyError while faking it) for
+        # a batch of one: it then runs on two copies of the element
+        one = u_nom.shape[0] == 1
+        if one:
+            operands = tuple(torch.cat([t, t]) for t in operands)
+        out = torch.cond((~good).any(), relaxed, not_needed, operands)
+        ur, nur, sigma, good_r = (t[:1] for t in out) if one else out
     else:
         # eagerly, only the uncertified elements (few) need the relaxed problem
         rest = torch.nonzero(~good).squeeze(-1)
