@@ -154,3 +154,38 @@ def test_compiled_and_exported_cell_step_equal_eager(cell_filter, assert_close):
     for other in (info_c, info_ex):
         assert torch.equal(other.feasible, info.feasible)
         assert other.diag[0].row_names == info.diag[0].row_names
+    assert bool(info.feasible.all())  # the relaxed problem is skipped whole
+
+
+def _fast_cell_inputs():
+    """16 states moving ten times as fast: elements 0, 3, 10, 13 and 15 are
+    infeasible (no torque in the box stops the arm in time)."""
+    x, u_nom = cell_inputs(16, seed=9)
+    x[:, 7:] *= 10.0
+    return x, u_nom
+
+
+@pytest.mark.slow
+def test_exported_cell_step_on_infeasible_elements_equals_eager(
+    cell_filter, assert_close
+):
+    """The exported step's relaxed problem (a torch.cond the batch takes when
+    some element needs it) at B = 4 and at B = 1, where it runs on two copies
+    of the element: the eager filter's answers and verdicts."""
+    x, u_nom = _fast_cell_inputs()
+    cell_filter.warn_infeasible = False
+    with torch.no_grad():
+        u, info = cell_filter.eager_forward(x, u_nom)
+        assert (~info.feasible).nonzero().squeeze(-1).tolist() == [0, 3, 10, 13, 15]
+        four = cell_filter.export(x[:4], u_nom[:4])
+        one = cell_filter.export(x[:1], u_nom[:1])
+        u4, info4 = four(x[:4], u_nom[:4])
+        singles = [one(x[i : i + 1], u_nom[i : i + 1]) for i in range(4)]
+    cell_filter.warn_infeasible = True
+    assert info4.path == "exported" and all(i.path == "exported" for _, i in singles)
+    assert_close(u4, u[:4], 1e-10)
+    assert torch.equal(info4.feasible, info.feasible[:4])
+    assert_close(info4.slack, info.slack[:4], 1e-10)
+    for i, (u1, info1) in enumerate(singles):
+        assert_close(u1, u[i : i + 1], 1e-10)
+        assert torch.equal(info1.feasible, info.feasible[i : i + 1])

@@ -155,17 +155,34 @@ def _initial_state(z_nom, lb, ub, r: int, K: int) -> _State:
     return _State(z, idx, act, lam, H, W, p, lam_p, *flags, ray)
 
 
+# The loop's products: inside a compiled graph as broadcasts and sums, which
+# the compiler fuses into the step's loops (a scatter or a bmm there is an
+# external call with its own output buffer, every iteration); eagerly as
+# scatters and bmm, which make no `N x a x b` temporaries.
+
+
+def _matvec(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``M v`` for `N x a x b` and `N x b`."""
+    if torch.compiler.is_compiling():
+        return (M * v.unsqueeze(-2)).sum(-1)
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _in_working_set(idx: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
+    """`N x m` bool: constraint ``k`` sits in an active slot."""
+    if torch.compiler.is_compiling():
+        k = torch.arange(m, device=idx.device)
+        return ((idx.unsqueeze(-1) == k) & act.unsqueeze(-1)).any(-2)
+    in_w = torch.zeros(idx.shape[0], m, dtype=torch.float64, device=idx.device)
+    return in_w.scatter_add(1, idx, act.to(torch.float64)) > 0
+
+
 def _pick(cons: _Constraints, st: _State, tol):
     """The constraint to add: the pending one, else the most violated one
     (normalised); elements with none violated are done."""
-    # the step's products are broadcasts and sums rather than scatters and
-    # batched matmuls: a compiled step fuses them, where each scatter or bmm
-    # is an external call with its own output buffer, per iteration
-    m = cons.rhs.shape[-1]
-    k = torch.arange(m, device=st.z.device)
-    in_w = ((st.idx.unsqueeze(-1) == k) & st.act.unsqueeze(-1)).any(-2)
+    in_w = _in_working_set(st.idx, st.act, cons.rhs.shape[-1])
     z = st.z
-    rows = ((cons.A * z.unsqueeze(-2)).sum(-1) - cons.b) * cons.inv_norms
+    rows = (_matvec(cons.A, z) - cons.b) * cons.inv_norms
     viol = torch.cat([rows, z - cons.lb, cons.ub - z], 1)
     score = torch.where(in_w, torch.full_like(viol, torch.inf), viol)
     best, p_new = score.min(-1)
@@ -183,8 +200,8 @@ def _directions(cons: _Constraints, st: _State, p):
     c_p = cons.rhs.gather(1, p.view(-1, 1)).squeeze(1)
     q_p = _q_of(cons, p)
     w = (st.W * n_p.unsqueeze(-1)).sum(-2)  # Wᵀ n_p, N x K
-    r = (st.H * w.unsqueeze(-2)).sum(-1)  # H w (see _pick)
-    d = n_p - (st.W * r.unsqueeze(-2)).sum(-1)
+    r = _matvec(st.H, w)
+    d = n_p - _matvec(st.W, r)
     delta = (d * n_p).sum(-1) + q_p
     return n_p, c_p, q_p, r, d, delta
 
@@ -358,8 +375,8 @@ def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
     n_p = cons.normals.gather(1, st.p.view(-1, 1, 1).expand(-1, 1, n)).squeeze(1)
     base = z_nom + (st.lam_p * st.has_p).unsqueeze(-1) * n_p
     c_w = cons.rhs.gather(1, st.idx) * af
-    lam = (H * (c_w - (st.W * base.unsqueeze(-1)).sum(-2)).unsqueeze(-2)).sum(-1)
-    z = base + (st.W * lam.unsqueeze(-2)).sum(-1)
+    lam = _matvec(H, c_w - (st.W * base.unsqueeze(-1)).sum(-2))
+    z = base + _matvec(st.W, lam)
     keep = ~ok | st.done
     return st._replace(
         z=torch.where(keep.unsqueeze(-1), st.z, z),
