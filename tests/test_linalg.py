@@ -53,4 +53,8 @@ def test_gradcheck_through_the_elementwise_path(monkeypatch):
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     M, rhs = _batch(2, n=3)
     M, rhs = M[:2].clone().requires_grad_(True), rhs[:2].clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda a, b: _linalg.spd_solve(a, b)[0], (M, rhs))
+
+    def solve(M_, rhs_):
+        return _linalg.cholesky_solve(rhs_, _linalg.cholesky(M_)[0])
+
+    assert torch.autograd.gradcheck(solve, (M, rhs))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["ELEMENTWISE_MAX_N", "cholesky", "cholesky_solve", "spd_solve"]
+__all__ = ["ELEMENTWISE_MAX_N", "cholesky", "cholesky_solve"]
 
 #: Largest matrix the compiled graphs factorise elementwise.
 ELEMENTWISE_MAX_N = 16
@@ -48,12 +48,6 @@ def cholesky_solve(rhs: torch.Tensor, L: torch.Tensor) -> torch.Tensor:
     if _elementwise(L.shape[-1]):
         return cholesky_solve_elementwise(rhs, L)
     return torch.cholesky_solve(rhs, L)
-
-
-def spd_solve(M: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(M⁻¹ rhs, ok)``: :func:`cholesky` then :func:`cholesky_solve`."""
-    L, ok = cholesky(M)
-    return cholesky_solve(rhs, L), ok
 
 
 def cholesky_elementwise(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

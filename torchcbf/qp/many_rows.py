@@ -20,8 +20,9 @@ which adds ``q = 1/ρ`` to their Gram diagonal and makes them always independent
 
 The answer is then recomputed by the closed form on the final working set
 (a small solve, the only step autograd sees; for the relaxed problem an
-``n x n`` one, its slacks eliminated), and certified by its KKT residual. Infeasibility is proven by a Farkas certificate (the loop's dual
-ray, or the relaxed slacks), feasibility by a certified hard solution.
+``n x n`` one, its slacks eliminated), and certified by its KKT residual.
+Infeasibility is proven by a Farkas certificate (the loop's dual ray, or the
+relaxed slacks), feasibility by a certified hard solution.
 """
 
 from __future__ import annotations
@@ -439,10 +440,10 @@ def _relaxed_closed_form(z_nom, A, b, lb, ub, idx, act, rho: float):
     return torch.where(z > ub, ub, torch.where(z < lb, lb, z)), nu, ok
 
 
-def _hard_closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
+def _hard_closed_form(z_nom, A, b, lb, ub, idx, act):
     """Solution and row multipliers on the hard problem's working set.
 
-    ``λ = M⁻¹ (c_W − N_Wᵀ z_nom)`` with ``M = N_WᵀN_W + q I_rows`` and
+    ``λ = M⁻¹ (c_W − N_Wᵀ z_nom)`` with ``M = N_WᵀN_W`` and
     ``z = z_nom + N_W λ`` (the projection onto the working constraints), clipped
     to the box (a hair outside by rounding; ``where`` keeps the gradient).
     Elements whose ``M`` is singular get the identity (``ok`` False), so that no
@@ -452,14 +453,13 @@ def _hard_closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
         ``(z `N x n`, ν `N x r` row multipliers, ok `N` bool)``.
     """
     N, r, n = A.shape
-    cons = _constraints(A, b, lb, ub, q_rows)
+    cons = _constraints(A, b, lb, ub, 0.0)
     K = idx.shape[-1]
     Wt = cons.normals.gather(1, idx.unsqueeze(-1).expand(N, K, n))  # N x K x n
     af = act.to(A.dtype)
     Wt = Wt * af.unsqueeze(-1)
     c_w = cons.rhs.gather(1, idx) * af
-    q_w = _q_of(cons, idx) * af
-    M = Wt @ Wt.transpose(-1, -2) + torch.diag_embed(q_w + (1.0 - af))
+    M = Wt @ Wt.transpose(-1, -2) + torch.diag_embed(1.0 - af)
     L, ok = _linalg.cholesky(M)
     with torch.no_grad():
         dg = L.diagonal(dim1=-2, dim2=-1) ** 2
@@ -468,11 +468,10 @@ def _hard_closed_form(z_nom, A, b, lb, ub, idx, act, q_rows=0.0):
     L = torch.where(ok[:, None, None], L, eye)
     rhs = c_w - C.matvec(Wt, z_nom) * af
     lam = _linalg.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
-    # one step of iterative refinement with the residual read off z (O(1)
-    # terms, where M λ has terms of size ‖λ‖ ~ ρσ on relaxed rows); in exact
-    # arithmetic the step is zero, so the gradient is unchanged
+    # one step of iterative refinement with the residual read off z; in
+    # exact arithmetic the step is zero, so the gradient is unchanged
     z = z_nom + C.rmatvec(Wt, lam)
-    res = (c_w - C.matvec(Wt, z) - q_w * lam) * af
+    res = (c_w - C.matvec(Wt, z)) * af
     lam = lam + _linalg.cholesky_solve(res.unsqueeze(-1), L).squeeze(-1)
     z = z_nom + C.rmatvec(Wt, lam)
     z = torch.where(z > ub, ub, torch.where(z < lb, lb, z))
@@ -581,7 +580,8 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     ``torch.compile`` / ``torch.export`` the shapes are fixed: the relaxed
     problem runs on the whole batch when some element needs it (a
     ``torch.cond``; certified elements skip its loop) and not at all
-    otherwise; eagerly it runs only where the hard one is not certified. Feasibility: a certified hard solution proves it; a Farkas
+    otherwise; eagerly it runs only where the hard one is not certified.
+    Feasibility: a certified hard solution proves it; a Farkas
     certificate (the active-set loop's dual ray, or the relaxed slacks ``σ``),
     or a row the box cannot meet, proves infeasibility. Elements with neither,
     or whose relaxed solution is not certified, are ``certified=False`` (the
