@@ -58,3 +58,29 @@ def test_gradcheck_through_the_elementwise_path(monkeypatch):
         return _linalg.cholesky_solve(rhs_, _linalg.cholesky(M_)[0])
 
     assert torch.autograd.gradcheck(solve, (M, rhs))
+
+
+def test_matmul_of_one_row_is_a_broadcast_in_graphs_and_equals_the_product(
+    monkeypatch,
+):
+    g = torch.Generator().manual_seed(3)
+    b = torch.randn(14, 400, dtype=F64, generator=g)
+    for rows in (1, 3):
+        a = torch.randn(rows, 14, dtype=F64, generator=g, requires_grad=True)
+        eager = _linalg.matmul(a, b)
+        monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+        traced = _linalg.matmul(a, b)
+        monkeypatch.undo()
+        assert torch.allclose(traced, a @ b, rtol=1e-13, atol=1e-13)
+        assert torch.equal(eager, a @ b)
+    # the broadcast is what a compiled graph of one row gets: no mm node
+    graphs = []
+
+    def backend(gm, example):
+        graphs.append(gm)
+        return gm
+
+    one = torch.randn(1, 14, dtype=F64, generator=g)
+    torch.compile(_linalg.matmul, backend=backend, fullgraph=True)(one, b)
+    targets = {str(n.target) for n in graphs[0].graph.nodes}
+    assert not any("matmul" in t or "mm" in t for t in targets), targets

@@ -8,13 +8,17 @@ compiler fuses into one loop: an AOTInductor library has no C shim for
 proxy executor), and a per-matrix LAPACK call costs more than the arithmetic
 of a 7 x 7 matrix. Larger matrices keep LAPACK (an unrolled factorisation is
 ``O(n²)`` graph nodes). This module is the one place that choice is made.
+
+It also holds :func:`matmul`, the matrix product of a graph traced at one
+state: there a BLAS call is the only thing that keeps AOTInductor from
+placing every buffer of the library on the stack.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["ELEMENTWISE_MAX_N", "cholesky", "cholesky_solve"]
+__all__ = ["ELEMENTWISE_MAX_N", "cholesky", "cholesky_solve", "matmul"]
 
 #: Largest matrix the compiled graphs factorise elementwise.
 ELEMENTWISE_MAX_N = 16
@@ -22,6 +26,20 @@ ELEMENTWISE_MAX_N = 16
 
 def _elementwise(n: int) -> bool:
     return torch.compiler.is_compiling() and n <= ELEMENTWISE_MAX_N
+
+
+def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for ``a`` `(m, k)` and ``b`` `(k, n)`.
+
+    Inside a compiled graph with ``m == 1`` (one state, as a control loop
+    calls it) the product is a broadcast and a sum, which the compiler fuses
+    into its own loops instead of calling BLAS. An exported library of one
+    state without any such external call keeps its buffers on the stack and
+    allocates nothing per call (``fastpath.exported._default_configs``).
+    """
+    if torch.compiler.is_compiling() and a.shape[-2] == 1:
+        return (a.unsqueeze(-1) * b).sum(-2)
+    return a @ b
 
 
 def cholesky(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

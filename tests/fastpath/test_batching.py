@@ -69,10 +69,15 @@ def test_chunk_stats_are_joined():
 def test_default_export_options():
     """Exports plan memory (few pools instead of an allocation per buffer),
     except a graph with a ``while_loop``, whose C++ inductor cannot build so;
-    a small static batch concatenates with pointwise kernels (no views)."""
+    a small static batch concatenates with pointwise kernels (no views); a
+    batch of one runs on one thread with its buffers on the stack."""
     from torch._higher_order_ops.while_loop import while_loop
 
-    from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH, _default_configs
+    from torchcbf.fastpath.exported import (
+        POINTWISE_CAT_MAX_BATCH,
+        STACK_ALLOCATION,
+        _default_configs,
+    )
 
     class Straight(torch.nn.Module):
         def forward(self, x):
@@ -96,12 +101,17 @@ def test_default_export_options():
     assert _default_configs(loop, None) == {"memory_planning": False}
     # a small static batch: pointwise concatenation too, up to the limit
     small = {"memory_planning": True, "force_pointwise_cat": True}
-    assert _default_configs(straight, 1) == small
+    assert _default_configs(straight, 2) == small
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH) == small
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH + 1) == {
         "memory_planning": True
     }
-    assert _default_configs(loop, 1) == {
+    # one state: one thread and the buffers on the stack, with or without a loop
+    one = {
         "memory_planning": False,
+        STACK_ALLOCATION: True,
+        "cpp.threads": 1,
         "force_pointwise_cat": True,
     }
+    assert _default_configs(straight, 1) == one
+    assert _default_configs(loop, 1) == one

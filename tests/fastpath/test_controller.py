@@ -107,6 +107,62 @@ def test_exported_controller_equals_eager():
         exported(x2, p2, k2)
 
 
+class _MLPNominal(torch.nn.Module):
+    """A tracking term plus a small network: its BLAS products stay external
+    calls in a library of one state."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.net = torch.nn.Sequential(
+            torch.nn.Linear(2, 64), torch.nn.Tanh(), torch.nn.Linear(64, 1)
+        ).double()
+
+    def forward(self, x, p_ref, gain):
+        return _track(x, p_ref, gain) + self.net(x)
+
+
+@pytest.mark.slow
+def test_library_of_one_state_keeps_its_buffers_on_the_stack_or_in_pools(tmp_path):
+    """At B = 1 the buffers go on the stack; a nominal with BLAS calls (an
+    MLP) rules that out, and the export compiles again with pools. Both equal
+    the eager controller, and a loaded package reports the same placement."""
+    from torchcbf.fastpath.exported import buffer_placement
+
+    x, p, k = _states(1)
+    for nominal, placement in ((_track, "stack"), (_MLPNominal(), "pools")):
+        ctrl = tc.Controller(nominal, _filter())
+        path = tmp_path / f"{placement}.pt2"
+        exported = ctrl.export(x, p, k, package_path=path)
+        assert exported.buffers == placement == buffer_placement(path)
+        assert ExportedController.load(path, ctrl).buffers == placement
+        for seed in range(4):
+            x2, p2, k2 = _states(1, seed=seed)
+            with torch.no_grad():
+                u_ref, _ = ctrl(x2, p2, k2)
+            assert (exported(x2, p2, k2) - u_ref).abs().max().item() <= 1e-10
+
+
+def test_buffer_placement_is_read_from_the_generated_code(tmp_path):
+    import zipfile
+
+    from torchcbf.fastpath.exported import buffer_placement
+
+    lines = {
+        "stack": "ArrayRefTensor<double> buf0(buf0_storage, ...);",
+        "pools": "aoti_torch__alloc_from_pool(pool0, 0, ...);",
+        "heap": "aoti_torch_empty_strided(2, sizes, strides, ...);",
+    }
+    for placement, line in lines.items():
+        path = tmp_path / f"{placement}.pt2"
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("m/data/aotinductor/model/abc.wrapper.cpp", line)
+        assert buffer_placement(path) == placement
+    with zipfile.ZipFile(tmp_path / "none.pt2", "w") as archive:
+        archive.writestr("m/data/other.txt", "")
+    assert buffer_placement(tmp_path / "none.pt2") == "unknown"
+
+
 class _FakeLibrary:
     """Stands in for the AOTInductor runner of a controller (no export: minutes
     on the development host): ``run(args)`` gives the eager command and the

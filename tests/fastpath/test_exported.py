@@ -286,6 +286,7 @@ def test_exported_gp_p_hocbf_panda_equals_filter(
     )
     xs, us = pool[pick], u_pool[pick]
     exported = filt.export(xs[:1], us[:1])
+    assert exported.buffers == "stack"  # no BLAS call left in a graph of one state
     seen = set()
     for i in range(len(xs)):
         x, u = xs[i : i + 1], us[i : i + 1]

@@ -17,6 +17,7 @@ import hashlib
 import operator
 import tempfile
 import warnings
+import zipfile
 from pathlib import Path
 
 import torch
@@ -363,6 +364,10 @@ class ExportedFilter:
         info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
         package_path: the ``.pt2`` package, when one was kept (reload it with
             :meth:`load`).
+        buffers: where the library keeps its intermediate buffers
+            (:func:`buffer_placement`): ``"stack"`` for a library of one state
+            whose graph makes no external call, else ``"pools"`` or
+            ``"heap"``.
 
     Example:
         >>> import torch
@@ -382,9 +387,18 @@ class ExportedFilter:
     """
 
     def __init__(
-        self, filt, x_shape, u_shape, runner, package_path=None, chunk=None, info=True
+        self,
+        filt,
+        x_shape,
+        u_shape,
+        runner,
+        package_path=None,
+        chunk=None,
+        info=True,
+        buffers="unknown",
     ) -> None:
         self.filter = filt
+        self.buffers = buffers
         self.info = bool(info)
         self.x_shape = tuple(x_shape)
         self.u_shape = tuple(u_shape)
@@ -438,6 +452,7 @@ class ExportedFilter:
             path,
             chunk,
             meta.get("torchcbf_info", "1") == "1",
+            buffer_placement(path),
         )
 
     def _check_inputs(self, x, u_nom) -> None:
@@ -565,13 +580,13 @@ def export_filter(
     }
     step = _Step(filt, box, bool(info))
     example = _example_batch([x, u_nom], dynamic_batch)
-    runner, kept = _aot_package(
+    runner, kept, buffers = _aot_package(
         step, example, metadata, package_path, inductor_configs, dynamic_batch
     )
     if dynamic_batch:
         full_x, full_u = (None, *full_x[1:]), (None, *full_u[1:])
         chunk = _chunk_of(runner.get_metadata(), chunk)
-    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info)
+    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info, buffers)
 
 
 #: The largest static batch whose export writes concatenated results with
@@ -580,6 +595,10 @@ def export_filter(
 #: at B = 1 takes half the time so; at B = 256 it is a few per cent slower
 #: (scripts/export_options_ab.py -> benchmarks/export_options_ab.json).
 POINTWISE_CAT_MAX_BATCH = 64
+
+
+#: AOTInductor's option that places a library's buffers on the stack.
+STACK_ALLOCATION = "aot_inductor.allow_stack_allocation"
 
 
 def _default_configs(program: torch.export.ExportedProgram, batch: int | None) -> dict:
@@ -592,20 +611,47 @@ def _default_configs(program: torch.export.ExportedProgram, batch: int | None) -
     many-row QP): inductor's C++ code for the loop's body then does not
     compile (torch 2.13). Pointwise concatenation up to
     :data:`POINTWISE_CAT_MAX_BATCH`. Both measured in
-    benchmarks/export_options_ab.json."""
+    benchmarks/export_options_ab.json.
+
+    One state (``batch == 1``, a control loop's call): one thread, since
+    forking two threads for a kernel of one state costs more than the kernel,
+    and the buffers on the stack, no allocation per call at all. Inductor
+    takes the stack only for a graph without an external (BLAS, LAPACK)
+    call, and not together with memory planning; :func:`_aot_package`
+    compiles again with pools when it did not. The Panda controller's
+    library at B = 1 measured 45 µs with pools, 30 µs so."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
     configs = {"memory_planning": not has_loop}
+    if batch == 1:
+        configs.update({"memory_planning": False, STACK_ALLOCATION: True})
+        configs["cpp.threads"] = 1
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
         configs["force_pointwise_cat"] = True
     return configs
+
+
+def buffer_placement(package_path) -> str:
+    """Where the library of a ``.pt2`` package keeps its intermediate
+    buffers: ``"stack"`` (nothing allocated per call), ``"pools"`` (memory
+    planning: a few allocations per call), ``"heap"`` (one allocation per
+    buffer) or ``"unknown"`` (no generated C++ in the package), read from
+    its generated C++."""
+    with zipfile.ZipFile(package_path) as archive:
+        names = [n for n in archive.namelist() if n.endswith(".wrapper.cpp")]
+        if not names:
+            return "unknown"
+        code = archive.read(names[0]).decode(errors="replace")
+    if "ArrayRefTensor<" in code:
+        return "stack"
+    return "pools" if "_alloc_from_pool" in code else "heap"
 
 
 def _aot_package(
     step, args, metadata, package_path, inductor_configs, dynamic_batch=False
 ):
     """``torch.export`` of ``step`` at ``args`` and AOTInductor: ``(runner,
-    kept path or None)``. ``dynamic_batch``: dimension 0 of every input is one
+    kept path or None, buffer placement)`` (:func:`buffer_placement`). ``dynamic_batch``: dimension 0 of every input is one
     symbolic batch (from :data:`DYNAMIC_MIN_BATCH` on); the metadata then
     records the largest intermediate per element, which sets the chunk."""
     dynamic_shapes = None
@@ -659,9 +705,23 @@ def _aot_package(
             path = torch._inductor.aoti_compile_and_package(
                 program, package_path=str(target), inductor_configs=configs
             )
+            buffers = buffer_placement(path)
+            chosen = STACK_ALLOCATION not in (inductor_configs or {})
+            if configs.get(STACK_ALLOCATION) and chosen and buffers == "heap":
+                # an external call kept the buffers on the heap: pools instead,
+                # unless a while_loop rules them out too
+                configs[STACK_ALLOCATION] = False
+                configs["memory_planning"] = _default_configs(program, None)[
+                    "memory_planning"
+                ]
+                if configs["memory_planning"]:
+                    path = torch._inductor.aoti_compile_and_package(
+                        program, package_path=str(target), inductor_configs=configs
+                    )
+                    buffers = buffer_placement(path)
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
-    return runner, kept
+    return runner, kept, buffers
 
 
 def _example_batch(args: list, dynamic_batch: bool) -> list:
@@ -747,6 +807,8 @@ class ExportedController:
             call; default from the cache, see :mod:`torchcbf.fastpath.batching`).
         info: whether a call returns ``(u, FilterInfo)`` or ``u`` alone.
         live: the names of the controller's tensors read at every call.
+        buffers: where the library keeps its intermediate buffers, as
+            :attr:`ExportedFilter.buffers`.
 
     Example:
         >>> import torch
@@ -772,8 +834,10 @@ class ExportedController:
         chunk=None,
         live=(),
         extras="none",
+        buffers="unknown",
     ):
         self.controller = controller
+        self.buffers = buffers
         self.shapes = tuple(tuple(s) for s in shapes)
         self.info = bool(info)
         self.package_path = package_path
@@ -839,7 +903,17 @@ class ExportedController:
         chunk = _chunk_of(meta, None) if shapes[0][0] is None else None
         live = tuple(n for n in meta.get("torchcbf_live", "").split(";") if n)
         extras = meta.get("torchcbf_extras", "none")
-        return cls(controller, shapes, runner, path, info, chunk, live, extras)
+        return cls(
+            controller,
+            shapes,
+            runner,
+            path,
+            info,
+            chunk,
+            live,
+            extras,
+            buffer_placement(path),
+        )
 
     def _checked(self, args, n_given: int) -> list:
         """``args`` (the ``n_given`` the caller passed, then the live
@@ -1000,12 +1074,12 @@ def export_controller(
     step = _Step(controller, box, bool(info), live)
     values = [store[key].detach().contiguous() for store, key in stores]
     example = _example_batch(args, dynamic_batch) + values
-    runner, kept = _aot_package(
+    runner, kept, buffers = _aot_package(
         step, example, metadata, package_path, inductor_configs, dynamic_batch
     )
     shapes = [(None, *a.shape[1:]) if dynamic_batch else a.shape for a in args]
     if dynamic_batch:
         chunk = _chunk_of(runner.get_metadata(), chunk)
     return ExportedController(
-        controller, shapes, runner, kept, info, chunk, live, extras
+        controller, shapes, runner, kept, info, chunk, live, extras, buffers
     )

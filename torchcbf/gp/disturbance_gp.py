@@ -22,6 +22,7 @@ import gpytorch
 import torch
 from torch import nn
 
+from torchcbf._linalg import matmul
 from torchcbf._validation import (
     check_finite,
     check_last_dim,
@@ -68,7 +69,7 @@ def _cross_kernel(
     """
     if zs_sq is None:
         zs_sq = (zs * zs).sum(-1)
-    sq = (xs * xs).sum(-1, keepdim=True) + zs_sq - 2.0 * (xs @ zs.mT)
+    sq = (xs * xs).sum(-1, keepdim=True) + zs_sq - 2.0 * matmul(xs, zs.mT)
     return torch.exp(-0.5 * _straight_through_clamp(sq))
 
 
@@ -477,7 +478,7 @@ class DisturbanceGP(nn.Module):
     def _traced_mean(self, x: torch.Tensor) -> torch.Tensor:
         """:meth:`mean` by the direct formula (what a compiled graph takes)."""
         xf, batch = self._flat(x)
-        mu = self._kernel_vector(xf) @ self._alpha
+        mu = matmul(self._kernel_vector(xf), self._alpha)
         return mu.reshape(*batch, self.output_dim).to(x.dtype)
 
     # Largest exponent the factorised mean may meet: e^{±300} is far from the
