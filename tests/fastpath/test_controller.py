@@ -433,3 +433,36 @@ def test_exported_extras_and_live_tensor_equal_eager(tmp_path):
     ctrl.filter.constraint_modules[0].h.wall.w = torch.ones(2, dtype=F64)
     with pytest.raises(ShapeError, match="live `filter"):
         exported(x, p, k)
+
+
+def test_an_export_trace_computes_the_gp_mean_once():
+    """The nominal and the filter both ask the GP for its mean at ``x``: the
+    exported step traces it once (the filter's no-grad path passes the very
+    ``x``, which the trace's memo recognises): one kernel matrix of the
+    states against the training points in the exported graph."""
+    from torchcbf.fastpath.compiled import tracing_autograd
+    from torchcbf.fastpath.exported import _Step
+
+    g = torch.Generator().manual_seed(0)
+    gp = tc.DisturbanceGP(
+        torch.randn(20, 2, generator=g, dtype=F64),
+        0.1 * torch.randn(20, 1, generator=g, dtype=F64),
+        lengthscale=1.0,
+        noise_bound=0.05,
+        rkhs_bound=5.0,
+    )
+    h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)
+    cbf = tc.GPPHOCBF(h, DoubleIntegrator(), gp, alphas=(1.0, 2.0), eta_bar=0.5)
+    filt = tc.SafetyFilter([cbf], u_min=-5.0, u_max=5.0, warn_infeasible=False)
+    ctrl = tc.Controller(lambda x, p: 4.0 * (p - x[..., :1]) - gp.mean(x), filt)
+    x, p, _ = _states(3)
+    _, _, box = filt.bounds(F64, 1)
+    with torch.no_grad(), tracing_autograd():
+        program = torch.export.export(_Step(ctrl, box, False), (x, p), strict=True)
+    kernels = [
+        node
+        for node in program.graph.nodes
+        if node.target is torch.ops.aten.exp.default
+        and tuple(node.meta["val"].shape) == (3, 20)
+    ]
+    assert len(kernels) == 1

@@ -269,9 +269,9 @@ class ConstraintMethod(nn.Module):
             )
         if graph:
             mu = self.gp.mean(x)
-        else:
+        else:  # the very x where it needs no detaching: a trace shares its mean
             with torch.no_grad():
-                mu = self.gp.mean(x.detach())
+                mu = self.gp.mean(x.detach() if x.requires_grad else x)
         want = tuple(grad_D.shape)
         if self.num_rows is not None:  # grad_D (..., K, p): one mean per state
             want = want[:-2] + want[-1:]
