@@ -1,12 +1,12 @@
 """The Panda controller's exported library with the export's default
 inductor options and with each of them turned the other way, timed
-alternately in one process (one thread): what memory planning and pointwise
-concatenation buy, at B = 1 and B = 256. Writes
-``benchmarks/export_options_ab.json``.
+alternately in one process (at one thread and at torch's default threads):
+what the stack, memory planning and pointwise concatenation buy, at B = 1
+and B = 256. Writes ``benchmarks/export_options_ab.json``.
 
     python scripts/export_options_ab.py [--out benchmarks/export_options_ab.json]
 
-Five exports (about a minute each on a fast host, several on a slow one). The
+Seven exports (about a minute each on a fast host, several on a slow one). The
 host's speed drifts between processes by tens of percent, so the libraries are
 compared only within this one run.
 """
@@ -22,12 +22,26 @@ from pathlib import Path
 
 import torch
 
+from torchcbf.experiments.reproduce import torch_threads
+from torchcbf.fastpath.exported import STACK_ALLOCATION as STACK
+
 #: per batch: the variants timed, as inductor options over the defaults
 VARIANTS = {
     1: {
         "default": {},
-        "without pointwise cat": {"force_pointwise_cat": False},
-        "without memory planning": {"memory_planning": False},
+        "pools instead of the stack": {
+            STACK: False,
+            "memory_planning": True,
+            "force_pointwise_cat": True,
+        },
+        "pools, all threads (the default before the stack)": {
+            STACK: False,
+            "memory_planning": True,
+            "force_pointwise_cat": True,
+            "cpp.threads": -1,
+        },
+        "heap (neither stack nor pools)": {STACK: False},
+        "with pointwise cat": {"force_pointwise_cat": True},
     },
     256: {
         "default": {},
@@ -58,15 +72,23 @@ def _time_variants(controller, example, variants, rounds, tmp, timed) -> dict:
     diff = {n: float((run(example)[0] - first).abs().max()) for n, run in runs.items()}
     calls = max(20, 1000 // example[0].shape[0])
     us = {name: [] for name in runs}
+    us_all = {name: [] for name in runs}
     for _ in range(rounds):
         for name, run in runs.items():
-            times = timed(lambda run=run: run(example), calls, 5)
+            with torch_threads(1):
+                times = timed(lambda run=run: run(example), calls, 5)
             us[name].append(1e6 * statistics.median(times))
+            times = timed(lambda run=run: run(example), calls, 5)
+            us_all[name].append(1e6 * statistics.median(times))
     return {
         "options": variants,
         "calls_per_round": calls,
         "library_us_per_round": us,
         "median_us": {name: statistics.median(v) for name, v in us.items()},
+        "library_us_per_round_default_threads": us_all,
+        "median_us_default_threads": {
+            name: statistics.median(v) for name, v in us_all.items()
+        },
         "max_abs_diff_vs_default": diff,
     }
 
@@ -86,14 +108,14 @@ def main(argv=None) -> int:
     from torchcbf.experiments.reproduce import machine_info
     from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH
 
-    torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(0)
     ctx = panda_context(BenchmarkSizes(), gen)
     controller = rt._controller(ctx)
     report = {
         "what": "Controller.export(info=False) of the benchmark's Panda controller, "
-        "library call alone (loader.run), one thread; median µs per call in each "
-        "round, the variants alternating within a round",
+        "library call alone (loader.run), at one thread and at torch's default "
+        f"threads ({torch.get_num_threads()}); median µs per call in each round, "
+        "the variants alternating within a round",
         "pointwise_cat_max_batch": POINTWISE_CAT_MAX_BATCH,
         "host_aten_add_us": {"before": rt.aten_add_us()},
     }

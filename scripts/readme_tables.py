@@ -570,8 +570,19 @@ def render_realtime_repeat(path: Path, repeat: Path) -> str:
         f"{_ms(a['ctrl'])} ms), while MuJoCo alone ran at {b['alone']:.1f} times "
         f"real time (the table: {a['alone']:.1f}); at N = 256 "
         f"{100 * b['share']:.0f}% of MuJoCo alone (the table: "
-        f"{100 * a['share']:.0f}%)."
+        f"{100 * a['share']:.0f}%).\n"
+        f"- The targets in the two runs: a real-time factor ≥ 5 at N = 1 "
+        f"({a['rtf']:.2f} and {b['rtf']:.2f}: {_met_in(a['rtf'], b['rtf'], 5.0)}); "
+        f"N = 256 at ≥ 60% of MuJoCo alone ({100 * a['share']:.0f}% and "
+        f"{100 * b['share']:.0f}%: {_met_in(a['share'], b['share'], 0.6)})."
     )
+
+
+def _met_in(first: float, second: float, target: float) -> str:
+    """Whether two runs reach a lower bound: "met in both runs", "met in
+    one of the two runs" or "not met"."""
+    n = (first >= target) + (second >= target)
+    return ("not met", "met in one of the two runs", "met in both runs")[n]
 
 
 def render_perf_realtime(path: Path) -> str:
@@ -604,6 +615,22 @@ def render_perf_realtime(path: Path) -> str:
                 f"N = {k[1:]} {v['max_abs_diff_vs_eager']:.1e}"
                 for k, v in rt.items()
                 if k.startswith("N") and isinstance(v, dict)
+            )
+            + "."
+        )
+    shares = {
+        k: v["closed_loop"]["rate_over_mujoco_alone_rounds"]
+        for k, v in rt.items()
+        if k.startswith("N") and "rate_over_mujoco_alone_rounds" in v["closed_loop"]
+    }
+    if shares:
+        lines.append(
+            "- The closed loop and MuJoCo alone alternate in rounds; the table "
+            "is the round with the median share, and the shares of the rounds "
+            "(default threads) are "
+            + "; ".join(
+                f"N = {k[1:]}: " + ", ".join(f"{100 * x:.0f}%" for x in v)
+                for k, v in shares.items()
             )
             + "."
         )
@@ -703,25 +730,32 @@ def render_export_options(path: Path) -> str:
     turned the other way, one process."""
     d = json.loads(path.read_text())
     rows = [
-        "| batch | variant | library µs per call (median of rounds) | "
-        "vs default | max abs diff vs default |",
-        "|---|---|---|---|---|",
+        "| batch | variant | library µs per call, one thread (median of rounds) | "
+        "vs default | default threads | vs default | max abs diff vs default |",
+        "|---|---|---|---|---|---|---|",
     ]
     for key in ("B1", "B256"):
         part = d[key]
-        med = part["median_us"]
+        med, med_all = part["median_us"], part.get("median_us_default_threads")
         for name, us in med.items():
+            every = "— | —"
+            if med_all:
+                every = (
+                    f"{med_all[name]:.0f} | {med_all[name] / med_all['default']:.2f}×"
+                )
             rows.append(
                 f"| {key[1:]} | {name} | {us:.0f} | {us / med['default']:.2f}× | "
-                f"{part['max_abs_diff_vs_default'][name]:.1e} |"
+                f"{every} | {part['max_abs_diff_vs_default'][name]:.1e} |"
             )
     m, host = d["machine"], d["host_aten_add_us"]
     rounds = len(next(iter(d["B1"]["library_us_per_round"].values())))
     return "\n".join(rows) + (
         f"\n\n`scripts/export_options_ab.py`: {rounds} rounds, the variants "
-        f"alternating, one thread, on {m['cpu']} ({m['cores']} cores; host `a + b` "
-        f"{host['before']:.1f} / {host['after']:.1f} µs before / after). Pointwise "
-        f"concatenation is the default up to B = {d['pointwise_cat_max_batch']}."
+        f"alternating, on {m['cpu']} ({m['cores']} cores, torch threads "
+        f"{m['torch_threads']}; host `a + b` {host['before']:.1f} / "
+        f"{host['after']:.1f} µs before / after). At B = 1 the default is the "
+        f"stack on one thread; pointwise concatenation is the default from B = 2 "
+        f"up to B = {d['pointwise_cat_max_batch']} (and at B = 1 off the stack)."
     )
 
 

@@ -166,7 +166,7 @@ def test_realtime_section_quick():
 
     import torchcbf as tc
     from torchcbf.apps.benchmark import panda_gp
-    from torchcbf.apps.benchmark.realtime import section_realtime
+    from torchcbf.apps.benchmark.realtime import ROUNDS, section_realtime
 
     panda = tc.robots.Panda()
     gp = panda_gp(panda, 30, torch.Generator().manual_seed(0))
@@ -190,6 +190,9 @@ def test_realtime_section_quick():
         c = r["closed_loop"]
         assert c["controller_p99_ms"] >= c["controller_median_ms"] > 0
         assert c["rate_over_mujoco_alone"] > 0
+        rounds = c["rate_over_mujoco_alone_rounds"]
+        assert len(rounds) == ROUNDS and c["rate_over_mujoco_alone"] in rounds
+        assert sorted(rounds)[ROUNDS // 2] == c["rate_over_mujoco_alone"]
     assert rt["N1"]["closed_loop"]["n_steps"] == 4
     assert "1_thread" in rt["N1"] and "lean_call" not in rt["N1"]
     assert rt["host_aten_add_us"]["before"] > 0

@@ -106,12 +106,17 @@ def test_default_export_options():
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH + 1) == {
         "memory_planning": True
     }
-    # one state: one thread and the buffers on the stack, with or without a loop
-    one = {
-        "memory_planning": False,
-        STACK_ALLOCATION: True,
-        "cpp.threads": 1,
-        "force_pointwise_cat": True,
-    }
+    # one state: one thread and the buffers on the stack; where the stack
+    # cannot be had (or with a loop), pools (unless a loop) and one thread
+    one = {"memory_planning": False, STACK_ALLOCATION: True, "cpp.threads": 1}
     assert _default_configs(straight, 1) == one
-    assert _default_configs(loop, 1) == one
+    fallback = {"cpp.threads": 1, "force_pointwise_cat": True}
+    assert _default_configs(loop, 1) == {"memory_planning": False, **fallback}
+    assert _default_configs(straight, 1, stack=False) == {
+        "memory_planning": True,
+        **fallback,
+    }
+    assert _default_configs(loop, 1, stack=False) == {
+        "memory_planning": False,
+        **fallback,
+    }

@@ -601,7 +601,9 @@ POINTWISE_CAT_MAX_BATCH = 64
 STACK_ALLOCATION = "aot_inductor.allow_stack_allocation"
 
 
-def _default_configs(program: torch.export.ExportedProgram, batch: int | None) -> dict:
+def _default_configs(
+    program: torch.export.ExportedProgram, batch: int | None, stack: bool = True
+) -> dict:
     """Inductor options of an export unless the caller's say otherwise
     (``batch``: the static batch, ``None`` for a dynamic one).
 
@@ -610,21 +612,24 @@ def _default_configs(program: torch.export.ExportedProgram, batch: int | None) -
     allocations down to 3). Not for a graph with a ``while_loop`` (the
     many-row QP): inductor's C++ code for the loop's body then does not
     compile (torch 2.13). Pointwise concatenation up to
-    :data:`POINTWISE_CAT_MAX_BATCH`. Both measured in
-    benchmarks/export_options_ab.json.
+    :data:`POINTWISE_CAT_MAX_BATCH`.
 
-    One state (``batch == 1``, a control loop's call): one thread, since
-    forking two threads for a kernel of one state costs more than the kernel,
-    and the buffers on the stack, no allocation per call at all. Inductor
-    takes the stack only for a graph without an external (BLAS, LAPACK)
-    call, and not together with memory planning; :func:`_aot_package`
-    compiles again with pools when it did not. The Panda controller's
-    library at B = 1 measured 45 µs with pools, 30 µs so."""
+    One state (``batch == 1``, a control loop's call; ``stack``): one thread,
+    since forking two threads for a kernel of one state costs more than the
+    kernel, and the buffers on the stack, no allocation per call at all (and
+    views cost nothing there, so no pointwise concatenation). Inductor takes
+    the stack only for a graph without an external (BLAS, LAPACK) call, and
+    not together with memory planning; :func:`_aot_package` then compiles
+    again with ``stack=False``. Not for a graph with a ``while_loop`` either:
+    the many-row QP's LAPACK and batched products keep the cell's step off
+    the stack, and its compile takes minutes. All measured in
+    benchmarks/export_options_ab.json."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
+    if batch == 1 and stack and not has_loop:
+        return {"memory_planning": False, STACK_ALLOCATION: True, "cpp.threads": 1}
     configs = {"memory_planning": not has_loop}
     if batch == 1:
-        configs.update({"memory_planning": False, STACK_ALLOCATION: True})
         configs["cpp.threads"] = 1
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
         configs["force_pointwise_cat"] = True
@@ -708,17 +713,16 @@ def _aot_package(
             buffers = buffer_placement(path)
             chosen = STACK_ALLOCATION not in (inductor_configs or {})
             if configs.get(STACK_ALLOCATION) and chosen and buffers == "heap":
-                # an external call kept the buffers on the heap: pools instead,
-                # unless a while_loop rules them out too
-                configs[STACK_ALLOCATION] = False
-                configs["memory_planning"] = _default_configs(program, None)[
-                    "memory_planning"
-                ]
-                if configs["memory_planning"]:
-                    path = torch._inductor.aoti_compile_and_package(
-                        program, package_path=str(target), inductor_configs=configs
-                    )
-                    buffers = buffer_placement(path)
+                # an external call kept the buffers on the heap: pools instead
+                configs = {
+                    **_default_configs(program, static_batch, stack=False),
+                    **(inductor_configs or {}),
+                    "aot_inductor.metadata": configs["aot_inductor.metadata"],
+                }
+                path = torch._inductor.aoti_compile_and_package(
+                    program, package_path=str(target), inductor_configs=configs
+                )
+                buffers = buffer_placement(path)
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
     return runner, kept, buffers

@@ -9,7 +9,9 @@ factor (simulated over wall time, MuJoCo included) and the controller's
 latency. At ``N = 256`` the batched loop's rate is set against MuJoCo stepping
 alone in the same run: the same loop replaying the logged commands (the same
 trajectory, with the controller's call replaced by handing back a tensor).
-Both run at torch's default threads and at one thread (``1_thread``).
+The two alternate for :data:`ROUNDS` rounds, and the rows are the round with
+the median share. Both run at torch's default threads and at one thread
+(``1_thread``).
 
 The host's speed is recorded next to the numbers (the µs of a 3-element
 float64 ``aten::add``, before and after). ``--quick`` runs the eager controller
@@ -101,20 +103,38 @@ def _replay(commands: np.ndarray):
     return lambda x, *inputs: next(it)
 
 
+#: Rounds of the closed loop and MuJoCo alone, one after the other: this
+#: shared host's speed drifts within seconds (MuJoCo alone at N = 256 measured
+#: 2.2 to 5.2 ms per step in six runs of one evening), so the share is the
+#: median of each round's own pair, not one pair of runs.
+ROUNDS = 5
+
+
 def _loop_rows(ctrl, n_envs: int, n_steps: int, q0, ctx) -> tuple[dict, dict]:
-    """The closed loop and MuJoCo alone (the replay), ``N`` environments."""
+    """The closed loop and MuJoCo alone (the replay), ``N`` environments, in
+    :data:`ROUNDS` alternating rounds: the rows of the round whose share is
+    the median, with every round's share."""
     loop = RealTimeLoop(ctx["panda"], n_envs, disturbance_scale=DISTURBANCE_SCALE)
     ref = _reference(n_steps, loop.dt, n_envs)
     warm = min(20, n_steps)
     loop.run(ctrl, warm, inputs=ref, q0=q0)
-    closed = loop.run(ctrl, n_steps, inputs=ref, q0=q0)
-    alone = loop.run(_replay(closed.u), n_steps, inputs=ref, q0=q0)
+    rounds = []
+    for _ in range(ROUNDS):
+        closed = loop.run(ctrl, n_steps, inputs=ref, q0=q0)
+        alone = loop.run(_replay(closed.u), n_steps, inputs=ref, q0=q0)
+        # the closed loop's rate over MuJoCo alone's, on the same steps
+        rounds.append((alone.wall_s / closed.wall_s, closed, alone))
+    shares = [share for share, _, _ in rounds]
+    share, closed, alone = sorted(rounds, key=lambda r: r[0])[len(rounds) // 2]
     row = closed.summary()
     row["env_steps_per_s"] = n_envs * n_steps / closed.wall_s
     mujoco = alone.summary()
     mujoco["env_steps_per_s"] = n_envs * n_steps / alone.wall_s
-    mujoco["same_trajectory"] = bool(np.array_equal(alone.states, closed.states))
-    row["rate_over_mujoco_alone"] = row["env_steps_per_s"] / mujoco["env_steps_per_s"]
+    mujoco["same_trajectory"] = all(
+        bool(np.array_equal(a.states, c.states)) for _, c, a in rounds
+    )
+    row["rate_over_mujoco_alone"] = share
+    row["rate_over_mujoco_alone_rounds"] = shares
     return {"closed_loop": row, "mujoco_alone": mujoco}, {"log": closed, "ref": ref}
 
 
