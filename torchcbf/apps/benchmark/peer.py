@@ -347,6 +347,7 @@ def _ours(sizes, controller, x, x_des, log) -> dict:
         t0 = time.perf_counter()
         exported = controller.export(x[:1], x_des[:1], info=False)
         out["export_s"] = time.perf_counter() - t0
+        out["exported_buffers"] = exported.buffers
         out["exported_fn"] = exported
     return out
 

@@ -86,13 +86,18 @@ def _exported(
             log(f"realtime: not reusing the package {name}: {e}")
         else:
             if loaded.shapes == shapes and not loaded.info:
-                return loaded, {"package": "loaded"}
+                return loaded, {"package": "loaded", "buffers": loaded.buffers}
     log(f"realtime: exporting the Panda controller ({name}; minutes)")
     t0 = time.perf_counter()
     exported = controller.export(
         *example, info=False, package_path=path, dynamic_batch=dynamic
     )
-    return exported, {"package": "exported", "export_s": time.perf_counter() - t0}
+    seconds = time.perf_counter() - t0
+    return exported, {
+        "package": "exported",
+        "export_s": seconds,
+        "buffers": exported.buffers,
+    }
 
 
 def _replay(commands: np.ndarray):
