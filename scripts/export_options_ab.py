@@ -41,7 +41,7 @@ VARIANTS = {
             "cpp.threads": -1,
         },
         "heap (neither stack nor pools)": {STACK: False},
-        "with pointwise cat": {"force_pointwise_cat": True},
+        "without pointwise cat": {"force_pointwise_cat": False},
     },
     256: {
         "default": {},

@@ -754,8 +754,8 @@ def render_export_options(path: Path) -> str:
         f"alternating, on {m['cpu']} ({m['cores']} cores, torch threads "
         f"{m['torch_threads']}; host `a + b` {host['before']:.1f} / "
         f"{host['after']:.1f} µs before / after). At B = 1 the default is the "
-        f"stack on one thread; pointwise concatenation is the default from B = 2 "
-        f"up to B = {d['pointwise_cat_max_batch']} (and at B = 1 off the stack)."
+        f"stack on one thread; pointwise concatenation is the default up to "
+        f"B = {d['pointwise_cat_max_batch']}."
     )
 
 

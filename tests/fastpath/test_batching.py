@@ -108,7 +108,12 @@ def test_default_export_options():
     }
     # one state: one thread and the buffers on the stack; where the stack
     # cannot be had (or with a loop), pools (unless a loop) and one thread
-    one = {"memory_planning": False, STACK_ALLOCATION: True, "cpp.threads": 1}
+    one = {
+        "memory_planning": False,
+        STACK_ALLOCATION: True,
+        "cpp.threads": 1,
+        "force_pointwise_cat": True,
+    }
     assert _default_configs(straight, 1) == one
     fallback = {"cpp.threads": 1, "force_pointwise_cat": True}
     assert _default_configs(loop, 1) == {"memory_planning": False, **fallback}

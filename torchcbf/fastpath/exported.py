@@ -616,19 +616,22 @@ def _default_configs(
 
     One state (``batch == 1``, a control loop's call; ``stack``): one thread,
     since forking two threads for a kernel of one state costs more than the
-    kernel, and the buffers on the stack, no allocation per call at all (and
-    views cost nothing there, so no pointwise concatenation). Inductor takes
-    the stack only for a graph without an external (BLAS, LAPACK) call, and
-    not together with memory planning; :func:`_aot_package` then compiles
-    again with ``stack=False``. Not for a graph with a ``while_loop`` either:
+    kernel, and the buffers on the stack, no allocation per call at all.
+    Inductor takes the stack only for a graph without an external (BLAS,
+    LAPACK) call, and not together with memory planning; :func:`_aot_package`
+    then compiles again with ``stack=False``. Pointwise concatenation stays:
+    without it the Panda controller's library is a tenth faster, but the
+    Panda filter's step and a toy controller (the slow tests of the
+    placement) lose the stack. Not for a graph with a ``while_loop`` either:
     the many-row QP's LAPACK and batched products keep the cell's step off
     the stack, and its compile takes minutes. All measured in
     benchmarks/export_options_ab.json."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
     if batch == 1 and stack and not has_loop:
-        return {"memory_planning": False, STACK_ALLOCATION: True, "cpp.threads": 1}
-    configs = {"memory_planning": not has_loop}
+        configs = {"memory_planning": False, STACK_ALLOCATION: True}
+    else:
+        configs = {"memory_planning": not has_loop}
     if batch == 1:
         configs["cpp.threads"] = 1
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
