@@ -573,8 +573,8 @@ def render_realtime_repeat(path: Path, repeat: Path) -> str:
         f"{100 * a['share']:.0f}%).\n"
         f"- The targets in the two runs: a real-time factor ≥ 5 at N = 1 "
         f"({a['rtf']:.2f} and {b['rtf']:.2f}: {_met_in(a['rtf'], b['rtf'], 5.0)}); "
-        f"N = 256 at ≥ 60% of MuJoCo alone ({100 * a['share']:.0f}% and "
-        f"{100 * b['share']:.0f}%: {_met_in(a['share'], b['share'], 0.6)})."
+        f"N = 256 at ≥ 60% of MuJoCo alone ({100 * a['share']:.1f}% and "
+        f"{100 * b['share']:.1f}%: {_met_in(a['share'], b['share'], 0.6)})."
     )
 
 
