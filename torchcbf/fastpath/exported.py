@@ -619,13 +619,13 @@ def _default_configs(
     kernel, and the buffers on the stack, no allocation per call at all.
     Inductor takes the stack only for a graph without an external (BLAS,
     LAPACK) call, and not together with memory planning; :func:`_aot_package`
-    then compiles again with ``stack=False``. Pointwise concatenation stays:
-    without it the Panda controller's library is a tenth faster, but the
-    Panda filter's step and a toy controller (the slow tests of the
-    placement) lose the stack. Not for a graph with a ``while_loop`` either:
-    the many-row QP's LAPACK and batched products keep the cell's step off
-    the stack, and its compile takes minutes. All measured in
-    benchmarks/export_options_ab.json."""
+    then compiles again with ``stack=False``. The stack is not asked for a
+    graph with a ``while_loop``: the many-row QP's LAPACK and batched
+    products keep the cell's step off it anyway, and its compile takes
+    minutes. Pointwise concatenation stays at one state: without it the
+    Panda controller's library is a tenth faster, but the Panda filter's step
+    and a toy controller (the slow tests of the placement) lose the stack.
+    All measured in benchmarks/export_options_ab.json."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
     if batch == 1 and stack and not has_loop:
@@ -659,9 +659,10 @@ def _aot_package(
     step, args, metadata, package_path, inductor_configs, dynamic_batch=False
 ):
     """``torch.export`` of ``step`` at ``args`` and AOTInductor: ``(runner,
-    kept path or None, buffer placement)`` (:func:`buffer_placement`). ``dynamic_batch``: dimension 0 of every input is one
-    symbolic batch (from :data:`DYNAMIC_MIN_BATCH` on); the metadata then
-    records the largest intermediate per element, which sets the chunk."""
+    kept path or None, buffer placement)`` (:func:`buffer_placement`).
+    ``dynamic_batch``: dimension 0 of every input is one symbolic batch (from
+    :data:`DYNAMIC_MIN_BATCH` on); the metadata then records the largest
+    intermediate per element, which sets the chunk."""
     dynamic_shapes = None
     if dynamic_batch:
         batch = torch.export.Dim("batch", min=DYNAMIC_MIN_BATCH)
