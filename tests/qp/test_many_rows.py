@@ -307,6 +307,42 @@ def test_traced_path_equals_eager(monkeypatch):
         assert bool(single.certified.all())
 
 
+def test_eager_loop_dropping_finished_elements_changes_no_answer(monkeypatch):
+    """The eager loop goes on with the unfinished elements alone once few are
+    left: every element takes the iterations it takes in the whole batch, so
+    the answers are those of the loop that keeps every element (compaction
+    off), on every family, for the hard and the relaxed problem: the same
+    verdicts, the same solution to rounding (a batched product's rounding
+    depends on the batch's size), the multipliers where they are unique (a
+    rounding difference can end a degenerate problem on another working set
+    of the same optimum)."""
+    parts = [FAMILIES[name](60, 42, 7, seed=k) for k, name in enumerate(FAMILIES, 70)]
+    u_nom, A, b = (torch.cat(x) for x in zip(*parts, strict=True))
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    rounds = []
+    real_round = many_rows._round
+
+    def counted(cons, st, z_nom, tol):
+        rounds.append(st.z.shape[0])
+        return real_round(cons, st, z_nom, tol)
+
+    monkeypatch.setattr(many_rows, "_round", counted)
+    compacted = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    sizes = rounds.copy()
+    monkeypatch.setattr(many_rows, "COMPACT_SHARE", 0.0)
+    rounds.clear()
+    whole = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    assert len(set(rounds)) <= 2  # the hard batch, the relaxed one: never less
+    assert min(sizes) < min(rounds)  # the compacted loop did shrink
+    assert torch.equal(compacted.feasible, whole.feasible)
+    assert torch.equal(compacted.certified, whole.certified)
+    assert bool(whole.certified.all()) and int((~whole.feasible).sum()) == 60
+    assert float((compacted.u - whole.u).abs().amax()) <= 1e-12 * U
+    assert float((compacted.slack - whole.slack).abs().amax()) <= 1e-12
+    unique = slice(0, 60)  # the family "feasible": no degenerate vertex
+    assert float((compacted.nu - whole.nu)[unique].abs().amax()) <= 1e-12
+
+
 def _python_cond(pred, true_fn, false_fn, operands):
     """``torch.cond``'s semantics, run eagerly."""
     return true_fn(*operands) if bool(pred) else false_fn(*operands)
