@@ -343,6 +343,35 @@ def test_eager_loop_dropping_finished_elements_changes_no_answer(monkeypatch):
     assert float((compacted.nu - whole.nu)[unique].abs().amax()) <= 1e-12
 
 
+def test_every_traced_loop_runs_at_least_once(monkeypatch):
+    """AOTInductor (torch 2.13) returns a wrong carried value from a
+    ``while_loop`` that runs zero times, so no traced loop may: the hard
+    problem's, and the relaxed problem's when a batch needs it (one
+    infeasible element among feasible ones, and a whole infeasible batch)."""
+    feas = FAMILIES["feasible"](30, 42, 7, seed=3)
+    infeas = FAMILIES["infeasible"](30, 42, 7, seed=4)
+    one_bad = [torch.cat([a[:29], c[:1]]) for a, c in zip(feas, infeas, strict=True)]
+    trips = []
+
+    def counted_while_loop(cond, body, carried):
+        n = 0
+        while bool(cond(*carried)):
+            carried = body(*carried)
+            n += 1
+        trips.append(n)
+        return carried
+
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    monkeypatch.setattr(torch, "while_loop", counted_while_loop)
+    monkeypatch.setattr(torch, "cond", _python_cond)
+    for (u_nom, A, b), loops in ((feas, 1), (one_bad, 2), (infeas, 2)):
+        trips.clear()
+        lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+        sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+        assert bool(sol.certified.all())
+        assert len(trips) == loops and min(trips) >= 1, trips
+
+
 def _python_cond(pred, true_fn, false_fn, operands):
     """``torch.cond``'s semantics, run eagerly."""
     return true_fn(*operands) if bool(pred) else false_fn(*operands)

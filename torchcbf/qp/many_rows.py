@@ -18,6 +18,12 @@ which adds ``q = 1/ρ`` to their Gram diagonal and makes them always independent
 (so its working set can exceed ``n``: it gets ``n + r`` slots; with a large
 ``ρ`` many rows end up violated by a hair at once).
 
+Most elements of a batch are done after a few iterations and a few need many:
+once at most :data:`COMPACT_SHARE` of the batch still iterates, the eager loop
+goes on with those elements alone. Elements never mix, so each takes the
+iterations it would take in the whole batch. (The traced loop keeps the whole
+batch: see :func:`_traced_loop`.)
+
 The answer is then recomputed by the closed form on the final working set
 (a small solve, the only step autograd sees; for the relaxed problem an
 ``n x n`` one, its slacks eliminated), and certified by its KKT residual.
@@ -54,6 +60,10 @@ RELAXED_ROUNDING = 8.0
 # Iterations between two exact recomputations of the working set's inverse
 # Gram matrix (see :func:`_refresh`).
 REFRESH_EVERY = 4
+# Share of the batch still iterating at or below which the eager loop goes on
+# with those elements alone (a gather of the state costs less than a round on
+# the finished ones).
+COMPACT_SHARE = 0.5
 
 
 def default_iterations(n: int, r: int) -> int:
@@ -350,11 +360,6 @@ def _eager_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _Sta
     return _put(full, where, st)
 
 
-#: Share of the batch still iterating at or below which the eager loop drops
-#: the finished elements (a gather of the state, cheaper than a round on them).
-COMPACT_SHARE = 0.5
-
-
 def _take(fields: tuple, keep: torch.Tensor) -> tuple:
     """The elements ``keep`` of every batch field (``_State`` or
     ``_Constraints``; a float, ``q``, is shared)."""
@@ -379,7 +384,14 @@ def _round(cons: _Constraints, st: _State, z_nom, tol) -> _State:
 def _traced_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _State:
     """The rounds as one ``torch.while_loop``: traced once (an unrolled loop
     costs ``torch.export`` seconds per iteration), and it still stops once
-    every element is done."""
+    every element is done.
+
+    It is not compacted as the eager loop is (the whole batch, then the few
+    elements left in a second loop of fixed size): that makes loops that run
+    zero times, and AOTInductor (torch 2.13) returns a wrong carried value
+    from a ``while_loop`` that runs zero times. This loop runs at least once,
+    since the hard problem's elements all start unfinished and the relaxed
+    problem runs only when one of its elements needs it."""
 
     def cond(k, *fields):
         return (k < rounds) & ~_State(*fields).done.all()
