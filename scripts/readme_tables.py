@@ -802,7 +802,41 @@ def render_perf_cell(path: Path) -> str:
         f"{c['active_rows_mean']:.1f}, feasible {100 * c['feasible_fraction']:.0f}%.",
         f"- The host: {_host(d, {})}.",
     ]
+    if ex:
+        lines.append(f"- Issue 17's targets in this run: {_cell_targets(c)}.")
     return "\n".join(lines)
+
+
+#: Issue 17's speed targets for the cell: the exported B = 1 command's median
+#: (ms, at most), the exported batch's states/s and the closed loop with the
+#: exported controller's env-steps/s (at least).
+CELL_TARGETS = {"B1_ms": 0.3, "batched_states_per_s": 100e3, "loop_env_steps": 20e3}
+
+
+def _cell_targets(c: dict) -> str:
+    """The cell's targets, each with this run's figure and verdict."""
+    ex, t = c["exported"], CELL_TARGETS
+    b1 = ex["B1_command_1_thread"]["median_ms"]
+    parts = [
+        f"exported B = 1 ≤ {t['B1_ms']} ms: {_ms(b1)} ms, " + _met(b1 <= t["B1_ms"])
+    ]
+    for k, v in ex["batched"].items():
+        rate = v["states_per_s"]
+        parts.append(
+            f"B = {k} ≥ {_rate(t['batched_states_per_s'])} states/s: "
+            f"{_rate(rate)}, " + _met(rate >= t["batched_states_per_s"])
+        )
+    for k, v in c.get("closed_loop_exported", {}).items():
+        rate = v["env_steps_per_s"]
+        parts.append(
+            f"closed loop N = {k} ≥ {_rate(t['loop_env_steps'])} env-steps/s: "
+            f"{_rate(rate)}, " + _met(rate >= t["loop_env_steps"])
+        )
+    return "; ".join(parts)
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "not met"
 
 
 def render_peer_side_by_side(path: Path) -> str:

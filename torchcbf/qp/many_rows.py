@@ -389,9 +389,10 @@ def _traced_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _St
     It is not compacted as the eager loop is (the whole batch, then the few
     elements left in a second loop of fixed size): that makes loops that run
     zero times, and AOTInductor (torch 2.13) returns a wrong carried value
-    from a ``while_loop`` that runs zero times. This loop runs at least once,
-    since the hard problem's elements all start unfinished and the relaxed
-    problem runs only when one of its elements needs it."""
+    from a ``while_loop`` that runs zero times (as
+    ``scripts/aoti_zero_trip_while_loop.py`` shows). This loop runs at least
+    once, since the hard problem's elements all start unfinished and the
+    relaxed problem runs only when one of its elements needs it."""
 
     def cond(k, *fields):
         return (k < rounds) & ~_State(*fields).done.all()
