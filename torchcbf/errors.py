@@ -41,6 +41,11 @@ class ModelError(TorchCBFError, ValueError):
     """A robot model (MJCF) is missing, unreadable or lacks a named element."""
 
 
+class ModelWarning(UserWarning):
+    """A robot model has something the library's dynamics leave out (e.g.
+    passive joint forces that MuJoCo applies)."""
+
+
 class InfeasibleQPWarning(UserWarning):
     """A safety-filter QP had no feasible point; the relaxed solution was used."""
 

@@ -11,13 +11,14 @@ published numbers they were written from; the refusals; a MuJoCo loop run.
 from __future__ import annotations
 
 import math
+import warnings
 
 import mujoco
 import numpy as np
 import pytest
 import torch
 
-from torchcbf.errors import ConfigurationError, ModelError
+from torchcbf.errors import ConfigurationError, ModelError, ModelWarning
 from torchcbf.robots import IIWA14, Manipulator, Panda, PointSet, UR5e
 from torchcbf.robots.panda import DEFAULT_MJCF as PANDA_MJCF
 from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
@@ -379,6 +380,34 @@ def test_refused_models_name_the_problem(case):
     xml, match = BAD_MODELS[case]
     with pytest.raises(ModelError, match=match):
         Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
+
+
+PASSIVE_MODELS = {
+    "damping": ('damping="0.5"', "", r"damping on \['j0'\]"),
+    "stiffness": ('stiffness="2"', "", r"stiffness on \['j0'\]"),
+    "friction loss": ('frictionloss="0.1"', "", r"frictionloss on \['j0'\]"),
+    "gravity compensation": ("", "gravcomp", "gravity compensation"),
+}
+
+
+@pytest.mark.parametrize("case", list(PASSIVE_MODELS))
+def test_passive_joint_forces_are_named_in_a_warning(case):
+    """Passive forces MuJoCo applies and ``f`` leaves out warn, naming the
+    joints; the arm still loads (its ``M`` and ``C q' + G`` are MuJoCo's)."""
+    joint0, body, match = PASSIVE_MODELS[case]
+    xml = _chain(joint0=joint0)
+    if body:
+        xml = xml.replace('<body name="a">', '<body name="a" gravcomp="1">')
+    with pytest.warns(ModelWarning, match=match):
+        arm = Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
+    assert arm.nq == 2
+
+
+def test_the_in_repo_arms_load_without_a_model_warning():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ModelWarning)
+        for make in ARMS.values():
+            make()
 
 
 def test_refused_arguments(tmp_path):

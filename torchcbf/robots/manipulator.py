@@ -8,9 +8,10 @@ so ``f = [q'; −M^{-1}(C q' + G)]``, ``g = [0; M^{-1}]`` and ``D = [0; I_nq]``
 (``δ = −M^{-1} τ_d`` is the acceleration-level disturbance). ``M`` includes
 MuJoCo's armature. Dynamics come from :class:`~torchcbf.dynamics.RigidBodyDynamics`
 on the compiled MJCF, the end-effector and any further points' kinematics from
-the same pass. Passive joint forces (damping, stiffness, friction loss) are not
-part of ``f``: MuJoCo applies them, the model here does not (the in-repo arms
-set none).
+the same pass. Passive joint forces (damping, stiffness, friction loss,
+gravity compensation) are not part of ``f``: MuJoCo applies them, the model
+here does not, and loading a model that has them warns (``ModelWarning``,
+naming the joints; the in-repo arms set none).
 """
 
 from __future__ import annotations
@@ -33,7 +34,13 @@ from torchcbf.dynamics.rigid_body import (
     SiteTerms,
     chain_from_model,
 )
-from torchcbf.errors import ConfigurationError, ModelError, ShapeError
+from torchcbf.errors import (
+    ConfigurationError,
+    ModelError,
+    ModelWarning,
+    ShapeError,
+    warn_caller,
+)
 from torchcbf.fastpath.compiled import compile_fn
 from torchcbf.fastpath.trace_memo import once
 from torchcbf.systems.control_affine import ControlAffineSystem
@@ -184,6 +191,33 @@ def build_kinematic_chain(path: Path, model: mujoco.MjModel) -> pk.Chain:
 
 def _actuator_name(model: mujoco.MjModel, a: int) -> str:
     return model.actuator(a).name or f"<actuator {a}>"
+
+
+def _warn_passive_forces(model: mujoco.MjModel) -> None:
+    """Warn, naming the joints, when MuJoCo would apply passive joint forces
+    (damping, stiffness, friction loss, gravity compensation) that ``f``
+    leaves out: the filter's model then differs from the simulated arm by
+    them, and only a disturbance model (the GP) can account for them."""
+    terms = {
+        "damping": np.asarray(model.dof_damping),
+        "stiffness": np.asarray(model.jnt_stiffness),
+        "frictionloss": np.asarray(model.dof_frictionloss),
+    }
+    found = []
+    for what, values in terms.items():
+        joints = [model.joint(j).name or f"<joint {j}>" for j in np.flatnonzero(values)]
+        if joints:
+            found.append(f"{what} on {joints}")
+    if np.any(np.asarray(model.body_gravcomp) != 0):
+        found.append("gravity compensation (body gravcomp)")
+    if found:
+        warn_caller(
+            "the model has passive joint forces that MuJoCo applies and the "
+            f"Manipulator's dynamics f do not include: {'; '.join(found)}. The "
+            "filter's model then differs from the simulated arm by them; set "
+            "them to 0 in the MJCF, or let a disturbance model learn them",
+            ModelWarning,
+        )
 
 
 def _check_actuators(model: mujoco.MjModel) -> None:
@@ -367,6 +401,7 @@ class Manipulator(ControlAffineSystem):
         self.nq = nq
         self.rigid_body = RigidBodyDynamics(model)  # refuses non-hinge joints, trees
         _check_actuators(model)
+        _warn_passive_forces(model)
         site_names = [model.site(s).name for s in range(model.nsite)]
         if ee_site not in site_names:
             where = path.name if path is not None else "the given MjModel"
