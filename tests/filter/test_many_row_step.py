@@ -189,3 +189,31 @@ def test_exported_cell_step_on_infeasible_elements_equals_eager(
     for i, (u1, info1) in enumerate(singles):
         assert_close(u1, u[i : i + 1], 1e-10)
         assert torch.equal(info1.feasible, info.feasible[i : i + 1])
+
+
+@pytest.mark.slow
+def test_exported_cell_step_of_a_compacted_batch_equals_eager(
+    cell_filter, assert_close
+):
+    """At B = COMPACT_MIN_BATCH the exported hard problem's loop comes in two
+    parts (the whole batch, then the elements left, behind a torch.cond), and
+    the infeasible elements take the relaxed problem: the eager answers and
+    verdicts, every call answered by the library."""
+    from torchcbf.qp.many_rows import COMPACT_MIN_BATCH
+
+    x, u_nom = cell_inputs(COMPACT_MIN_BATCH, seed=11)
+    x[:16, 7:] *= 10.0  # some of these cannot stop in time: infeasible
+    cell_filter.warn_infeasible = False
+    with torch.no_grad():
+        u, info = cell_filter.eager_forward(x, u_nom)
+        exported = cell_filter.export(x, u_nom)
+        u_ex, info_ex = exported(x, u_nom)
+        u_f, info_f = exported(x[16:].repeat(4, 1)[:COMPACT_MIN_BATCH], u_nom)
+    cell_filter.warn_infeasible = True
+    n_infeasible = int((~info.feasible).sum())
+    assert 0 < n_infeasible < 16, n_infeasible
+    assert info_ex.path == "exported" and info_f.path == "exported"
+    assert_close(u_ex, u, 1e-10)
+    assert torch.equal(info_ex.feasible, info.feasible)
+    assert_close(info_ex.slack, info.slack, 1e-10)
+    assert bool(info_f.feasible.all())  # the relaxed problem skipped whole

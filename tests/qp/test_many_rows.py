@@ -343,33 +343,71 @@ def test_eager_loop_dropping_finished_elements_changes_no_answer(monkeypatch):
     assert float((compacted.nu - whole.nu)[unique].abs().amax()) <= 1e-12
 
 
-def test_every_traced_loop_runs_at_least_once(monkeypatch):
-    """AOTInductor (torch 2.13) returns a wrong carried value from a
-    ``while_loop`` that runs zero times, so no traced loop may: the hard
-    problem's, and the relaxed problem's when a batch needs it (one
-    infeasible element among feasible ones, and a whole infeasible batch)."""
-    feas = FAMILIES["feasible"](30, 42, 7, seed=3)
-    infeas = FAMILIES["infeasible"](30, 42, 7, seed=4)
-    one_bad = [torch.cat([a[:29], c[:1]]) for a, c in zip(feas, infeas, strict=True)]
-    trips = []
+def _counting_while_loop(trips: list):
+    """``torch.while_loop``'s semantics eagerly, appending ``(batch, trips)``
+    of every loop run to ``trips``."""
 
-    def counted_while_loop(cond, body, carried):
+    def while_loop(cond, body, carried):
         n = 0
         while bool(cond(*carried)):
             carried = body(*carried)
             n += 1
-        trips.append(n)
+        trips.append((carried[1].shape[0], n))  # carried[1]: the state's z
         return carried
 
+    return while_loop
+
+
+def test_every_traced_loop_runs_at_least_once(monkeypatch):
+    """AOTInductor (torch 2.13) returns a wrong carried value from a
+    ``while_loop`` that runs zero times, so no traced loop may: the hard
+    problem's parts, the relaxed problem's when a batch needs it (one
+    infeasible element among feasible ones, and a whole infeasible batch),
+    at a batch below and at one above COMPACT_MIN_BATCH."""
+    trips = []
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
-    monkeypatch.setattr(torch, "while_loop", counted_while_loop)
+    monkeypatch.setattr(torch, "while_loop", _counting_while_loop(trips))
     monkeypatch.setattr(torch, "cond", _python_cond)
-    for (u_nom, A, b), loops in ((feas, 1), (one_bad, 2), (infeas, 2)):
-        trips.clear()
-        lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
-        sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
-        assert bool(sol.certified.all())
-        assert len(trips) == loops and min(trips) >= 1, trips
+    for B in (30, many_rows.COMPACT_MIN_BATCH):
+        feas = FAMILIES["feasible"](B, 42, 7, seed=3)
+        infeas = FAMILIES["infeasible"](B, 42, 7, seed=4)
+        one_bad = [torch.cat([a[1:], c[:1]]) for a, c in zip(feas, infeas, strict=True)]
+        for u_nom, A, b in (feas, one_bad, infeas):
+            trips.clear()
+            lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+            sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+            assert bool(sol.certified.all())
+            assert trips and min(n for _, n in trips) >= 1, trips
+
+
+def test_traced_loop_in_two_parts_changes_no_answer(monkeypatch):
+    """Traced at B >= COMPACT_MIN_BATCH, the hard problem's loop runs on the
+    whole batch until at most half is left, then on those alone (a second
+    ``while_loop`` of fixed size behind a ``torch.cond``): the answers of the
+    one loop over the whole batch."""
+    parts = [FAMILIES[name](20, 42, 7, seed=k) for k, name in enumerate(FAMILIES, 90)]
+    u_nom, A, b = (torch.cat(x) for x in zip(*parts, strict=True))
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    B = u_nom.shape[0]
+    assert B >= many_rows.COMPACT_MIN_BATCH
+    trips = []
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    monkeypatch.setattr(torch, "while_loop", _counting_while_loop(trips))
+    monkeypatch.setattr(torch, "cond", _python_cond)
+    two = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    part = many_rows._compact_size(B)
+    # the hard problem in two parts, then the relaxed one in one
+    assert [size for size, _ in trips] == [B, part, B], trips
+    monkeypatch.setattr(many_rows, "COMPACT_MIN_BATCH", 10**9)
+    trips.clear()
+    one = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    assert [size for size, _ in trips] == [B, B]
+    assert torch.equal(two.feasible, one.feasible)
+    assert torch.equal(two.certified, one.certified) and bool(one.certified.all())
+    assert float((two.u - one.u).abs().amax()) <= 1e-12 * U
+    assert float((two.slack - one.slack).abs().amax()) <= 1e-12
+    unique = slice(0, 20)  # the family "feasible": no degenerate vertex
+    assert float((two.nu - one.nu)[unique].abs().amax()) <= 1e-12
 
 
 def _python_cond(pred, true_fn, false_fn, operands):

@@ -19,10 +19,10 @@ which adds ``q = 1/ρ`` to their Gram diagonal and makes them always independent
 ``ρ`` many rows end up violated by a hair at once).
 
 Most elements of a batch are done after a few iterations and a few need many:
-once at most :data:`COMPACT_SHARE` of the batch still iterates, the eager loop
-goes on with those elements alone. Elements never mix, so each takes the
-iterations it would take in the whole batch. (The traced loop keeps the whole
-batch: see :func:`_traced_loop`.)
+once at most :data:`COMPACT_SHARE` of the batch still iterates, the loop goes
+on with those elements alone (eagerly after any round; traced, the hard
+problem in a second loop of fixed size, see :func:`_traced_loop`). Elements
+never mix, so each takes the iterations it would take in the whole batch.
 
 The answer is then recomputed by the closed form on the final working set
 (a small solve, the only step autograd sees; for the relaxed problem an
@@ -33,6 +33,7 @@ relaxed slacks), feasibility by a certified hard solution.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -60,10 +61,14 @@ RELAXED_ROUNDING = 8.0
 # Iterations between two exact recomputations of the working set's inverse
 # Gram matrix (see :func:`_refresh`).
 REFRESH_EVERY = 4
-# Share of the batch still iterating at or below which the eager loop goes on
-# with those elements alone (a gather of the state costs less than a round on
-# the finished ones).
+# Share of the batch still iterating at or below which the loop goes on with
+# those elements alone (a gather of the state costs less than a round on the
+# finished ones); the traced loop's second part takes this share of the batch.
 COMPACT_SHARE = 0.5
+# Smallest static batch whose traced loop is compacted: below it a round on
+# the whole batch costs little more than one on a part, and the second loop
+# adds about a minute to the export.
+COMPACT_MIN_BATCH = 64
 
 
 def default_iterations(n: int, r: int) -> int:
@@ -382,27 +387,81 @@ def _round(cons: _Constraints, st: _State, z_nom, tol) -> _State:
 
 
 def _traced_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _State:
-    """The rounds as one ``torch.while_loop``: traced once (an unrolled loop
-    costs ``torch.export`` seconds per iteration), and it still stops once
-    every element is done.
+    """The rounds as ``torch.while_loop``: traced once (an unrolled loop costs
+    ``torch.export`` seconds per iteration), and it still stops once every
+    element is done.
 
-    It is not compacted as the eager loop is (the whole batch, then the few
-    elements left in a second loop of fixed size): that makes loops that run
-    zero times, and AOTInductor (torch 2.13) returns a wrong carried value
-    from a ``while_loop`` that runs zero times (as
-    ``scripts/aoti_zero_trip_while_loop.py`` shows). This loop runs at least
-    once, since the hard problem's elements all start unfinished and the
-    relaxed problem runs only when one of its elements needs it."""
+    The shapes are fixed, so the eager loop's compaction takes two loops here
+    (the hard problem at a static batch of at least
+    :data:`COMPACT_MIN_BATCH`): the whole batch until at most
+    :func:`_compact_size` elements still iterate, then those (padded with done
+    ones, which do not move) alone. No loop may run zero times: AOTInductor
+    (torch 2.13) returns a wrong carried value from a ``while_loop`` that
+    does (``scripts/aoti_zero_trip_while_loop.py`` shows it). The first loop
+    runs at least once, since every element starts unfinished (and the
+    relaxed problem, whose skipped elements start done, runs only when one
+    element needs it); the second sits behind a ``torch.cond`` that takes it
+    only when an element is left and rounds remain.
+    """
+    k0 = torch.zeros((), dtype=torch.long, device=z_nom.device)
+    size = _compact_size(st.z.shape[0]) if cons.q == 0.0 else None
+    if size is None:
+        return _while(cons, st, z_nom, tol, rounds, k0, size=0)[1]
+    k, st = _while(cons, st, z_nom, tol, rounds, k0, size=size)
+    keep = torch.sort(st.done.to(torch.uint8), stable=True).indices[:size]
+    part = (_take(cons, keep), _take(st, keep), z_nom[keep], tol[keep])
+
+    def rest(k, *fields):
+        cons_p, st_p, z_p, tol_p = _unpack(part, fields)
+        st_p = _while(cons_p, st_p, z_p, tol_p, rounds, k, size=0)[1]
+        return tuple(f.contiguous() for f in st_p)  # cond: equal strides
+
+    def none_left(k, *fields):
+        return tuple(f.clone().contiguous() for f in _unpack(part, fields)[1])
+
+    more = (k < rounds) & ~part[1].done.all()
+    flat = (*part[0], *part[1], part[2], part[3])
+    sub = torch.cond(more, rest, none_left, (k, *_tensors(flat)))
+    return _put(st, keep, _State(*sub))
+
+
+def _tensors(fields: tuple) -> tuple:
+    """The tensor fields (``_Constraints.q`` is a float)."""
+    return tuple(f for f in fields if torch.is_tensor(f))
+
+
+def _unpack(part: tuple, fields: tuple) -> tuple:
+    """``(cons, st, z_nom, tol)`` from ``torch.cond``'s flat operands
+    (``fields``, in the order of :func:`_traced_loop`'s ``flat``)."""
+    cons = part[0]
+    n_c = len(_tensors(cons))
+    c_fields = iter(fields[:n_c])
+    cons_p = type(cons)(*(next(c_fields) if torch.is_tensor(f) else f for f in cons))
+    n_s = len(part[1])
+    st_p = _State(*fields[n_c : n_c + n_s])
+    return cons_p, st_p, fields[n_c + n_s], fields[n_c + n_s + 1]
+
+
+def _compact_size(batch) -> int | None:
+    """Elements the traced loop's second part takes (``None``: no second
+    part, for a dynamic batch or one under :data:`COMPACT_MIN_BATCH`)."""
+    if type(batch) is not int or batch < COMPACT_MIN_BATCH:
+        return None
+    return math.ceil(COMPACT_SHARE * batch)
+
+
+def _while(cons, st: _State, z_nom, tol, rounds: int, k0, size: int):
+    """``(k, state)``: rounds from round ``k0`` while fewer than ``rounds``
+    have run and more than ``size`` elements are not done."""
 
     def cond(k, *fields):
-        return (k < rounds) & ~_State(*fields).done.all()
+        return (k < rounds) & ((~_State(*fields).done).sum() > size)
 
     def body(k, *fields):
         return (k + 1, *_round(cons, _State(*fields), z_nom, tol))
 
-    k0 = torch.zeros((), dtype=torch.long, device=z_nom.device)
     out = torch.while_loop(cond, body, (k0, *st))
-    return _State(*out[1:])
+    return out[0], _State(*out[1:])
 
 
 def _refresh(cons: _Constraints, st: _State, z_nom) -> _State:
