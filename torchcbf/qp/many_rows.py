@@ -67,7 +67,7 @@ REFRESH_EVERY = 4
 COMPACT_SHARE = 0.5
 # Smallest static batch whose traced loop is compacted: below it a round on
 # the whole batch costs little more than one on a part, and the second loop
-# adds about a minute to the export.
+# adds one to two minutes to the export (the cell: 165 -> 297 s at B = 4096).
 COMPACT_MIN_BATCH = 64
 
 
