@@ -409,37 +409,25 @@ def _traced_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _St
         return _while(cons, st, z_nom, tol, rounds, k0, size=0)[1]
     k, st = _while(cons, st, z_nom, tol, rounds, k0, size=size)
     keep = torch.sort(st.done.to(torch.uint8), stable=True).indices[:size]
-    part = (_take(cons, keep), _take(st, keep), z_nom[keep], tol[keep])
+    cons_p, st_p, z_p, tol_p = (
+        _take(cons, keep),
+        _take(st, keep),
+        z_nom[keep],
+        tol[keep],
+    )
 
+    # the part's constraints, nominal and tolerance reach the branches as
+    # closures (lifted by torch.cond), its state as operands
     def rest(k, *fields):
-        cons_p, st_p, z_p, tol_p = _unpack(part, fields)
-        st_p = _while(cons_p, st_p, z_p, tol_p, rounds, k, size=0)[1]
-        return tuple(f.contiguous() for f in st_p)  # cond: equal strides
+        out = _while(cons_p, _State(*fields), z_p, tol_p, rounds, k, size=0)[1]
+        return tuple(f.contiguous() for f in out)  # cond: equal strides
 
     def none_left(k, *fields):
-        return tuple(f.clone().contiguous() for f in _unpack(part, fields)[1])
+        return tuple(f.clone().contiguous() for f in fields)
 
-    more = (k < rounds) & ~part[1].done.all()
-    flat = (*part[0], *part[1], part[2], part[3])
-    sub = torch.cond(more, rest, none_left, (k, *_tensors(flat)))
+    more = (k < rounds) & ~st_p.done.all()
+    sub = torch.cond(more, rest, none_left, (k, *st_p))
     return _put(st, keep, _State(*sub))
-
-
-def _tensors(fields: tuple) -> tuple:
-    """The tensor fields (``_Constraints.q`` is a float)."""
-    return tuple(f for f in fields if torch.is_tensor(f))
-
-
-def _unpack(part: tuple, fields: tuple) -> tuple:
-    """``(cons, st, z_nom, tol)`` from ``torch.cond``'s flat operands
-    (``fields``, in the order of :func:`_traced_loop`'s ``flat``)."""
-    cons = part[0]
-    n_c = len(_tensors(cons))
-    c_fields = iter(fields[:n_c])
-    cons_p = type(cons)(*(next(c_fields) if torch.is_tensor(f) else f for f in cons))
-    n_s = len(part[1])
-    st_p = _State(*fields[n_c : n_c + n_s])
-    return cons_p, st_p, fields[n_c + n_s], fields[n_c + n_s + 1]
 
 
 def _compact_size(batch) -> int | None:
