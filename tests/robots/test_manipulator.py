@@ -1,6 +1,8 @@
 """Manipulator (any serial hinge arm from MJCF) and its presets against MuJoCo.
 
-For the Panda, the UR5e-like and the iiwa-like model: ``M``, ``C q' + G``, the
+For the Panda, the UR5e-like and the iiwa-like model, and a test arm of MJCF
+conventions those three do not use (``conventions_arm.xml``: joint reference
+angles, off-origin anchors, every frame orientation): ``M``, ``C q' + G``, the
 one-step accelerations, the end-effector site's position and Jacobian and a set
 of link points (positions, Jacobians, ``J q'``, ``∂(J q')/∂q``) from the shared
 pass, against ``mj_fullM``, ``qfrc_bias``, ``qacc``, ``site_xpos``,
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -25,7 +28,13 @@ from torchcbf.sim import ComputedTorquePD, MujocoLoop, QuinticReference
 
 N_STATES = 100
 TOL = 1e-10  # the issue's bound; measured maxima are printed with -s
-ARMS = {"panda": Panda, "ur5e": UR5e, "iiwa14": IIWA14}
+CONVENTIONS_MJCF = Path(__file__).with_name("conventions_arm.xml")
+ARMS = {
+    "panda": Panda,
+    "ur5e": UR5e,
+    "iiwa14": IIWA14,
+    "conventions": lambda: Manipulator(CONVENTIONS_MJCF, ee_site="tip"),
+}
 
 
 @pytest.fixture(scope="module", params=list(ARMS))
@@ -127,6 +136,22 @@ def test_pass_matches_mujoco(arm):
         assert _max_err(last, getattr(t.ee, name)) <= 1e-14, name
     assert _max_err(arm.point_positions(x[..., : arm.nq]), t.points.p) <= 1e-12
     assert _max_err(arm.mass_matrix(x[..., : arm.nq]), t.mass_matrix) == 0.0
+
+
+def test_reference_chain_takes_joint_reference_angles(tmp_path, assert_close):
+    """The pytorch-kinematics reference rotates by ``q - ref`` as MuJoCo does
+    (the conventions arm without its off-origin anchors), and refuses the
+    anchors it cannot represent."""
+    text = CONVENTIONS_MJCF.read_text()
+    text = text.replace(' pos="0.01 0.02 0"', "").replace(' pos="0 0 0.02"', "")
+    path = tmp_path / "no_anchors.xml"
+    path.write_text(text)
+    arm = Manipulator(path, ee_site="tip")
+    assert np.any(arm.model.qpos0 != 0.0)
+    q = torch.as_tensor(random_states(arm, 20, seed=5)[0])
+    assert_close(arm._ee_position_pk(q), arm.ee_position(q), 1e-12)
+    with pytest.raises(ModelError, match="nonzero `pos`"):
+        ARMS["conventions"]()._ee_position_pk(q)
 
 
 def test_accelerations_match_mujoco(arm):

@@ -162,12 +162,36 @@ def _lumped_inertia(model: mujoco.MjModel, poses: dict) -> dict[str, np.ndarray]
     return {"mass": mass, "com": com, "inertia_com": inertia_com}
 
 
+def _fold_reference_angles(fixed_R, fixed_p, axis, anchor, ref):
+    """The fixed poses with each joint's reference angle folded in.
+
+    MuJoCo rotates hinge ``k`` by ``q_k - ref_k`` (``ref`` = ``qpos0``, the
+    joint's ``ref`` attribute): the body sits at its MJCF pose when
+    ``q_k = ref_k``. A rotation about one axis through one anchor composes by
+    adding angles, so ``F J(q - ref) = (F J(-ref)) J(q)`` and every consumer
+    of the chain keeps rotating by ``q`` itself. ``J(t)`` maps ``x`` to
+    ``Rot(t) (x - a) + a``.
+    """
+    R_out, p_out = fixed_R.copy(), fixed_p.copy()
+    for k, angle in enumerate(np.asarray(ref, dtype=np.float64)):
+        if angle == 0.0:
+            continue
+        quat, rot = np.zeros(4), np.zeros(9)
+        mujoco.mju_axisAngle2Quat(quat, axis[k], -angle)
+        mujoco.mju_quat2Mat(rot, quat)
+        rot = rot.reshape(3, 3)
+        R_out[k] = fixed_R[k] @ rot
+        p_out[k] = fixed_p[k] + fixed_R[k] @ (anchor[k] - rot @ anchor[k])
+    return R_out, p_out
+
+
 def chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     """Read the serial hinge chain of ``model`` and lump jointless bodies.
 
     Returns numpy arrays (float64) describing each link ``k`` (the body of
     hinge ``k`` plus every jointless body welded to it): its fixed pose in the
-    parent link at ``q_k = 0`` (``R0``, ``p0``), joint axis and anchor in the
+    parent link at ``q_k = 0`` (``R0``, ``p0``; a joint's ``ref`` folded in),
+    joint axis and anchor in the
     link frame, mass, COM and inertia about the COM in link axes, armature
     and gravity. Link 0's "parent link" is the world: its fixed pose passes
     through any bodies welded to the world.
@@ -184,11 +208,15 @@ def chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
         gravity[:] = 0.0
     axis = np.asarray(model.jnt_axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    anchor = np.asarray(model.jnt_pos, dtype=np.float64)
+    fixed_R, fixed_p = _fold_reference_angles(
+        poses["fixed_R"], poses["fixed_p"], axis, anchor, model.qpos0
+    )
     return {
-        "fixed_R": poses["fixed_R"],
-        "fixed_p": poses["fixed_p"],
+        "fixed_R": fixed_R,
+        "fixed_p": fixed_p,
         "axis": axis,
-        "anchor": np.asarray(model.jnt_pos, dtype=np.float64),
+        "anchor": anchor,
         **inertia,
         "armature": np.asarray(model.dof_armature, dtype=np.float64),
         "gravity": gravity,

@@ -797,18 +797,29 @@ class Manipulator(ControlAffineSystem):
         return self._ee(q)
 
     def _ee_position_pk(self, q: torch.Tensor) -> torch.Tensor:
-        """``ee_position`` by the pytorch-kinematics chain (the reference)."""
+        """``ee_position`` by the pytorch-kinematics chain (the reference).
+
+        pytorch-kinematics rotates a joint by ``q`` about an axis through its
+        body's origin; MuJoCo by ``q - ref`` about the joint's ``pos``. The
+        reference is given ``q - ref`` and refuses joints off their body's
+        origin."""
         if self.mjcf_path is None:
             raise ModelError(
                 "the pytorch-kinematics reference chain reads the MJCF file; this "
                 "Manipulator was built from an MjModel"
+            )
+        if np.any(self.model.jnt_pos != 0.0):
+            raise ModelError(
+                "the pytorch-kinematics reference chain takes every joint through "
+                "its body's origin; this model has joints with a nonzero `pos`"
             )
         if self._pk_chain is None:
             self._pk_chain = build_kinematic_chain(self.mjcf_path, self.model)
         chain = self._pk_chain
         if chain.device != q.device:
             self._pk_chain = chain = chain.to(device=q.device)
-        th = q.reshape(-1, self.nq).to(chain.dtype)
+        ref = torch.as_tensor(self.model.qpos0, dtype=chain.dtype, device=q.device)
+        th = q.reshape(-1, self.nq).to(chain.dtype) - ref
         T = chain.forward_kinematics_tensor(th, analytical_grad=False)
         index = int(chain.frame_to_idx[self.ee_site])
         return T[index, :, :3, 3].to(q.dtype).reshape(*q.shape[:-1], 3)
