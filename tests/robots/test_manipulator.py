@@ -407,22 +407,47 @@ def test_refused_models_name_the_problem(case):
         Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
 
 
-PASSIVE_MODELS = {
-    "damping": ('damping="0.5"', "", r"damping on \['j0'\]"),
-    "stiffness": ('stiffness="2"', "", r"stiffness on \['j0'\]"),
-    "friction loss": ('frictionloss="0.1"', "", r"frictionloss on \['j0'\]"),
-    "gravity compensation": ("", "gravcomp", "gravity compensation"),
+_TOP = "<mujoco><worldbody>"
+PASSIVE_MODELS = {  # (joint j0's attributes, an edit of the XML, the warning)
+    "damping": ('damping="0.5"', None, r"damping on \['j0'\]"),
+    "stiffness": ('stiffness="2"', None, r"stiffness on \['j0'\]"),
+    "friction loss": ('frictionloss="0.1"', None, r"frictionloss on \['j0'\]"),
+    "gravity compensation": (
+        "",
+        ('<body name="a">', '<body name="a" gravcomp="1">'),
+        "gravity compensation",
+    ),
+    "tendon spring": (
+        "",
+        (
+            "</worldbody>",
+            '</worldbody><tendon><fixed stiffness="3"><joint '
+            'joint="j0" coef="1"/><joint joint="j1" coef="-1"/></fixed></tendon>',
+        ),
+        "tendon stiffness",
+    ),
+    "fluid": ("", (_TOP, '<mujoco><option density="1.2"/><worldbody>'), "fluid"),
+    "equality": (
+        "",
+        (
+            "</worldbody>",
+            '</worldbody><equality><joint joint1="j0" joint2="j1"/></equality>',
+        ),
+        "1 equality constraint",
+    ),
 }
 
 
 @pytest.mark.parametrize("case", list(PASSIVE_MODELS))
 def test_passive_joint_forces_are_named_in_a_warning(case):
-    """Passive forces MuJoCo applies and ``f`` leaves out warn, naming the
-    joints; the arm still loads (its ``M`` and ``C q' + G`` are MuJoCo's)."""
-    joint0, body, match = PASSIVE_MODELS[case]
+    """Passive forces and constraints MuJoCo applies and ``f`` leaves out
+    warn, naming what; the arm still loads (its ``M`` and ``C q' + G`` are
+    MuJoCo's)."""
+    joint0, edit, match = PASSIVE_MODELS[case]
     xml = _chain(joint0=joint0)
-    if body:
-        xml = xml.replace('<body name="a">', '<body name="a" gravcomp="1">')
+    if edit is not None:
+        assert edit[0] in xml
+        xml = xml.replace(*edit)
     with pytest.warns(ModelWarning, match=match):
         arm = Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
     assert arm.nq == 2

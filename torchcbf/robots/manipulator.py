@@ -195,8 +195,8 @@ def _actuator_name(model: mujoco.MjModel, a: int) -> str:
 
 def _warn_passive_forces(model: mujoco.MjModel) -> None:
     """Warn, naming the joints, when MuJoCo would apply passive joint forces
-    (damping, stiffness, friction loss, gravity compensation) that ``f``
-    leaves out: the filter's model then differs from the simulated arm by
+    (damping, stiffness, friction loss, gravity compensation, tendon springs
+    and dampers, fluid drag) or equality constraints that ``f`` leaves out: the filter's model then differs from the simulated arm by
     them, and only a disturbance model (the GP) can account for them."""
     terms = {
         "damping": np.asarray(model.dof_damping),
@@ -210,9 +210,17 @@ def _warn_passive_forces(model: mujoco.MjModel) -> None:
             found.append(f"{what} on {joints}")
     if np.any(np.asarray(model.body_gravcomp) != 0):
         found.append("gravity compensation (body gravcomp)")
+    tendon_terms = (model.tendon_stiffness, model.tendon_damping)
+    if model.ntendon and any(np.any(np.asarray(t) != 0) for t in tendon_terms):
+        found.append("tendon stiffness or damping")
+    if model.opt.density > 0 or model.opt.viscosity > 0:
+        found.append("fluid forces (option density or viscosity)")
+    if model.neq:
+        found.append(f"{model.neq} equality constraint(s)")
     if found:
         warn_caller(
-            "the model has passive joint forces that MuJoCo applies and the "
+            "the model has passive joint forces or constraints that MuJoCo "
+            "applies and the "
             f"Manipulator's dynamics f do not include: {'; '.join(found)}. The "
             "filter's model then differs from the simulated arm by them; set "
             "them to 0 in the MJCF, or let a disturbance model learn them",
