@@ -376,7 +376,7 @@ BAD_MODELS = {
         _chain(body2='<body pos="0 0.5 0"><joint/><geom size="0.05" mass="1"/></body>'),
         "kinematic tree.*'b'",
     ),
-    "no actuators": (_chain(motors=[]), "no actuators"),
+    "no actuators, no limits": (_chain(motors=[]), "no actuators.*torque_limits="),
     "one actuator": (
         _chain(motors=['<motor joint="j0"/>']),
         "1 actuators for 2 joints",
@@ -405,6 +405,23 @@ def test_refused_models_name_the_problem(case):
     xml, match = BAD_MODELS[case]
     with pytest.raises(ModelError, match=match):
         Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
+
+
+def test_a_model_without_actuators_takes_given_torque_limits(assert_close):
+    """No actuators: the arm loads with ``torque_limits`` (``u`` is the joint
+    torque), its M equals MuJoCo's, and the MuJoCo loop refuses it."""
+    model = mujoco.MjModel.from_xml_string(_chain(motors=[]))
+    arm = Manipulator(model, ee_site="tip", torque_limits=[3.0, 2.0])
+    assert arm.torque_limits.tolist() == [3.0, 2.0]
+    q = torch.tensor([[0.3, -0.7]], dtype=torch.float64)
+    data = mujoco.MjData(model)
+    data.qpos[:] = q[0].numpy()
+    mujoco.mj_forward(model, data)
+    M = np.zeros((2, 2))
+    mujoco.mj_fullM(model, data, M)
+    assert_close(arm.mass_matrix(q)[0], torch.as_tensor(M), 1e-12)
+    with pytest.raises(ModelError, match="no actuators"):
+        MujocoLoop(arm, n_envs=1)
 
 
 _TOP = "<mujoco><worldbody>"

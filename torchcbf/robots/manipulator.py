@@ -229,15 +229,13 @@ def _warn_passive_forces(model: mujoco.MjModel) -> None:
 
 
 def _check_actuators(model: mujoco.MjModel) -> None:
-    """One plain torque motor per joint, actuator ``k`` on joint ``k``: the
-    input ``u`` is then the joint torque vector, in joint order, as the
-    dynamics ``g = [0; M⁻¹]`` and the MuJoCo loop (``ctrl = u``) assume."""
+    """One plain torque motor per joint, actuator ``k`` on joint ``k``, or no
+    actuators at all: the input ``u`` is then the joint torque vector, in
+    joint order, as the dynamics ``g = [0; M⁻¹]`` and the MuJoCo loop
+    (``ctrl = u``, which needs the motors) assume."""
     nu, nv = int(model.nu), int(model.nv)
-    if nu == 0:
-        raise ModelError(
-            "the model has no actuators; a Manipulator needs one torque motor per "
-            f"joint ({nv} joints)"
-        )
+    if nu == 0:  # no actuators at all: u is the joint torque vector itself
+        return
     if nu != nv:
         raise ModelError(
             f"the model has {nu} actuators for {nv} joints; a Manipulator needs "
@@ -307,6 +305,11 @@ def _resolve_torque_limits(model: mujoco.MjModel, torque_limits) -> torch.Tensor
         missing = [
             model.joint(j).name or str(j) for j in np.flatnonzero(~np.isfinite(limits))
         ]
+        if missing and model.nu == 0:
+            raise ModelError(
+                "the model has no actuators and so no torque limits; give "
+                f"`torque_limits=` (({nv},) positive)"
+            )
         if missing:
             raise ModelError(
                 f"no torque limit for joints {missing}: their actuators set no "
@@ -358,9 +361,10 @@ class Manipulator(ControlAffineSystem):
 
     Raises:
         ModelError: the file is missing or does not compile; a free, ball or
-            slide joint; a kinematic tree; no joints; not one plain torque
-            motor per joint (actuator ``k`` on joint ``k``, gear 1); a missing
-            ``ee_site`` or point; no torque limit for some joint.
+            slide joint; a kinematic tree; no joints; actuators that are not
+            one plain torque motor per joint (actuator ``k`` on joint ``k``,
+            gear 1; a model without actuators needs ``torque_limits``); a
+            missing ``ee_site`` or point; no torque limit for some joint.
         ConfigurationError: ``torque_limits`` of the wrong shape or not
             positive.
 
