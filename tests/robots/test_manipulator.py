@@ -138,6 +138,71 @@ def test_pass_matches_mujoco(arm):
     assert _max_err(arm.mass_matrix(x[..., : arm.nq]), t.mass_matrix) == 0.0
 
 
+def _random_chain_xml(rng: np.random.Generator) -> tuple[int, str]:
+    """A random serial hinge chain of 1 to 9 joints: random body poses, joint
+    axes (not unit), anchors off the body origin, reference angles, ranges,
+    inertias at random poses, welded bodies, a rotated tip site and a random
+    gravity vector."""
+    n = int(rng.integers(1, 10))
+
+    def vec(scale=1.0):
+        return " ".join(f"{x:.6f}" for x in rng.normal(size=3) * scale)
+
+    def quat():
+        q = rng.normal(size=4)
+        return " ".join(f"{x:.6f}" for x in q / np.linalg.norm(q))
+
+    body = f'<site name="tip" pos="{vec(0.1)}" quat="{quat()}"/>'
+    for k in reversed(range(n)):
+        lo, hi = sorted(rng.uniform(-3, 3, size=2))
+        ref = rng.uniform(-1, 1) if rng.random() < 0.7 else 0.0
+        inertia = " ".join(f"{x:.5f}" for x in rng.uniform(0.004, 0.006, size=3))
+        welded = ""
+        if rng.random() < 0.3:
+            welded = (
+                f'<body pos="{vec(0.1)}" quat="{quat()}"><geom type="sphere" '
+                f'size="0.02" mass="{rng.uniform(0.1, 1):.3f}"/></body>'
+            )
+        body = (
+            f'<body name="l{k}" pos="{vec(0.2)}" quat="{quat()}">'
+            f'<joint name="j{k}" axis="{vec()}" pos="{vec(0.05)}" ref="{ref:.5f}" '
+            f'range="{lo:.4f} {hi:.4f}"/><inertial pos="{vec(0.05)}" '
+            f'quat="{quat()}" mass="{rng.uniform(0.2, 3):.4f}" '
+            f'diaginertia="{inertia}"/>{welded}{body}</body>'
+        )
+    motors = "".join(f'<motor joint="j{k}" ctrlrange="-5 5"/>' for k in range(n))
+    xml = (
+        f'<mujoco><option gravity="{vec(5)}"/><worldbody>{body}</worldbody>'
+        f"<actuator>{motors}</actuator></mujoco>"
+    )
+    return n, xml
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_random_serial_chains_match_mujoco(seed):
+    """M, C q' + G, the tip site's position and Jacobian, and a point's, on
+    random serial chains (not models written for the tests) equal MuJoCo's
+    to 1e-10."""
+    rng = np.random.default_rng(seed)
+    n, xml = _random_chain_xml(rng)
+    model = mujoco.MjModel.from_xml_string(xml)
+    arm = Manipulator(model, ee_site="tip")
+    arm.set_points([(f"l{n - 1}", (0.05, -0.02, 0.1))])
+    q = rng.uniform(arm.q_min.numpy(), arm.q_max.numpy(), size=(8, n))
+    qd = rng.normal(size=(8, n))
+    t = arm.second_order_terms(arm.state(torch.as_tensor(q), torch.as_tensor(qd)))
+    ref = mujoco_reference(arm, q, qd)
+    for name, ours, theirs in (
+        ("M", t.mass_matrix, ref["M"]),
+        ("bias", t.bias, ref["bias"]),
+        ("ee p", t.ee.p, ref["ee_p"]),
+        ("ee J", t.ee.J, ref["ee_J"]),
+        ("point p", t.points.p[:, 0], ref["pt_p"][:, 0]),
+        ("point J", t.points.J[:, 0], ref["pt_J"][:, 0]),
+    ):
+        _report(arm, f"{name} (n={n})", _max_err(ours, theirs))
+
+
 def test_reference_chain_takes_joint_reference_angles(tmp_path, assert_close):
     """The pytorch-kinematics reference rotates by ``q - ref`` as MuJoCo does
     (the conventions arm without its off-origin anchors), and refuses the
