@@ -4,6 +4,8 @@ the constraint methods' vector rows."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -282,6 +284,74 @@ def test_filter_command_satisfies_every_row(toys, assert_close):
     assert float(gap.min()) >= -1e-6 * (1.0 + float(b.abs().max()))
     assert bool(((u >= -lim - 1e-9) & (u <= lim + 1e-9)).all())
     assert info.diag[0].row_names == cell.row_names
+
+
+CONVENTIONS_MJCF = Path(__file__).parents[1] / "robots" / "conventions_arm.xml"
+OTHER_ARMS = {
+    "ur5e": robots.UR5e,
+    "iiwa14": robots.IIWA14,
+    "conventions": lambda: robots.Manipulator(CONVENTIONS_MJCF, ee_site="tip"),
+}
+
+
+@pytest.mark.parametrize("name", list(OTHER_ARMS))
+def test_cell_filter_on_other_arms_meets_every_row(name, assert_close):
+    """A cell on the UR5e-like, the iiwa-like and the conventions test arm (a
+    ball over a link, a floor under the arm, joint limits): the rows' chain
+    terms equal autograd, and the HOCBF filter's command meets every row's
+    condition ``ψ̇_1 + α_2 ψ_1 ≥ 0``, computed here by autograd from the
+    dynamics, where the nominal breaks some. (Points on the first link's
+    axis give rows of ``A ≈ 1e-17``; normalised, their ``b ≈ -1e18`` once
+    made the QP certify the nominal.)"""
+    arm = OTHER_ARMS[name]()
+    arm.set_points(arm.collision_points(per_link=2))
+    n = arm.nq
+    home = arm.model.key("home").qpos if arm.model.nkey else arm.model.qpos0
+    q0 = torch.as_tensor(home.copy())
+    p = arm.point_positions(q0)
+    ball = (p[len(p) // 2] + torch.tensor([0.0, 0.0, 0.25], dtype=F64)).tolist()
+    floor = ((0.0, 0.0, 1.0), float(p[:, 2].min()) - 0.1)
+    cell = tb.CellBarrier(
+        arm,
+        spheres={"ball": (ball, 0.08)},
+        half_spaces={"floor": floor},
+        joint_limits=True,
+        joint_margin=0.05,
+    )
+    g = torch.Generator().manual_seed(0)
+    q = q0 + 0.05 * torch.randn(4, n, generator=g, dtype=F64)
+    qd = 0.5 * torch.randn(4, n, generator=g, dtype=F64)
+    x = torch.cat([q, qd], -1)
+    h, dh, dhd = cell.analytic_terms(arm.second_order_terms(x), q, qd)
+    assert bool((h > 0).all())
+
+    def h_of(qq):
+        return cell.barrier(torch.cat([qq, torch.zeros_like(qq)], -1))
+
+    def hdot(qq, qqd):
+        return torch.func.jvp(h_of, (qq,), (qqd,))[1]
+
+    assert_close(dh[0], torch.func.jacrev(h_of)(q[0]), 1e-12)
+    assert_close(dhd[0], torch.func.jacfwd(hdot)(q[0], qd[0]), 1e-11)
+
+    a1, a2 = ALPHAS
+    lim = arm.torque_limits
+    filt = tc.SafetyFilter([tm.HOCBF(cell, arm, ALPHAS)], u_min=-lim, u_max=lim)
+    u_nom = (0.8 * lim).expand(4, n).clone()
+    with torch.no_grad():
+        u, info = filt(x, u_nom)
+    assert bool(info.feasible.all()) and bool(info.certified.all())
+
+    def psi1(xx):  # ψ_1 = ḣ + α_1 h for every row
+        return hdot(xx[..., :n], xx[..., n:]) + a1 * h_of(xx[..., :n])
+
+    f, G = arm.dynamics_terms(x)
+    for i in range(4):
+        dpsi = torch.func.jacrev(psi1)(x[i])  # (rows, 2n)
+        lhs, gain = dpsi @ f[i] + a2 * psi1(x[i]), dpsi @ G[i]
+        scale = 1.0 + float(lhs.abs().max())
+        assert float((lhs + gain @ u_nom[i]).min()) < 0  # the filter has to act
+        assert float((lhs + gain @ u[i]).min()) >= -1e-9 * scale, i
 
 
 def test_nan_or_bad_obstacles_are_refused(panda):

@@ -426,6 +426,26 @@ def _python_while_loop(cond, body, carried):
 # rows scaled by 1e4 or 1e-6 are beyond the certificates' scale (rows of
 # size O(1)): qpth's fallback fails its check there too, and warns
 @pytest.mark.filterwarnings("ignore::torchcbf.errors.NumericalWarning")
+@pytest.mark.parametrize("r", [1, 2, 8, 42])
+def test_rows_the_whole_box_meets_change_no_answer(r):
+    """Two rows every point of the box meets, with ``b = -4.6e18`` (a
+    normalised row of a near-zero ``A``: a link point on a joint axis), added
+    to feasible problems: the same answers, certified. They used to set the
+    tolerances' scale, so the nominal came back certified while it broke the
+    other rows."""
+    u_nom, A, b = feasible_family(64, r, 7, seed=7)
+    g = torch.Generator().manual_seed(1)
+    A2 = torch.cat([A, _unit(g, 64, 2, 7)], 1)
+    b2 = torch.cat([b, torch.full((64, 2), -4.6e18, dtype=f64)], 1)
+    sol, _ = solve_cbf_qp_with_report(u_nom, A, b, -U, U, backend="exact")
+    got, rep = solve_cbf_qp_with_report(u_nom, A2, b2, -U, U, backend="exact")
+    assert bool(rep.reliable.all()) and not bool(rep.fallback.any())
+    assert bool(got.feasible.all())
+    assert float((got.u - sol.u).abs().max()) <= 1e-12
+    gap = (A @ got.u[..., None]).squeeze(-1) - b
+    assert float(gap.min()) >= -1e-12
+
+
 def test_no_nan_on_hostile_inputs():
     """Zero rows, huge and tiny rows, duplicated contradictory rows, a box of
     zero width in one coordinate: finite answers, flags consistent."""

@@ -61,10 +61,18 @@ def box_min(A: torch.Tensor, lb: torch.Tensor, ub: torch.Tensor) -> torch.Tensor
 
 
 def problem_scale(z_nom, A, b, lb, ub) -> torch.Tensor:
-    """``1 + max(|z_nom|, |b|, |lb|, |ub|)`` per element, `N` (rows are O(1))."""
+    """``1 + max(|z_nom|, |b|, |lb|, |ub|)`` per element, `N` (rows are O(1)).
+
+    Rows that every point of the box satisfies (``b ≤ min_box A z``) are left
+    out of ``|b|``: they are never active and add nothing to the KKT
+    residual's rounding, and a normalised row of a near-zero ``A`` (a link
+    point on a joint axis: ``b ~ -1e18``) would otherwise make every
+    tolerance of the element that large, certifying a nominal that breaks
+    the other rows."""
     parts = [z_nom.abs().amax(-1), lb.abs().amax(-1), ub.abs().amax(-1)]
     if b.shape[-1]:
-        parts.append(b.abs().amax(-1))
+        redundant = b <= box_min(A, lb, ub)  # NaN (0 * inf) counts as live
+        parts.append(torch.where(redundant, 0.0, b.abs()).amax(-1))
     return 1.0 + torch.stack(parts, -1).amax(-1).detach()
 
 
