@@ -62,6 +62,30 @@ def test_core_imports_neither_gymnasium_nor_sb3():
     assert out == {"core": [], "envs": ["gymnasium"]}
 
 
+def test_train_ppo_leaves_no_log_folder(gp, tmp_path, monkeypatch):
+    """SB3's default logger makes an empty folder in the temporary directory
+    at every ``learn()``; ``train_ppo`` gives PPO one that writes nothing."""
+    pytest.importorskip("stable_baselines3")
+    import tempfile
+
+    from torchcbf.envs.sb3 import train_ppo
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    run = train_ppo(
+        False,
+        gp,
+        timesteps=16,
+        n_envs=2,
+        n_steps=8,
+        batch_size=16,
+        n_epochs=1,
+        progress=False,
+        env_options=dict(frame_skip=1),
+    )
+    assert run["env_steps"] == 16
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3")] == []
+
+
 def test_sb3_adapter_same_step_semantics(gp):
     pytest.importorskip("stable_baselines3")
     from torchcbf.envs.sb3 import SB3VecEnv

@@ -19,6 +19,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from tqdm.auto import tqdm
 
@@ -192,6 +193,9 @@ def train_ppo(
         device="cpu",
         verbose=0,
     )
+    # a logger of our own, writing nothing: SB3's default makes an empty
+    # folder in the temporary directory at every learn()
+    model.set_logger(Logger(folder=None, output_formats=[]))
     label = "with filter" if filtered else "without filter"
     start = time.perf_counter()
     model.learn(timesteps, callback=_Progress(timesteps, label, progress))
