@@ -27,7 +27,7 @@ def test_chunk_for_cache_is_the_largest_power_of_two_that_fits():
 
 
 def test_largest_intermediate_is_read_per_batch_element():
-    weights = torch.randn(400, dtype=F64)
+    weights = torch.randn(400, dtype=F64, generator=torch.Generator().manual_seed(0))
 
     class Kernel(torch.nn.Module):
         def forward(self, x):  # (B, 3) -> a (B, 3, 400) intermediate, then (B,)

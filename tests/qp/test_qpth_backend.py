@@ -63,7 +63,7 @@ def test_gradcheck_qpth_and_agreement(r, fast, assert_close):
     assert torch.autograd.gradcheck(
         f("qpth"), (u_nom, b), eps=1e-6, atol=1e-4, fast_mode=fast
     )
-    w = torch.randn(4, 7, dtype=f64)
+    w = torch.randn(4, 7, dtype=f64, generator=torch.Generator().manual_seed(0))
     g_q = torch.autograd.grad((f("qpth")(u_nom, b) * w).sum(), (u_nom, b))
     g_e = torch.autograd.grad((f("exact")(u_nom, b) * w).sum(), (u_nom, b))
     for gq, ge in zip(g_q, g_e, strict=True):

@@ -60,7 +60,9 @@ def test_quintic_derivatives_match_autograd(assert_close):
 
 
 def test_quintic_batched_reference(assert_close):
-    q0 = torch.tensor(PANDA_Q0, dtype=torch.float64) + 0.01 * torch.randn(4, 7)
+    q0 = torch.tensor(PANDA_Q0, dtype=torch.float64) + 0.01 * torch.randn(
+        4, 7, generator=torch.Generator().manual_seed(0)
+    )
     ref = QuinticReference(q0=q0)
     q, qd, qdd = ref(1.3)
     assert q.shape == qd.shape == qdd.shape == (4, 7)
@@ -120,8 +122,9 @@ def test_computed_torque_formula_on_arm2(seed, assert_close):
     robot = Arm2()
     q0 = torch.tensor([0.2, -0.3], dtype=torch.float64)
     ref = QuinticReference(q0, torch.tensor([0.8, 0.4]), 1.0, overshoot=1.0)
-    x = torch.randn(5, 4, dtype=torch.float64)
-    delta = torch.randn(5, 2, dtype=torch.float64)
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(5, 4, dtype=torch.float64, generator=g)
+    delta = torch.randn(5, 2, dtype=torch.float64, generator=g)
     ctrl = ComputedTorquePD(robot, ref, kp=30.0, kd=torch.tensor([15.0, 10.0]))
     comp = ComputedTorquePD(robot, ref, disturbance_model=lambda x: delta)
     q_d, qd_d, qdd_d = ref(0.4)

@@ -478,7 +478,14 @@ class DisturbanceGP(nn.Module):
     def _traced_mean(self, x: torch.Tensor) -> torch.Tensor:
         """:meth:`mean` by the direct formula (what a compiled graph takes)."""
         xf, batch = self._flat(x)
-        mu = matmul(self._kernel_vector(xf), self._alpha)
+        K = self._kernel_vector(xf)
+        if xf.shape[0] > 1:
+            # (αᵀ Kᵀ)ᵀ: MKL takes the (p x M)(M x N) product faster than the
+            # (N x M)(M x p) one (the Panda's GP, N = 256, M = 400, p = 7,
+            # compiled: 436 -> 381 µs at 2 threads, 629 -> 584 at one)
+            mu = (self._alpha.mT @ K.mT).mT
+        else:
+            mu = matmul(K, self._alpha)
         return mu.reshape(*batch, self.output_dim).to(x.dtype)
 
     # Largest exponent the factorised mean may meet: e^{±300} is far from the
