@@ -360,7 +360,8 @@ def test_link_points_lie_between_joint_origins(assert_close):
       <actuator><motor joint="j0" ctrlrange="-1 1"/><motor joint="j1" ctrlrange="-1 1"/>
       <motor joint="j2" ctrlrange="-1 1"/></actuator></mujoco>"""
     arm = Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
-    pts = arm.collision_points(per_link=2)  # no geoms: the link points
+    with pytest.warns(ModelWarning, match=r"links \['a', 'c'\] have no capsule"):
+        pts = arm.collision_points(per_link=2)  # no geoms: the link points
     same = arm.link_points(per_link=2)
     assert pts.names == same.names and pts.points == same.points
     # link 0: world origin -> joint 1 at z = 0.4; link 1: zero length; link 2: -> tip

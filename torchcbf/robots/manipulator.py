@@ -507,7 +507,8 @@ class Manipulator(ControlAffineSystem):
         geom ``group`` only, if given), with each geom's radius: ``per_link``
         points evenly along a capsule's or cylinder's segment, ends included
         (1: its centre), a sphere's centre. A link with none of these geoms
-        gets :meth:`link_points` (radius 0). Geoms welded to the world are
+        gets :meth:`link_points` (radius 0), with a ``ModelWarning`` naming
+        it. Geoms welded to the world are
         skipped. Spheres of the geom radius at the points lie inside the
         capsule; between two points ``s`` apart they miss at most
         ``r − sqrt(r² − s²/4)`` of its surface.
@@ -530,11 +531,23 @@ class Manipulator(ControlAffineSystem):
                 names.append(f"{label}/{i}")
                 specs.append((self._body_label(body), offset))
                 radii.append(r)
+        bare = set()
         for k, name, spec in self._segment_points(per_link):
             if k not in covered:  # no geometry: points between the joints
                 names.append(name)
                 specs.append(spec)
                 radii.append(0.0)
+                bare.add(k)
+        if bare:
+            links = [self._body_label(int(data["joint_body"][k])) for k in sorted(bare)]
+            warn_caller(
+                f"links {links} have no capsule, cylinder or sphere geom"
+                f"{'' if group is None else f' in group {group}'}: their points lie "
+                "between the joints with radius 0, so a barrier keeps only that "
+                "line, not the link's volume, clear; give them points and radii "
+                "(a PointSet) for their real size",
+                ModelWarning,
+            )
         radii = torch.tensor(radii, dtype=torch.float64)
         return PointSet(tuple(names), tuple(specs), radii)
 
