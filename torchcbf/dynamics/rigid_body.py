@@ -191,9 +191,8 @@ def chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     Returns numpy arrays (float64) describing each link ``k`` (the body of
     hinge ``k`` plus every jointless body welded to it): its fixed pose in the
     parent link at ``q_k = 0`` (``R0``, ``p0``; a joint's ``ref`` folded in),
-    joint axis and anchor in the
-    link frame, mass, COM and inertia about the COM in link axes, armature
-    and gravity. Link 0's "parent link" is the world: its fixed pose passes
+    joint axis and anchor in the link frame, mass, COM and inertia about the
+    COM in link axes, armature and gravity. Link 0's "parent link" is the world: its fixed pose passes
     through any bodies welded to the world.
 
     Raises:

@@ -196,8 +196,9 @@ def _actuator_name(model: mujoco.MjModel, a: int) -> str:
 def _warn_passive_forces(model: mujoco.MjModel) -> None:
     """Warn, naming the joints, when MuJoCo would apply passive joint forces
     (damping, stiffness, friction loss, gravity compensation, tendon springs
-    and dampers, fluid drag) or equality constraints that ``f`` leaves out: the filter's model then differs from the simulated arm by
-    them, and only a disturbance model (the GP) can account for them."""
+    and dampers, fluid drag) or equality constraints that ``f`` leaves out:
+    the filter's model then differs from the simulated arm by them, and only
+    a disturbance model (the GP) can account for them."""
     terms = {
         "damping": np.asarray(model.dof_damping),
         "stiffness": np.asarray(model.jnt_stiffness),
@@ -508,9 +509,8 @@ class Manipulator(ControlAffineSystem):
         points evenly along a capsule's or cylinder's segment, ends included
         (1: its centre), a sphere's centre. A link with none of these geoms
         gets :meth:`link_points` (radius 0), with a ``ModelWarning`` naming
-        it. Geoms welded to the world are
-        skipped. Spheres of the geom radius at the points lie inside the
-        capsule; between two points ``s`` apart they miss at most
+        it. Geoms welded to the world are skipped. Spheres of the geom radius
+        at the points lie inside the capsule; between two points ``s`` apart they miss at most
         ``r − sqrt(r² − s²/4)`` of its surface.
 
         Raises:
