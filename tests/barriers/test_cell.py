@@ -82,6 +82,19 @@ def test_values_equal_formulas(panda, cell, states, assert_close):
     assert_close(h[:, 120 + 7], q[:, 3] - panda.q_min[3] - 0.05, 1e-14)
 
 
+def _h_and_hdot(cell):
+    """``h(q)`` of every row and ``ḣ(q, q') = d/dt h(q + t q')`` at ``t = 0``,
+    for torch.func's Jacobians."""
+
+    def h_of(qq):
+        return cell.barrier(torch.cat([qq, torch.zeros_like(qq)], -1))
+
+    def hdot(qq, qqd):
+        return torch.func.jvp(h_of, (qq,), (qqd,))[1]
+
+    return h_of, hdot
+
+
 def test_analytic_terms_equal_autograd(panda, cell, states, assert_close):
     """∇_q h and ∂ḣ/∂q of all 134 rows from the pass, against torch.func jacobians of h(q)
     (the points' positions through forward kinematics), and h itself."""
@@ -89,11 +102,7 @@ def test_analytic_terms_equal_autograd(panda, cell, states, assert_close):
     h, dh, dhd = cell.analytic_terms(panda.second_order_terms(states), q, qd)
     assert dh.shape == dhd.shape == (6, 134, 7)
 
-    def h_of(qq):
-        return cell.barrier(torch.cat([qq, torch.zeros_like(qq)], -1))
-
-    def hdot(qq, qqd):  # ḣ = d/dt h(q + t q') at t = 0
-        return torch.func.jvp(h_of, (qq,), (qqd,))[1]
+    h_of, hdot = _h_and_hdot(cell)
 
     idx = (0, 3)
     J = torch.stack([torch.func.jacrev(h_of)(q[i]) for i in idx])
@@ -325,11 +334,7 @@ def test_cell_filter_on_other_arms_meets_every_row(name, assert_close):
     h, dh, dhd = cell.analytic_terms(arm.second_order_terms(x), q, qd)
     assert bool((h > 0).all())
 
-    def h_of(qq):
-        return cell.barrier(torch.cat([qq, torch.zeros_like(qq)], -1))
-
-    def hdot(qq, qqd):
-        return torch.func.jvp(h_of, (qq,), (qqd,))[1]
+    h_of, hdot = _h_and_hdot(cell)
 
     assert_close(dh[0], torch.func.jacrev(h_of)(q[0]), 1e-12)
     assert_close(dhd[0], torch.func.jacfwd(hdot)(q[0], qd[0]), 1e-11)
