@@ -7,6 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from torchcbf._captured import captured_modules
 from torchcbf.errors import ConfigurationError
 from torchcbf.filter import SafetyFilter
 from torchcbf.info import FilterStep
@@ -23,7 +24,9 @@ class Controller(nn.Module):
             (its parameters become the controller's) or any torch function of
             the state and further tensors, e.g. a reference, such as
             :meth:`ComputedTorquePD.torque <torchcbf.sim.ComputedTorquePD.torque>`
-            ``(x, q_d, q'_d, q''_d)``.
+            ``(x, q_d, q'_d, q''_d)``. The modules a function reads (a bound
+            method's owner, a network in its closure or globals) are
+            registered as ``captured``: their parameters are the controller's.
         filter: the :class:`~torchcbf.SafetyFilter`.
         extras: optional ``extras(x, u_nom, *inputs) -> Tensor | tuple[Tensor,
             ...]``, each with the batch first: what else the loop needs at
@@ -71,6 +74,14 @@ class Controller(nn.Module):
         self.nominal = nominal
         self.filter = filter
         self.extras = extras
+        # networks the nominal or extras read without being one (a bound
+        # method ``policy.act``, a closure over ``policy``): their parameters
+        # are the controller's, and export() can name them
+        found = captured_modules(nominal, exclude=(self, filter))
+        found += captured_modules(extras, exclude=(self, filter, *found))
+        new = [m for m in found if m is not nominal and m is not extras]
+        if new:
+            self.captured = nn.ModuleList(new)
 
     def forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """``(u, FilterInfo)``: the filter (compiled, when compiled) applied to

@@ -7,6 +7,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from torchcbf._captured import captured_modules
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, ShapeError
 
@@ -18,7 +19,9 @@ class Barrier(nn.Module):
 
     Args:
         fn: ``h``, `(..., n)` -> `(...,)`, differentiable by autograd (an
-            ``nn.Module`` is registered, so its parameters are seen).
+            ``nn.Module`` is registered, so its parameters are seen; so are
+            the modules a function reads, e.g. ``lambda x: net(x) - 0.1``, as
+            ``captured``).
         relative_degree: ``m`` if known; constraint methods check that their
             ``alphas`` have this length.
         name: label used in messages and diagnostics.
@@ -72,6 +75,12 @@ class Barrier(nn.Module):
                 f"expected `relative_degree` a positive int, got {relative_degree!r}"
             )
         self.fn = fn
+        if not isinstance(fn, nn.Module):
+            # a function reading a network (``lambda x: net(x) - 0.1``): the
+            # network's parameters are the barrier's (see torchcbf._captured)
+            found = captured_modules(fn, exclude=(self,)) if fn is not None else []
+            if found:
+                self.captured = nn.ModuleList(found)
         self.relative_degree = relative_degree
         self.position_only = bool(position_only)
         self.name = name or getattr(fn, "__name__", None) or type(self).__name__

@@ -150,6 +150,9 @@ def _unflatten(u, outputs, row_names=None) -> FilterStep:
 
 
 _VERSION = operator.attrgetter("_version")
+# How a refusal names a tensor that a function captured (dynamo's name for it).
+CAPTURED_NOTE = " (captured by a function: neither a parameter nor a buffer)"
+
 # What a lean call compares in one go per input: a plain CPU float64 tensor of
 # the exported shape, no grad asked (a tensor asking for grad takes the full
 # check, which accepts it under no_grad).
@@ -211,8 +214,12 @@ class _Snapshot:
     tensors on the Panda controller, ~50 µs on the 6x-slow development host;
     ``map`` is no faster than a loop there, the reads themselves cost)."""
 
-    def __init__(self, module: nn.Module, skip: tuple = ()) -> None:
-        # skip: (store, name) pairs the library reads at every call (live)
+    def __init__(
+        self, module: nn.Module, skip: tuple = (), captured: dict | None = None
+    ) -> None:
+        # skip: (store, name) pairs the library reads at every call (live);
+        # captured: the tensors functions captured (captured_tensors), held
+        # in a dict of their own (none is replaced there: only versions move)
         skipped = {(id(store), name) for store, name in skip}
         self.stores, self.names, self.tensors = [], [], []
         for mod in module.modules():
@@ -222,10 +229,16 @@ class _Snapshot:
                         self.stores.append(store)
                         self.names.append(name)
                         self.tensors.append(t)
+        self.captured = captured = dict(captured or {})
+        for name, t in captured.items():
+            self.stores.append(captured)
+            self.names.append(name)
+            self.tensors.append(t)
         self.versions = list(map(_VERSION, self.tensors))
 
     def stale(self) -> str | None:
-        """The name of the first tensor modified or replaced, or ``None``."""
+        """The first tensor modified or replaced, named in backticks (with a
+        note for one a function captured), or ``None``."""
         if list(map(_VERSION, self.tensors)) == self.versions and all(
             map(operator.is_, map(dict.get, self.stores, self.names), self.tensors)
         ):
@@ -234,7 +247,7 @@ class _Snapshot:
             self.stores, self.names, self.tensors, self.versions, strict=True
         ):
             if store.get(name) is not t or t._version != version:
-                return name
+                return f"`{name}`" + (CAPTURED_NOTE if store is self.captured else "")
         return None  # changed back between the two reads: nothing to refuse
 
 
@@ -295,6 +308,21 @@ def _require_float64_cpu(value, name: str, who: str) -> None:
     if value.dtype != torch.float64 or value.device.type != "cpu":
         raise TypeError(
             f"{who} takes float64 CPU `{name}`, got {value.dtype} on {value.device}"
+        )
+
+
+def _warn_captured(meta: dict, path: str) -> None:
+    """Warn that a loaded library cannot watch the tensors that functions
+    captured: they are not the filter's, so nothing ties them to the objects
+    of this process (an export holds and watches them)."""
+    names = [n for n in meta.get("torchcbf_captured", "").split(";") if n]
+    if names:
+        warnings.warn(
+            f"the package {path!r} bakes in {len(names)} tensor(s) that functions "
+            f"captured ({', '.join(names)}); a loaded library cannot see them "
+            f"change: export again after modifying one",
+            UserWarning,
+            stacklevel=3,
         )
 
 
@@ -396,6 +424,7 @@ class ExportedFilter:
         chunk=None,
         info=True,
         buffers="unknown",
+        captured=None,
     ) -> None:
         self.filter = filt
         self.buffers = buffers
@@ -407,7 +436,7 @@ class ExportedFilter:
         self.package_path = package_path
         self._min_batch = DYNAMIC_MIN_BATCH if self.dynamic else 1
         self._run = runner.loader.run
-        self._snapshot = _Snapshot(filt)
+        self._snapshot = _Snapshot(filt, captured=captured)
         self._signature = _signature((self.x_shape, self.u_shape))
 
     @classmethod
@@ -439,6 +468,7 @@ class ExportedFilter:
                 "torch's version); export it again"
             )
 
+        _warn_captured(meta, path)
         x_shape = _parse_shape(meta["torchcbf_x_shape"])
         if x_shape[0] is None:
             chunk = _chunk_of(meta, None)
@@ -490,7 +520,7 @@ class ExportedFilter:
         stale = self._snapshot.stale()
         if stale is not None:
             raise ConfigurationError(
-                f"the filter's tensor `{stale}` was modified or replaced after "
+                f"the filter's tensor {stale} was modified or replaced after "
                 f"export(); call export() again"
             )
         out, stats = run_in_chunks(self._run, args, self.chunk, self._min_batch)
@@ -580,13 +610,15 @@ def export_filter(
     }
     step = _Step(filt, box, bool(info))
     example = _example_batch([x, u_nom], dynamic_batch)
-    runner, kept, buffers = _aot_package(
+    runner, kept, buffers, captured = _aot_package(
         step, example, metadata, package_path, inductor_configs, dynamic_batch
     )
     if dynamic_batch:
         full_x, full_u = (None, *full_x[1:]), (None, *full_u[1:])
         chunk = _chunk_of(runner.get_metadata(), chunk)
-    return ExportedFilter(filt, full_x, full_u, runner, kept, chunk, info, buffers)
+    return ExportedFilter(
+        filt, full_x, full_u, runner, kept, chunk, info, buffers, captured
+    )
 
 
 #: The largest static batch whose export writes concatenated results with
@@ -681,6 +713,15 @@ def _aot_package(
             program = torch.export.export(
                 step, tuple(args), dynamic_shapes=dynamic_shapes, strict=True
             )
+        except KeyError as e:
+            # torch.export met a parameter or buffer outside the module tree
+            raise ConfigurationError(
+                f"export() met a parameter or buffer ({e.args[0]!r}) of an "
+                f"nn.Module that a function reads but that is not part of the "
+                f"filter or controller; pass the module itself (e.g. "
+                f"tc.Barrier(net), tc.Controller(policy, filt)) or a function "
+                f"whose closure or globals name it"
+            ) from e
         except torch._dynamo.exc.UserError as e:
             if not dynamic_batch:
                 raise
@@ -696,6 +737,8 @@ def _aot_package(
                 **metadata,
                 "torchcbf_bytes_per_element": str(largest_intermediate_bytes(program)),
             }
+        captured = captured_tensors(program, step)
+        metadata = {**metadata, "torchcbf_captured": ";".join(captured)}
         static_batch = None if dynamic_batch else int(args[0].shape[0])
         configs = {
             **_default_configs(program, static_batch),
@@ -729,7 +772,21 @@ def _aot_package(
                 buffers = buffer_placement(path)
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
-    return runner, kept, buffers
+    return runner, kept, buffers, captured
+
+
+def captured_tensors(program, step: nn.Module) -> dict:
+    """``{name: tensor}``: the tensors the library bakes in that are neither
+    a parameter nor a buffer, i.e. those a function captured (``lambda x:
+    wall - x[..., 0]`` with a tensor ``wall``), the step's own box left out.
+    They are the very objects the functions read, so their versions say
+    whether one was modified in place after the export."""
+    own = {id(t) for t in torch.utils._pytree.tree_leaves(step.call.box)}
+    return {
+        name: t
+        for name, t in program.constants.items()
+        if isinstance(t, torch.Tensor) and id(t) not in own
+    }
 
 
 def _example_batch(args: list, dynamic_batch: bool) -> list:
@@ -843,6 +900,7 @@ class ExportedController:
         live=(),
         extras="none",
         buffers="unknown",
+        captured=None,
     ):
         self.controller = controller
         self.buffers = buffers
@@ -862,7 +920,7 @@ class ExportedController:
         self._n_extras = 0 if extras == "none" else int(extras.partition(":")[2] or 1)
         self._min_batch = DYNAMIC_MIN_BATCH if self.dynamic else 1
         self._run = runner.loader.run
-        self._snapshot = _Snapshot(controller, skip=self._live)
+        self._snapshot = _Snapshot(controller, skip=self._live, captured=captured)
         live_shapes = [tuple(store[key].shape) for store, key in self._live]
         self._all_shapes = (*self.shapes, *live_shapes)
         self._signature = _signature(self._all_shapes)
@@ -888,8 +946,8 @@ class ExportedController:
             ConfigurationError: the file is not such a package, or
                 ``controller`` differs from the exported one
                 (:func:`fingerprint`: classes, backend, slack penalty,
-                parameters and buffers; a nominal's plain attributes are not
-                covered) or torch's version does.
+                parameters and buffers; plain tensors a function captured are
+                not covered, and a warning names them) or torch's version does.
         """
         runner, meta, path = _load_package(package_path, "Controller.export()")
         if "torchcbf_shapes" not in meta:
@@ -906,6 +964,7 @@ class ExportedController:
                 f"classes, backend, slack penalty, parameters, buffers or torch's "
                 f"version); export it again"
             )
+        _warn_captured(meta, path)
         shapes = [_parse_shape(text) for text in meta["torchcbf_shapes"].split(";")]
         info = meta["torchcbf_info"] == "1"
         chunk = _chunk_of(meta, None) if shapes[0][0] is None else None
@@ -966,7 +1025,7 @@ class ExportedController:
         stale = self._snapshot.stale()
         if stale is not None:
             raise ConfigurationError(
-                f"the controller's tensor `{stale}` was modified or replaced "
+                f"the controller's tensor {stale} was modified or replaced "
                 f"after export(); call export() again"
             )
         out, stats = run_in_chunks(self._run, args, self.chunk, self._min_batch)
@@ -1082,12 +1141,12 @@ def export_controller(
     step = _Step(controller, box, bool(info), live)
     values = [store[key].detach().contiguous() for store, key in stores]
     example = _example_batch(args, dynamic_batch) + values
-    runner, kept, buffers = _aot_package(
+    runner, kept, buffers, captured = _aot_package(
         step, example, metadata, package_path, inductor_configs, dynamic_batch
     )
     shapes = [(None, *a.shape[1:]) if dynamic_batch else a.shape for a in args]
     if dynamic_batch:
         chunk = _chunk_of(runner.get_metadata(), chunk)
     return ExportedController(
-        controller, shapes, runner, kept, info, chunk, live, extras, buffers
+        controller, shapes, runner, kept, info, chunk, live, extras, buffers, captured
     )

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
+from torch import nn
 
 from torchcbf._validation import check_last_dim
 from torchcbf.errors import ConfigurationError, ShapeError
@@ -35,7 +36,7 @@ def _gain(value, name: str) -> torch.Tensor:
     return g
 
 
-class ComputedTorquePD:
+class ComputedTorquePD(nn.Module):
     """Computed-torque PD tracking of a joint reference, batched over states.
 
     Args:
@@ -81,11 +82,13 @@ class ComputedTorquePD:
         kd: float | torch.Tensor = 15.0,
         disturbance_model=None,
     ) -> None:
+        super().__init__()
         self.robot = robot
         self.reference = reference
         self.nq = int(robot.nq)
-        self.kp = _gain(kp, "kp")
-        self.kd = _gain(kd, "kd")
+        # buffers: a controller or an export sees the gains (and their changes)
+        self.register_buffer("kp", _gain(kp, "kp"))
+        self.register_buffer("kd", _gain(kd, "kd"))
         for name, g in (("kp", self.kp), ("kd", self.kd)):
             if g.dim() == 1 and g.shape[0] != self.nq:
                 raise ConfigurationError(
@@ -147,7 +150,7 @@ class ComputedTorquePD:
         M, bias = self._mass_matrix_and_bias(x)
         return (M.to(x) @ a.unsqueeze(-1)).squeeze(-1) + bias.to(x)
 
-    def __call__(self, t, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, t, x: torch.Tensor) -> torch.Tensor:
         """Torque ``u = M(q) a + C q' + G`` for states ``x`` `(..., 2 nq)`.
 
         Args:

@@ -1,0 +1,69 @@
+"""The ``nn.Module``s a user's function reaches without being one.
+
+A barrier ``tc.Barrier(lambda x: net(x) - 0.1)`` or a nominal ``policy.act``
+reads the parameters of ``net`` / ``policy``, yet neither is a submodule of the
+barrier or the controller: their parameters are missing from
+``parameters()`` (a training loop would not see them), and ``torch.export``
+cannot name them (it fails with a ``KeyError`` deep inside). The modules that
+take such functions register what :func:`captured_modules` finds.
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+
+from torch import nn
+
+__all__ = ["captured_modules"]
+
+# Nested functions followed from the one given (a helper that calls a helper).
+DEPTH = 3
+# Functions of these packages are library code: what they reach is their own
+# (a torch function's globals hold no user module).
+LIBRARIES = ("torch", "torchcbf", "gpytorch", "numpy")
+
+
+def captured_modules(fn, exclude: tuple = ()) -> list[nn.Module]:
+    """The ``nn.Module``s ``fn`` reaches: itself, the owner of a bound method,
+    a ``functools.partial``'s function and arguments, a function's closure
+    cells and the globals its code names, following Python functions found
+    there up to :data:`DEPTH` levels. Each module once, none of ``exclude``
+    (nor a module that holds one of them: no cycle in the module tree)."""
+    found: list[nn.Module] = []
+    excluded = {id(m) for m in exclude}
+    seen = set(excluded)
+
+    def visit(obj, depth: int) -> None:
+        if id(obj) in seen:
+            return
+        seen.add(id(obj))
+        if isinstance(obj, nn.Module):
+            if not any(id(m) in excluded for m in obj.modules()):
+                found.append(obj)
+            return
+        if depth == 0:
+            return
+        if isinstance(obj, types.MethodType):
+            visit(obj.__self__, depth)
+            visit(obj.__func__, depth - 1)
+        elif isinstance(obj, functools.partial):
+            for part in (obj.func, *obj.args, *obj.keywords.values()):
+                visit(part, depth - 1)
+        elif isinstance(obj, types.FunctionType) and not _library(obj):
+            for cell in obj.__closure__ or ():
+                try:
+                    visit(cell.cell_contents, depth - 1)
+                except ValueError:  # a cell not filled yet
+                    pass
+            for name in obj.__code__.co_names:
+                if name in obj.__globals__:
+                    visit(obj.__globals__[name], depth - 1)
+
+    visit(fn, DEPTH)
+    return found
+
+
+def _library(fn: types.FunctionType) -> bool:
+    package = (getattr(fn, "__module__", None) or "").split(".")[0]
+    return package in LIBRARIES
