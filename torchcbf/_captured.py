@@ -24,12 +24,13 @@ DEPTH = 3
 LIBRARIES = ("torch", "torchcbf", "gpytorch", "numpy")
 
 
-def captured_modules(fn, exclude: tuple = ()) -> list[nn.Module]:
-    """The ``nn.Module``s ``fn`` reaches: itself, the owner of a bound method,
-    a ``functools.partial``'s function and arguments, a function's closure
-    cells and the globals its code names, following Python functions found
-    there up to :data:`DEPTH` levels. Each module once, none of ``exclude``
-    (nor a module that holds one of them: no cycle in the module tree)."""
+def captured_modules(*fns, exclude: tuple = ()) -> list[nn.Module]:
+    """The ``nn.Module``s the functions ``fns`` reach: the owner of a bound
+    method, a ``functools.partial``'s function and arguments, a function's
+    closure cells and the globals its code names, following Python functions
+    found there up to :data:`DEPTH` levels. Each module once; not a function
+    that is a module itself (assigning it registers it), nor one of
+    ``exclude`` or a module that holds one of them (no cycle in the tree)."""
     found: list[nn.Module] = []
     excluded = {id(m) for m in exclude}
     seen = set(excluded)
@@ -60,7 +61,9 @@ def captured_modules(fn, exclude: tuple = ()) -> list[nn.Module]:
                 if name in obj.__globals__:
                     visit(obj.__globals__[name], depth - 1)
 
-    visit(fn, DEPTH)
+    for fn in fns:
+        if not isinstance(fn, nn.Module):
+            visit(fn, DEPTH)
     return found
 
 

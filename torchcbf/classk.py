@@ -19,6 +19,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from torchcbf._captured import captured_modules
 from torchcbf._validation import check_positive
 from torchcbf.errors import ConfigurationError, NonFiniteError
 
@@ -212,6 +213,10 @@ class _FunctionClassK(ClassK):
     def __init__(self, fn, inverse, derivative) -> None:
         super().__init__()
         self._fn, self._inverse, self._derivative = fn, inverse, derivative
+        # the networks the functions read are this module's (torchcbf._captured)
+        found = captured_modules(fn, inverse, derivative, exclude=(self,))
+        if found:
+            self.captured = nn.ModuleList(found)
 
     def forward(self, s):
         return self._fn(s)

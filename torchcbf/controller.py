@@ -77,11 +77,9 @@ class Controller(nn.Module):
         # networks the nominal or extras read without being one (a bound
         # method ``policy.act``, a closure over ``policy``): their parameters
         # are the controller's, and export() can name them
-        found = captured_modules(nominal, exclude=(self, filter))
-        found += captured_modules(extras, exclude=(self, filter, *found))
-        new = [m for m in found if m is not nominal and m is not extras]
-        if new:
-            self.captured = nn.ModuleList(new)
+        found = captured_modules(nominal, extras, exclude=(self, filter))
+        if found:
+            self.captured = nn.ModuleList(found)
 
     def forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """``(u, FilterInfo)``: the filter (compiled, when compiled) applied to

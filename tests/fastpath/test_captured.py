@@ -68,7 +68,10 @@ def test_captured_modules_follows_methods_closures_globals_and_partials():
     assert sorted(map(id, found)) == sorted(map(id, [net, other, GLOBAL_NET]))
     assert captured_modules(policy.act) == [policy]
     assert captured_modules(functools.partial(helper)) == [other]
-    assert captured_modules(net) == [net]
+    assert captured_modules(net) == []  # a module is registered by assignment
+    # several functions: each module once
+    assert captured_modules(policy.act, nominal, policy.act)[0] is policy
+    assert len(captured_modules(policy.act, nominal, policy.act)) == 4
     # a module holding an excluded one would make a cycle: left out
     holder = nn.Sequential(net)
     assert captured_modules(lambda x: holder(x), exclude=(net,)) == []
@@ -84,6 +87,13 @@ def test_barrier_and_controller_own_the_networks_their_functions_read():
     ctrl = tc.Controller(policy.act, _wall_filter())
     names = {n for n, _ in ctrl.named_parameters()}
     assert "captured.0.net.0.weight" in names
+    # a class-K function of a learnable gain held by a module
+    gain = nn.Module()
+    gain.log_k = nn.Parameter(torch.tensor(0.5, dtype=F64))
+    alpha = tc.ClassK.from_functions(
+        lambda s: gain.log_k.exp() * s, lambda s: s / gain.log_k.exp()
+    )
+    assert [p is gain.log_k for p in alpha.parameters()] == [True]
     # a nominal module is registered once, as `nominal`
     ctrl = tc.Controller(policy, _wall_filter())
     assert not hasattr(ctrl, "captured")

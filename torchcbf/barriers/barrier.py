@@ -75,12 +75,11 @@ class Barrier(nn.Module):
                 f"expected `relative_degree` a positive int, got {relative_degree!r}"
             )
         self.fn = fn
-        if not isinstance(fn, nn.Module):
-            # a function reading a network (``lambda x: net(x) - 0.1``): the
-            # network's parameters are the barrier's (see torchcbf._captured)
-            found = captured_modules(fn, exclude=(self,)) if fn is not None else []
-            if found:
-                self.captured = nn.ModuleList(found)
+        # a function reading a network (``lambda x: net(x) - 0.1``): the
+        # network's parameters are the barrier's (see torchcbf._captured)
+        found = captured_modules(fn, exclude=(self,))
+        if found:
+            self.captured = nn.ModuleList(found)
         self.relative_degree = relative_degree
         self.position_only = bool(position_only)
         self.name = name or getattr(fn, "__name__", None) or type(self).__name__
