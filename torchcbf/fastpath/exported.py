@@ -657,10 +657,11 @@ def _default_configs(
     minutes. Pointwise concatenation stays at one state: without it the
     Panda controller's library is a tenth faster, but the Panda filter's step
     and a toy controller (the slow tests of the placement) lose the stack.
-    All measured in benchmarks/export_options_ab.json."""
+    All measured in benchmarks/export_options_ab.json. The stack is not asked
+    where this process cannot give it (:func:`stack_possible`)."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
-    if batch == 1 and stack and not has_loop:
+    if batch == 1 and stack and not has_loop and stack_possible():
         configs = {"memory_planning": False, STACK_ALLOCATION: True}
     else:
         configs = {"memory_planning": not has_loop}
@@ -669,6 +670,21 @@ def _default_configs(
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
         configs["force_pointwise_cat"] = True
     return configs
+
+
+def stack_possible() -> bool:
+    """Whether an export in this process can place buffers on the stack.
+
+    Inductor (torch 2.13) picks its CPU wrapper code generator once per
+    process, at the first compile of any kind, from the stack option of that
+    compile (``init_backend_registration``); after a compile without it, no
+    library of this process gets the stack. Then the stack is not asked (a
+    compile that could only come back with heap buffers is skipped) and the
+    library takes pools: :attr:`ExportedController.buffers` says which."""
+    from torch._inductor.codegen.common import get_wrapper_codegen_for_device
+
+    wrapper = get_wrapper_codegen_for_device("cpu", cpp_wrapper=True)
+    return wrapper is None or "ArrayRef" in getattr(wrapper, "__name__", "")
 
 
 def buffer_placement(package_path) -> str:
