@@ -731,6 +731,8 @@ def _aot_package(
             )
         except KeyError as e:
             # torch.export met a parameter or buffer outside the module tree
+            if not _raised_in(e, "_replace_param_buffer_names"):
+                raise  # a KeyError of the traced code itself
             raise ConfigurationError(
                 f"export() met a parameter or buffer ({e.args[0]!r}) of an "
                 f"nn.Module that a function reads but that is not part of the "
@@ -789,6 +791,14 @@ def _aot_package(
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
     return runner, kept, buffers, captured
+
+
+def _raised_in(error: BaseException, function: str) -> bool:
+    """Whether ``error`` was raised inside a function of that name."""
+    tb = error.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb is not None and tb.tb_frame.f_code.co_name == function
 
 
 def captured_tensors(program, step: nn.Module) -> dict:
