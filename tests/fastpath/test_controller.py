@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -21,7 +17,6 @@ from torchcbf.fastpath.exported import ExportedController
 from torchcbf.systems import DoubleIntegrator
 
 F64 = torch.float64
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _filter():
@@ -129,54 +124,26 @@ class _MLPNominal(torch.nn.Module):
 
 @pytest.mark.slow
 def test_library_of_one_state_keeps_its_buffers_on_the_stack_or_in_pools(tmp_path):
-    """At B = 1 the buffers go on the stack; a nominal with BLAS calls (an
-    MLP) rules that out, and the export compiles again with pools. Both equal
-    the eager controller, and a loaded package reports the same placement.
-    The stack needs a process whose first inductor compile asked for it
-    (``stack_possible``): that case runs in fresh processes."""
+    """At B = 1 the buffers go on the stack, whatever the process compiled
+    before (the library is compiled by a child process); a nominal with BLAS
+    calls (an MLP) rules that out, and the export compiles again with pools.
+    Both equal the eager controller, and a loaded package reports the same
+    placement."""
     from torchcbf.fastpath.exported import buffer_placement
 
+    torch.compile(torch.sin)(torch.zeros(3, dtype=F64))  # a compile came first
     x, p, k = _states(1)
-    for first, placement in (("", "stack"), ("torch.compile(torch.sin)(x)", "pools")):
+    for nominal, placement in ((_track, "stack"), (_MLPNominal(), "pools")):
+        ctrl = tc.Controller(nominal, _filter())
         path = tmp_path / f"{placement}.pt2"
-        code = _STACK_PROBE.format(first=first, path=str(path))
-        out = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT
-        )
-        assert out.returncode == 0, out.stderr[-2000:]
-        assert out.stdout.split()[-2:] == [placement, placement], out.stdout
-    # in this process: an MLP's products keep the stack out either way
-    ctrl = tc.Controller(_MLPNominal(), _filter())
-    path = tmp_path / "mlp.pt2"
-    exported = ctrl.export(x, p, k, package_path=path)
-    assert exported.buffers == "pools" == buffer_placement(path)
-    assert ExportedController.load(path, ctrl).buffers == "pools"
-    for seed in range(4):
-        x2, p2, k2 = _states(1, seed=seed)
-        with torch.no_grad():
-            u_ref, _ = ctrl(x2, p2, k2)
-        assert (exported(x2, p2, k2) - u_ref).abs().max().item() <= 1e-10
-
-
-# The toy controller at B = 1 exported in a fresh process, after ``first``:
-# prints its placement and the loaded package's, and checks it against eager.
-_STACK_PROBE = """
-import sys, torch
-sys.path[:0] = ["tests/fastpath", "tests"]
-import test_controller as T
-import torchcbf as tc
-from torchcbf.fastpath.exported import ExportedController
-x, p, k = T._states(1)
-{first}
-ctrl = tc.Controller(T._track, T._filter())
-exported = ctrl.export(x, p, k, package_path={path!r})
-for seed in range(4):
-    x2, p2, k2 = T._states(1, seed=seed)
-    with torch.no_grad():
-        u_ref, _ = ctrl(x2, p2, k2)
-    assert (exported(x2, p2, k2) - u_ref).abs().max().item() <= 1e-10
-print(exported.buffers, ExportedController.load({path!r}, ctrl).buffers)
-"""
+        exported = ctrl.export(x, p, k, package_path=path)
+        assert exported.buffers == placement == buffer_placement(path)
+        assert ExportedController.load(path, ctrl).buffers == placement
+        for seed in range(4):
+            x2, p2, k2 = _states(1, seed=seed)
+            with torch.no_grad():
+                u_ref, _ = ctrl(x2, p2, k2)
+            assert (exported(x2, p2, k2) - u_ref).abs().max().item() <= 1e-10
 
 
 def test_buffer_placement_is_read_from_the_generated_code(tmp_path):

@@ -9,7 +9,10 @@ fixture, a batch of 6 on a user system) and one compile
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -329,3 +332,43 @@ def test_exported_step_raises_the_epsilon_check():
     exported(x[low : low + 1], u[low : low + 1])
     with pytest.raises(ConfigurationError, match="`epsilon`"):
         exported(x[high : high + 1], u[high : high + 1])
+
+
+# In a fresh interpreter: a library of one state (its buffers on the stack),
+# then a library with an external call (the arm's cumsum), run.
+_STACK_THEN_EXTERNAL = """
+import sys, torch
+sys.path[:0] = ["tests/fastpath", "tests"]
+import test_exported as E
+import torchcbf as tc
+from torchcbf.systems import DoubleIntegrator
+h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)
+toy = tc.SafetyFilter([tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))],
+                      u_min=-5.0, u_max=5.0)
+one = toy.export(torch.tensor([[0.5, 1.0]], dtype=torch.float64),
+                 torch.tensor([[3.0]], dtype=torch.float64))
+x, u = E._arm_states(8, seed=3)
+filt = E._arm_filter(10.0)
+arm = filt.export(x[:6], u[:6])
+with torch.no_grad():
+    err = (arm(x[:6], u[:6])[0] - filt(x[:6], u[:6])[0]).abs().max().item()
+print(one.buffers, err)
+"""
+
+
+def test_a_library_on_the_stack_leaves_later_libraries_working():
+    """Torch 2.13 fixes its CPU code generator at a process's first compile;
+    the stack's generator, left to later libraries, wrote ones that segfault
+    at their first call. The one-state library is compiled by a child process
+    instead, so the second library here runs (in its own interpreter: a
+    regression kills it, not the test session)."""
+    out = subprocess.run(
+        [sys.executable, "-c", _STACK_THEN_EXTERNAL],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    placement, err = out.stdout.split()[-2:]
+    assert placement == "stack"
+    assert float(err) <= 1e-10

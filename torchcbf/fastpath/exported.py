@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import operator
+import subprocess
+import sys
 import tempfile
 import warnings
 import zipfile
@@ -657,11 +660,11 @@ def _default_configs(
     minutes. Pointwise concatenation stays at one state: without it the
     Panda controller's library is a tenth faster, but the Panda filter's step
     and a toy controller (the slow tests of the placement) lose the stack.
-    All measured in benchmarks/export_options_ab.json. The stack is not asked
-    where this process cannot give it (:func:`stack_possible`)."""
+    All measured in benchmarks/export_options_ab.json. A library asked on the
+    stack is compiled in a child process (:func:`_compile`)."""
     loops = torch.ops.higher_order.while_loop
     has_loop = any(node.target is loops for node in program.graph.nodes)
-    if batch == 1 and stack and not has_loop and stack_possible():
+    if batch == 1 and stack and not has_loop:
         configs = {"memory_planning": False, STACK_ALLOCATION: True}
     else:
         configs = {"memory_planning": not has_loop}
@@ -670,21 +673,6 @@ def _default_configs(
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
         configs["force_pointwise_cat"] = True
     return configs
-
-
-def stack_possible() -> bool:
-    """Whether an export in this process can place buffers on the stack.
-
-    Inductor (torch 2.13) picks its CPU wrapper code generator once per
-    process, at the first compile of any kind, from the stack option of that
-    compile (``init_backend_registration``); after a compile without it, no
-    library of this process gets the stack. Then the stack is not asked (a
-    compile that could only come back with heap buffers is skipped) and the
-    library takes pools: :attr:`ExportedController.buffers` says which."""
-    from torch._inductor.codegen.common import get_wrapper_codegen_for_device
-
-    wrapper = get_wrapper_codegen_for_device("cpu", cpp_wrapper=True)
-    return wrapper is None or "ArrayRef" in getattr(wrapper, "__name__", "")
 
 
 def buffer_placement(package_path) -> str:
@@ -772,9 +760,7 @@ def _aot_package(
                 target = Path(tmp) / "step.pt2"
             else:
                 target = Path(package_path)
-            path = torch._inductor.aoti_compile_and_package(
-                program, package_path=str(target), inductor_configs=configs
-            )
+            path = _compile(program, target, configs)
             buffers = buffer_placement(path)
             chosen = STACK_ALLOCATION not in (inductor_configs or {})
             if configs.get(STACK_ALLOCATION) and chosen and buffers == "heap":
@@ -791,6 +777,49 @@ def _aot_package(
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))
     return runner, kept, buffers, captured
+
+
+# Compiles a saved program into a package: argv = program, configs (JSON),
+# package. Run by a fresh interpreter (see _compile).
+_CHILD_COMPILE = (
+    "import json, sys, torch; "
+    "program = torch.export.load(sys.argv[1]); "
+    "configs = json.load(open(sys.argv[2])); "
+    "torch._inductor.aoti_compile_and_package("
+    "program, package_path=sys.argv[3], inductor_configs=configs)"
+)
+
+
+def _compile(program, target: Path, configs: dict) -> str:
+    """AOTInductor's package of ``program`` at ``target``; a library whose
+    buffers are asked on the stack is compiled by a fresh interpreter.
+
+    Why: torch 2.13 fixes its CPU wrapper code generator at a process's first
+    compile (``init_backend_registration``), from that compile's stack
+    option. The stack's generator then also writes every later library of
+    the process, and one with an external call (a ``cumsum``, a BLAS
+    product) segfaults when run; without it, no library gets the stack. A
+    child process keeps this one's generator to itself (a few seconds more).
+    """
+    if not configs.get(STACK_ALLOCATION):
+        return torch._inductor.aoti_compile_and_package(
+            program, package_path=str(target), inductor_configs=configs
+        )
+    with tempfile.TemporaryDirectory() as tmp:
+        saved, options = Path(tmp) / "program.pt2", Path(tmp) / "configs.json"
+        torch.export.save(program, saved)
+        options.write_text(json.dumps(configs))
+        done = subprocess.run(
+            [sys.executable, "-c", _CHILD_COMPILE, saved, options, target],
+            capture_output=True,
+            text=True,
+        )
+    if done.returncode != 0:
+        raise RuntimeError(
+            "compiling the one-state library in a child process failed:\n"
+            + done.stderr[-3000:]
+        )
+    return str(target)
 
 
 def _raised_in(error: BaseException, function: str) -> bool:
