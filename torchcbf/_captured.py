@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import functools
 import types
+import weakref
 
 from torch import nn
 
-__all__ = ["captured_modules"]
+__all__ = ["captured_modules", "is_library_tensor", "library_tensor"]
 
 # Nested functions followed from the one given (a helper that calls a helper).
 DEPTH = 3
@@ -70,3 +71,22 @@ def captured_modules(*fns, exclude: tuple = ()) -> list[nn.Module]:
 def _library(fn: types.FunctionType) -> bool:
     package = (getattr(fn, "__module__", None) or "").split(".")[0]
     return package in LIBRARIES
+
+
+# Tensors torchcbf keeps at module level for its own use and never modifies
+# (e.g. the one-row QP's cached scalars): an export bakes them in as it does a
+# tensor a user's function captured, but there is nothing to watch. Keyed by
+# id, holding weak references (a tensor's ``==`` is elementwise, so no set).
+_LIBRARY_TENSORS: dict[int, weakref.ref] = {}
+
+
+def library_tensor(t):
+    """Mark ``t`` as one of torchcbf's own constants (see above); returns it."""
+    _LIBRARY_TENSORS[id(t)] = weakref.ref(t)
+    return t
+
+
+def is_library_tensor(t) -> bool:
+    """Whether ``t`` was marked by :func:`library_tensor`."""
+    ref = _LIBRARY_TENSORS.get(id(t))
+    return ref is not None and ref() is t

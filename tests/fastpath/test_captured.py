@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import types
+import warnings
 
 import pytest
 import torch
@@ -14,7 +15,7 @@ from torch import nn
 import torchcbf as tc
 from torchcbf._captured import captured_modules
 from torchcbf.errors import ConfigurationError
-from torchcbf.fastpath import ExportedFilter
+from torchcbf.fastpath import ExportedController, ExportedFilter
 from torchcbf.systems import DoubleIntegrator
 
 F64 = torch.float64
@@ -108,7 +109,9 @@ def test_exported_filter_refuses_a_captured_tensor_changed_in_place(tmp_path):
     exported = filt.export(x, u, package_path=path)
     assert exported(x, u)[0].item() == pytest.approx(-2.0, abs=1e-12)
     # a reloaded library cannot watch the wall: it says so
-    with pytest.warns(UserWarning, match="WALL"):
+    # the wall alone: torchcbf's own constants (the one-row QP's) are not
+    # counted as captured
+    with pytest.warns(UserWarning, match=r"bakes in 1 tensor\(s\) .*WALL"):
         loaded = ExportedFilter.load(path, filt)
     assert loaded(x, u)[0].item() == pytest.approx(-2.0, abs=1e-12)
     try:
@@ -127,7 +130,7 @@ def test_exported_filter_refuses_a_captured_tensor_changed_in_place(tmp_path):
 @pytest.mark.parametrize(
     "form", ["method", pytest.param("closure", marks=pytest.mark.slow)]
 )  # one export each (~30 s); the closure takes the same registration path
-def test_exported_controller_with_a_network_nominal(form):
+def test_exported_controller_with_a_network_nominal(form, tmp_path):
     policy = _Policy()
     net = policy.net
     nominal = (
@@ -135,7 +138,14 @@ def test_exported_controller_with_a_network_nominal(form):
     )
     ctrl = tc.Controller(nominal, _wall_filter())
     x, r = _states()
-    exported = ctrl.export(x, r, info=False)
+    path = tmp_path / "policy.pt2"
+    exported = ctrl.export(x, r, info=False, package_path=path)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        ExportedController.load(path, ctrl)
+    # the network is the controller's (watched), only the filter's wall baked
+    notes = [str(w.message) for w in seen if "captured" in str(w.message)]
+    assert len(notes) == 1 and "bakes in 1 tensor(s)" in notes[0] and "WALL" in notes[0]
     with torch.no_grad():
         assert torch.allclose(exported(x, r), ctrl(x, r)[0], rtol=0, atol=1e-10)
         net[0].weight.add_(0.25)  # an optimiser's step

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from torchcbf import __version__ as torchcbf_version
+from torchcbf._captured import is_library_tensor
 from torchcbf._validation import check_tensor
 from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
 from torchcbf.fastpath.batching import (
@@ -833,14 +834,15 @@ def _raised_in(error: BaseException, function: str) -> bool:
 def captured_tensors(program, step: nn.Module) -> dict:
     """``{name: tensor}``: the tensors the library bakes in that are neither
     a parameter nor a buffer, i.e. those a function captured (``lambda x:
-    wall - x[..., 0]`` with a tensor ``wall``), the step's own box left out.
+    wall - x[..., 0]`` with a tensor ``wall``), the step's own box and
+    torchcbf's own constants (``library_tensor``) left out.
     They are the very objects the functions read, so their versions say
     whether one was modified in place after the export."""
     own = {id(t) for t in torch.utils._pytree.tree_leaves(step.call.box)}
     return {
         name: t
         for name, t in program.constants.items()
-        if isinstance(t, torch.Tensor) and id(t) not in own
+        if isinstance(t, torch.Tensor) and id(t) not in own and not is_library_tensor(t)
     }
 
 

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import torch
 
+from torchcbf._captured import library_tensor
 from torchcbf.qp import _common as C
 
 # the general closed form counts ‖a_F‖² ≤ 1e-12 as singular and solves with 1
@@ -48,7 +49,8 @@ def _constants(device, rho: float) -> _Constants:
         if len(_CONSTANTS) >= 64:
             _CONSTANTS.clear()
         values = [0.0, 1.0, _MIN_SLOPE, C.FEAS_TOL, 1.0 / rho]
-        found = _Constants(*torch.tensor(values, dtype=torch.float64, device=device))
+        stacked = torch.tensor(values, dtype=torch.float64, device=device)
+        found = _Constants(*map(library_tensor, stacked))
         _CONSTANTS[key] = found
     return found
 
