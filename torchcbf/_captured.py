@@ -6,6 +6,10 @@ barrier or the controller: their parameters are missing from
 ``parameters()`` (a training loop would not see them), and ``torch.export``
 cannot name them (it fails with a ``KeyError`` deep inside). The modules that
 take such functions register what :func:`captured_modules` finds.
+
+It also marks torchcbf's own module-level constants (:func:`library_tensor`),
+which an export bakes in like a tensor a user's function captured but need
+no watching.
 """
 
 from __future__ import annotations
@@ -31,18 +35,18 @@ def captured_modules(*fns, exclude: tuple = ()) -> list[nn.Module]:
     closure cells and the globals its code names, following Python functions
     found there up to :data:`DEPTH` levels. Each module once; not a function
     that is a module itself (assigning it registers it), nor one of
-    ``exclude`` or a module that holds one of them (no cycle in the tree)."""
+    ``exclude`` (those the caller registers anyway). The callers are modules
+    being constructed, which no module holds yet: registering what is found
+    makes no cycle."""
     found: list[nn.Module] = []
-    excluded = {id(m) for m in exclude}
-    seen = set(excluded)
+    seen = {id(m) for m in exclude}
 
     def visit(obj, depth: int) -> None:
         if id(obj) in seen:
             return
         seen.add(id(obj))
         if isinstance(obj, nn.Module):
-            if not any(id(m) in excluded for m in obj.modules()):
-                found.append(obj)
+            found.append(obj)
             return
         if depth == 0:
             return
@@ -81,8 +85,10 @@ _LIBRARY_TENSORS: dict[int, weakref.ref] = {}
 
 
 def library_tensor(t):
-    """Mark ``t`` as one of torchcbf's own constants (see above); returns it."""
-    _LIBRARY_TENSORS[id(t)] = weakref.ref(t)
+    """Mark ``t`` as one of torchcbf's own constants (see above); returns it.
+    The entry goes when ``t`` does (before its id can be reused)."""
+    key = id(t)
+    _LIBRARY_TENSORS[key] = weakref.ref(t, lambda _: _LIBRARY_TENSORS.pop(key, None))
     return t
 
 

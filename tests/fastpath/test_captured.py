@@ -73,9 +73,18 @@ def test_captured_modules_follows_methods_closures_globals_and_partials():
     # several functions: each module once
     assert captured_modules(policy.act, nominal, policy.act)[0] is policy
     assert len(captured_modules(policy.act, nominal, policy.act)) == 4
-    # a module holding an excluded one would make a cycle: left out
+    # an excluded module is skipped, a module holding it is not
     holder = nn.Sequential(net)
-    assert captured_modules(lambda x: holder(x), exclude=(net,)) == []
+    assert captured_modules(lambda x: net(x), exclude=(net,)) == []
+    assert captured_modules(lambda x: holder(x), exclude=(net,)) == [holder]
+    # torchcbf's own constants are marked, and unmarked once gone
+    from torchcbf._captured import _LIBRARY_TENSORS, is_library_tensor, library_tensor
+
+    mine = library_tensor(torch.zeros(()))
+    assert is_library_tensor(mine) and not is_library_tensor(torch.zeros(()))
+    key = id(mine)
+    del mine
+    assert key not in _LIBRARY_TENSORS
     # library functions are not searched
     assert captured_modules(torch.nn.functional.relu) == []
 
