@@ -25,6 +25,7 @@ from torchcbf.errors import (
     NonFiniteError,
     ShapeError,
 )
+from torchcbf.systems import DoubleIntegrator
 
 F64 = torch.float64
 P0 = torch.tensor([1.2, 0.0, 0.0], dtype=F64)
@@ -372,3 +373,23 @@ def test_a_library_on_the_stack_leaves_later_libraries_working():
     placement, err = out.stdout.split()[-2:]
     assert placement == "stack"
     assert float(err) <= 1e-10
+
+
+def test_a_failed_child_compile_falls_back_to_pools_visibly(monkeypatch):
+    import torchcbf.fastpath.exported as exported_module
+    from torchcbf.errors import FallbackWarning
+
+    # a child that cannot compile: the library is built here, without the stack
+    monkeypatch.setattr(
+        exported_module, "_CHILD_COMPILE", "import sys; sys.exit('no child today')"
+    )
+    h = tc.Barrier(lambda x: 1.0 - x[..., 0], relative_degree=2)
+    cbf = tc.HOCBF(h, DoubleIntegrator(), alphas=(1.0, 2.0))
+    filt = tc.SafetyFilter([cbf], u_min=-5.0, u_max=5.0)
+    x = torch.tensor([[0.5, 1.0]], dtype=F64)
+    u = torch.tensor([[3.0]], dtype=F64)
+    with pytest.warns(FallbackWarning, match="no child today"):
+        one = filt.export(x, u)
+    assert one.buffers == "pools"
+    with torch.no_grad():
+        assert (one(x, u)[0] - filt(x, u)[0]).abs().max().item() <= 1e-10

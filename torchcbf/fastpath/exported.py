@@ -29,7 +29,12 @@ from torch import nn
 from torchcbf import __version__ as torchcbf_version
 from torchcbf._captured import is_library_tensor
 from torchcbf._validation import check_tensor
-from torchcbf.errors import ConfigurationError, InfeasibleQPWarning, ShapeError
+from torchcbf.errors import (
+    ConfigurationError,
+    FallbackWarning,
+    InfeasibleQPWarning,
+    ShapeError,
+)
 from torchcbf.fastpath.batching import (
     DYNAMIC_MIN_BATCH,
     cache_bytes,
@@ -761,8 +766,17 @@ def _aot_package(
                 target = Path(tmp) / "step.pt2"
             else:
                 target = Path(package_path)
-            path = _compile(program, target, configs)
-            buffers = buffer_placement(path)
+            try:
+                path = _compile(program, target, configs)
+                buffers = buffer_placement(path)
+            except _ChildCompileError as e:
+                warnings.warn(
+                    f"{e}; the library is compiled here with pooled buffers "
+                    f"instead (`buffers` says so)",
+                    FallbackWarning,
+                    stacklevel=4,
+                )
+                buffers = "heap"  # the stack not had: pools, as below
             chosen = STACK_ALLOCATION not in (inductor_configs or {})
             if configs.get(STACK_ALLOCATION) and chosen and buffers == "heap":
                 # an external call kept the buffers on the heap: pools instead
@@ -816,11 +830,16 @@ def _compile(program, target: Path, configs: dict) -> str:
             text=True,
         )
     if done.returncode != 0:
-        raise RuntimeError(
-            "compiling the one-state library in a child process failed:\n"
-            + done.stderr[-3000:]
+        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        raise _ChildCompileError(
+            f"compiling the one-state library in a child process failed ({last})"
         )
     return str(target)
+
+
+class _ChildCompileError(RuntimeError):
+    """The child process of :func:`_compile` failed (the caller compiles
+    here without the stack, and warns)."""
 
 
 def _raised_in(error: BaseException, function: str) -> bool:
