@@ -192,8 +192,8 @@ def chain_from_model(model: mujoco.MjModel) -> dict[str, np.ndarray]:
     hinge ``k`` plus every jointless body welded to it): its fixed pose in the
     parent link at ``q_k = 0`` (``R0``, ``p0``; a joint's ``ref`` folded in),
     joint axis and anchor in the link frame, mass, COM and inertia about the
-    COM in link axes, armature and gravity. Link 0's "parent link" is the world: its fixed pose passes
-    through any bodies welded to the world.
+    COM in link axes, armature and gravity. Link 0's "parent link" is the
+    world: its fixed pose passes through any bodies welded to the world.
 
     Raises:
         ModelError: a free, ball or slide joint, a body with several joints, a

@@ -785,9 +785,7 @@ def _aot_package(
                     **(inductor_configs or {}),
                     "aot_inductor.metadata": configs["aot_inductor.metadata"],
                 }
-                path = torch._inductor.aoti_compile_and_package(
-                    program, package_path=str(target), inductor_configs=configs
-                )
+                path = _compile(program, target, configs)
                 buffers = buffer_placement(path)
             runner = torch._inductor.aoti_load_package(path)
     kept = None if package_path is None else str(Path(package_path))

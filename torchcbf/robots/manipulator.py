@@ -510,8 +510,8 @@ class Manipulator(ControlAffineSystem):
         (1: its centre), a sphere's centre. A link with none of these geoms
         gets :meth:`link_points` (radius 0), with a ``ModelWarning`` naming
         it. Geoms welded to the world are skipped. Spheres of the geom radius
-        at the points lie inside the capsule; between two points ``s`` apart they miss at most
-        ``r − sqrt(r² − s²/4)`` of its surface.
+        at the points lie inside the capsule; between two points ``s`` apart
+        they miss at most ``r − sqrt(r² − s²/4)`` of its surface.
 
         Raises:
             ConfigurationError: ``per_link`` < 1.
