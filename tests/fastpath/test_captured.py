@@ -112,21 +112,23 @@ def test_barrier_and_controller_own_the_networks_their_functions_read():
 
 def test_exported_filter_refuses_a_captured_tensor_changed_in_place(tmp_path):
     filt = _wall_filter()
-    x = torch.tensor([[0.5, 1.0]], dtype=F64)
-    u = torch.tensor([[3.0]], dtype=F64)
+    # B = 2: a library of one state is compiled in a child interpreter (the
+    # stack), which only makes this test slower
+    x = torch.tensor([[0.5, 1.0], [0.2, 0.0]], dtype=F64)
+    u = torch.tensor([[3.0], [0.0]], dtype=F64)
     path = tmp_path / "wall.pt2"
     exported = filt.export(x, u, package_path=path)
-    assert exported(x, u)[0].item() == pytest.approx(-2.0, abs=1e-12)
+    assert exported(x, u)[0][0, 0].item() == pytest.approx(-2.0, abs=1e-12)
     # a reloaded library cannot watch the wall: it says so
     # the wall alone: torchcbf's own constants (the one-row QP's) are not
     # counted as captured
     with pytest.warns(UserWarning, match=r"bakes in 1 tensor\(s\) .*WALL"):
         loaded = ExportedFilter.load(path, filt)
-    assert loaded(x, u)[0].item() == pytest.approx(-2.0, abs=1e-12)
+    assert loaded(x, u)[0][0, 0].item() == pytest.approx(-2.0, abs=1e-12)
     try:
         WALL.fill_(0.7)
         with torch.no_grad():
-            moved = filt(x, u)[0].item()  # the eager filter reads the new wall
+            moved = filt(x, u)[0][0, 0].item()  # the eager filter reads the new wall
         assert moved == pytest.approx(-2.6, abs=1e-12)
         with pytest.raises(ConfigurationError, match="captured by a function"):
             exported(x, u)
