@@ -457,7 +457,7 @@ BAD_MODELS = {
     ),
     "gear": (
         _chain(motors=['<motor joint="j0"/>', '<motor joint="j1" gear="50"/>']),
-        "gear 1",
+        r"'.*' has gear 50.*gear=\"1\" and its ctrlrange times 50",
     ),
     "no torque limit": (
         _chain(motor_attrs=('ctrlrange="-1 1"', "")),

@@ -262,8 +262,14 @@ def _check_actuators(model: mujoco.MjModel) -> None:
             and float(model.actuator_gainprm[a, 0]) == 1.0
             and int(model.actuator_biastype[a]) == no_bias
             and int(model.actuator_dyntype[a]) == no_dyn
-            and float(model.actuator_gear[a, 0]) == 1.0
         )
+        gear = float(model.actuator_gear[a, 0])
+        if motor and gear != 1.0:
+            raise ModelError(
+                f"actuator {name!r} has gear {gear:g}: u must be the joint torque "
+                f'(ctrl = u), so write the motor with gear="1" and its ctrlrange '
+                f"times {gear:g} (the same joint torques)"
+            )
         if not motor:
             raise ModelError(
                 f"actuator {name!r} is not a plain torque motor with gear 1 (a "
