@@ -1,12 +1,14 @@
 """The Panda controller's exported library with the export's default
 inductor options and with each of them turned the other way, timed
 alternately in one process (at one thread and at torch's default threads):
-what the stack, memory planning and pointwise concatenation buy, at B = 1
-and B = 256. Writes ``benchmarks/export_options_ab.json``.
+what the stack, memory planning, pointwise concatenation and the realization
+threshold buy, at B = 1 and B = 256; and the Panda filter's step alone at
+B = 1024 with and without that threshold. Writes
+``benchmarks/export_options_ab.json``.
 
     python scripts/export_options_ab.py [--out benchmarks/export_options_ab.json]
 
-Seven exports (about a minute each on a fast host, several on a slow one). The
+Eleven exports (about a minute each on a fast host, several on a slow one). The
 host's speed drifts between processes by tens of percent, so the libraries are
 compared only within this one run.
 """
@@ -25,6 +27,9 @@ import torch
 from torchcbf.experiments.reproduce import torch_threads
 from torchcbf.fastpath.exported import STACK_ALLOCATION as STACK
 
+#: inductor's own threshold (its CPU default) instead of REALIZE_OPCOUNT
+INDUCTOR_REALIZE = {"realize_opcount_threshold": None}
+
 #: per batch: the variants timed, as inductor options over the defaults
 VARIANTS = {
     1: {
@@ -42,11 +47,17 @@ VARIANTS = {
         },
         "heap (neither stack nor pools)": {STACK: False},
         "without pointwise cat": {"force_pointwise_cat": False},
+        "inductor's realization threshold": INDUCTOR_REALIZE,
     },
     256: {
         "default": {},
         "with pointwise cat": {"force_pointwise_cat": True},
+        "inductor's realization threshold": INDUCTOR_REALIZE,
     },
+}
+#: the Panda filter's step alone (SafetyFilter.export, info=False), per batch
+FILTER_VARIANTS = {
+    1024: {"default": {}, "inductor's realization threshold": INDUCTOR_REALIZE},
 }
 
 
@@ -58,12 +69,23 @@ def _example(rt, batch: int, gen: torch.Generator) -> list[torch.Tensor]:
     return rt._states_and_reference(q0)
 
 
-def _time_variants(controller, example, variants, rounds, tmp, timed) -> dict:
+def _filter_example(panda, batch: int, gen: torch.Generator) -> list[torch.Tensor]:
+    from torchcbf.sim.trajectory import PANDA_Q0
+
+    q0 = torch.tensor(PANDA_Q0, dtype=torch.float64).expand(batch, 7)
+    q = q0 + 0.1 * torch.randn(batch, 7, generator=gen, dtype=torch.float64)
+    qd = 0.3 * torch.randn(batch, 7, generator=gen, dtype=torch.float64)
+    return [torch.cat([q, qd], -1), panda.bias(q, qd)]
+
+
+def _time_variants(module, example, variants, rounds, tmp, timed) -> dict:
+    """``module``: a Controller or a SafetyFilter, exported command-only."""
     runs = {}
     for name, options in variants.items():
         print(f"B = {example[0].shape[0]}: exporting ({name})", flush=True)
-        exported = controller.export(
+        exported = module.export(
             *example,
+            info=False,
             package_path=Path(tmp) / f"{len(runs)}.pt2",
             inductor_configs=options,
         )
@@ -106,7 +128,7 @@ def main(argv=None) -> int:
     from torchcbf.apps.benchmark.sizes import BenchmarkSizes
     from torchcbf.apps.benchmark.timing import timed
     from torchcbf.experiments.reproduce import machine_info
-    from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH
+    from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH, REALIZE_OPCOUNT
 
     gen = torch.Generator().manual_seed(0)
     ctx = panda_context(BenchmarkSizes(), gen)
@@ -115,8 +137,10 @@ def main(argv=None) -> int:
         "what": "Controller.export(info=False) of the benchmark's Panda controller, "
         "library call alone (loader.run), at one thread and at torch's default "
         f"threads ({torch.get_num_threads()}); median µs per call in each round, "
-        "the variants alternating within a round",
+        "the variants alternating within a round; filter_B1024: the Panda "
+        "filter's step alone (SafetyFilter.export(info=False)) the same way",
         "pointwise_cat_max_batch": POINTWISE_CAT_MAX_BATCH,
+        "realize_opcount": REALIZE_OPCOUNT,
         "host_aten_add_us": {"before": rt.aten_add_us()},
     }
     with tempfile.TemporaryDirectory() as tmp:
@@ -126,6 +150,13 @@ def main(argv=None) -> int:
                 controller, example, variants, args.rounds, tmp, timed
             )
             print(json.dumps(report[f"B{batch}"]["median_us"]), flush=True)
+        _, filt = ctx["make_filter"](ctx["panda"])
+        for batch, variants in FILTER_VARIANTS.items():
+            example = _filter_example(ctx["panda"], batch, gen)
+            report[f"filter_B{batch}"] = _time_variants(
+                filt, example, variants, args.rounds, tmp, timed
+            )
+            print(json.dumps(report[f"filter_B{batch}"]["median_us"]), flush=True)
     report["host_aten_add_us"]["after"] = rt.aten_add_us()
     report["machine"] = machine_info()
     args.out.write_text(json.dumps(report, indent=2) + "\n")

@@ -734,7 +734,13 @@ def render_export_options(path: Path) -> str:
         "vs default | default threads | vs default | max abs diff vs default |",
         "|---|---|---|---|---|---|---|",
     ]
-    for key in ("B1", "B256"):
+    parts = [(k, k[1:]) for k in ("B1", "B256")]
+    parts += [
+        (k, f"{k.split('_B')[1]} (the filter's step)")
+        for k in d
+        if k.startswith("filter_B")
+    ]
+    for key, batch in parts:
         part = d[key]
         med, med_all = part["median_us"], part.get("median_us_default_threads")
         for name, us in med.items():
@@ -744,7 +750,7 @@ def render_export_options(path: Path) -> str:
                     f"{med_all[name]:.0f} | {med_all[name] / med_all['default']:.2f}×"
                 )
             rows.append(
-                f"| {key[1:]} | {name} | {us:.0f} | {us / med['default']:.2f}× | "
+                f"| {batch} | {name} | {us:.0f} | {us / med['default']:.2f}× | "
                 f"{every} | {part['max_abs_diff_vs_default'][name]:.1e} |"
             )
     m, host = d["machine"], d["host_aten_add_us"]
@@ -756,6 +762,12 @@ def render_export_options(path: Path) -> str:
         f"{host['after']:.1f} µs before / after). At B = 1 the default is the "
         f"stack on one thread; pointwise concatenation is the default up to "
         f"B = {d['pointwise_cat_max_batch']}."
+        + (
+            f" Pointwise results of more than {d['realize_opcount']} ops are kept "
+            "in buffers by default (inductor's own threshold: 50)."
+            if "realize_opcount" in d
+            else ""
+        )
     )
 
 

@@ -70,11 +70,13 @@ def test_default_export_options():
     """Exports plan memory (few pools instead of an allocation per buffer),
     except a graph with a ``while_loop``, whose C++ inductor cannot build so;
     a small static batch concatenates with pointwise kernels (no views); a
-    batch of one runs on one thread with its buffers on the stack."""
+    batch of one runs on one thread with its buffers on the stack; a graph
+    without a loop keeps pointwise results of many ops in buffers."""
     from torch._higher_order_ops.while_loop import while_loop
 
     from torchcbf.fastpath.exported import (
         POINTWISE_CAT_MAX_BATCH,
+        REALIZE_OPCOUNT,
         STACK_ALLOCATION,
         _default_configs,
     )
@@ -96,15 +98,17 @@ def test_default_export_options():
     x = torch.ones(3, dtype=F64)
     straight = torch.export.export(Straight(), (x,))
     loop = torch.export.export(Loop(), (x,))
+    realize = {"realize_opcount_threshold": REALIZE_OPCOUNT}  # no loop only
     # a dynamic batch: memory planning alone
-    assert _default_configs(straight, None) == {"memory_planning": True}
+    assert _default_configs(straight, None) == {"memory_planning": True, **realize}
     assert _default_configs(loop, None) == {"memory_planning": False}
     # a small static batch: pointwise concatenation too, up to the limit
-    small = {"memory_planning": True, "force_pointwise_cat": True}
+    small = {"memory_planning": True, "force_pointwise_cat": True, **realize}
     assert _default_configs(straight, 2) == small
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH) == small
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH + 1) == {
-        "memory_planning": True
+        "memory_planning": True,
+        **realize,
     }
     # one state: one thread and the buffers on the stack; where the stack
     # cannot be had (or with a loop), pools (unless a loop) and one thread
@@ -113,6 +117,7 @@ def test_default_export_options():
         STACK_ALLOCATION: True,
         "cpp.threads": 1,
         "force_pointwise_cat": True,
+        **realize,
     }
     assert _default_configs(straight, 1) == one
     fallback = {"cpp.threads": 1, "force_pointwise_cat": True}
@@ -120,6 +125,7 @@ def test_default_export_options():
     assert _default_configs(straight, 1, stack=False) == {
         "memory_planning": True,
         **fallback,
+        **realize,
     }
     assert _default_configs(loop, 1, stack=False) == {
         "memory_planning": False,

@@ -637,6 +637,17 @@ def export_filter(
 #: (scripts/export_options_ab.py -> benchmarks/export_options_ab.json).
 POINTWISE_CAT_MAX_BATCH = 64
 
+#: Inductor's threshold for keeping a pointwise result in a buffer instead of
+#: recomputing it inside each kernel that reads it (its CPU default: 50 ops).
+#: At 50 a barrier's kinematics are recomputed in every consumer (the Panda
+#: controller's library at B = 256 evaluated each joint's sine 16 times); at
+#: 20 the Panda controller at B = 256 is 14 % faster and its filter at
+#: B = 1024 21 %, the cell's rows alone unchanged, and at 10 those rows took
+#: 2.3 times as long. Not set for a graph with a ``while_loop`` (the many-row
+#: QP; not measured there). scripts/export_options_ab.py ->
+#: benchmarks/export_options_ab.json.
+REALIZE_OPCOUNT = 20
+
 
 #: AOTInductor's option that places a library's buffers on the stack.
 STACK_ALLOCATION = "aot_inductor.allow_stack_allocation"
@@ -666,6 +677,8 @@ def _default_configs(
     minutes. Pointwise concatenation stays at one state: without it the
     Panda controller's library is a tenth faster, but the Panda filter's step
     and a toy controller (the slow tests of the placement) lose the stack.
+    Pointwise results of more than :data:`REALIZE_OPCOUNT` ops are kept in
+    buffers (a graph without a ``while_loop``).
     All measured in benchmarks/export_options_ab.json. A library asked on the
     stack is compiled in a child process (:func:`_compile`)."""
     loops = torch.ops.higher_order.while_loop
@@ -674,6 +687,8 @@ def _default_configs(
         configs = {"memory_planning": False, STACK_ALLOCATION: True}
     else:
         configs = {"memory_planning": not has_loop}
+    if not has_loop:
+        configs["realize_opcount_threshold"] = REALIZE_OPCOUNT
     if batch == 1:
         configs["cpp.threads"] = 1
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
