@@ -641,11 +641,11 @@ POINTWISE_CAT_MAX_BATCH = 64
 #: recomputing it inside each kernel that reads it (its CPU default: 50 ops).
 #: At 50 a barrier's kinematics are recomputed in every consumer (the Panda
 #: controller's library at B = 256 evaluated each joint's sine 16 times); at
-#: 20 the Panda controller at B = 256 is 14 % faster and its filter at
-#: B = 1024 21 %, the cell's rows alone unchanged, and at 10 those rows took
-#: 2.3 times as long. Not set for a graph with a ``while_loop`` (the many-row
-#: QP; not measured there). scripts/export_options_ab.py ->
-#: benchmarks/export_options_ab.json.
+#: 20 the Panda controller's library at B = 256 and the Panda filter's step
+#: at B = 1024 are a tenth to a third faster, B = 1 the same
+#: (scripts/export_options_ab.py -> benchmarks/export_options_ab.json). In a
+#: probe the cell's rows alone were unchanged at 20 and 2.3 times slower at 10.
+#: Not set for a graph with a ``while_loop`` (the many-row QP; not measured).
 REALIZE_OPCOUNT = 20
 
 
