@@ -645,7 +645,9 @@ POINTWISE_CAT_MAX_BATCH = 64
 #: at B = 1024 are a tenth to a third faster, B = 1 the same
 #: (scripts/export_options_ab.py -> benchmarks/export_options_ab.json). In a
 #: probe the cell's rows alone were unchanged at 20 and 2.3 times slower at 10.
-#: Not set for a graph with a ``while_loop`` (the many-row QP; not measured).
+#: Not set for a graph with a ``while_loop`` (the many-row QP): there a probe
+#: gave the cell's step at B = 1024 10 % at two threads and 3 % at one, not
+#: yet in the A/B script.
 REALIZE_OPCOUNT = 20
 
 
