@@ -375,9 +375,11 @@ def test_a_library_on_the_stack_leaves_later_libraries_working():
     assert float(err) <= 1e-10
 
 
-def test_a_failed_child_compile_falls_back_to_pools_visibly(monkeypatch):
+@pytest.mark.parametrize("asked", [False, True])  # the stack by default, or asked
+def test_a_failed_child_compile_falls_back_to_pools_visibly(monkeypatch, asked):
     import torchcbf.fastpath.exported as exported_module
     from torchcbf.errors import FallbackWarning
+    from torchcbf.fastpath.exported import STACK_ALLOCATION
 
     # a child that cannot compile: the library is built here, without the stack
     monkeypatch.setattr(
@@ -388,8 +390,9 @@ def test_a_failed_child_compile_falls_back_to_pools_visibly(monkeypatch):
     filt = tc.SafetyFilter([cbf], u_min=-5.0, u_max=5.0)
     x = torch.tensor([[0.5, 1.0]], dtype=F64)
     u = torch.tensor([[3.0]], dtype=F64)
+    configs = {STACK_ALLOCATION: True} if asked else None
     with pytest.warns(FallbackWarning, match="no child today"):
-        one = filt.export(x, u)
+        one = filt.export(x, u, inductor_configs=configs)
     assert one.buffers == "pools"
     with torch.no_grad():
         assert (one(x, u)[0] - filt(x, u)[0]).abs().max().item() <= 1e-10

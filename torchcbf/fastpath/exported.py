@@ -783,9 +783,14 @@ def _aot_package(
                 target = Path(tmp) / "step.pt2"
             else:
                 target = Path(package_path)
+            chosen = STACK_ALLOCATION not in (inductor_configs or {})
             try:
                 path = _compile(program, target, configs)
                 buffers = buffer_placement(path)
+                # an external call kept the buffers on the heap: pools instead
+                # (unless the caller asked for the stack themselves)
+                again = bool(configs.get(STACK_ALLOCATION)) and chosen
+                again = again and buffers == "heap"
             except _ChildCompileError as e:
                 warnings.warn(
                     f"{e}; the library is compiled here with pooled buffers "
@@ -793,13 +798,12 @@ def _aot_package(
                     FallbackWarning,
                     stacklevel=4,
                 )
-                buffers = "heap"  # the stack not had: pools, as below
-            chosen = STACK_ALLOCATION not in (inductor_configs or {})
-            if configs.get(STACK_ALLOCATION) and chosen and buffers == "heap":
-                # an external call kept the buffers on the heap: pools instead
+                again = True  # even where the caller asked for the stack
+            if again:
                 configs = {
                     **_default_configs(program, static_batch, stack=False),
                     **(inductor_configs or {}),
+                    STACK_ALLOCATION: False,
                     "aot_inductor.metadata": configs["aot_inductor.metadata"],
                 }
                 path = _compile(program, target, configs)
