@@ -143,7 +143,8 @@ class Controller(nn.Module):
                 <torchcbf.fastpath.ExportedController.load>` reloads it).
             inductor_configs: AOTInductor options; they override the
                 defaults: memory planning on except for a step with a
-                ``while_loop`` (many rows), where inductor cannot take it,
+                ``while_loop`` (the many-row QP's torch loop, where its
+                compiled loop is unavailable), which inductor cannot take,
                 and pointwise concatenation for a static batch up to
                 :data:`~torchcbf.fastpath.exported.POINTWISE_CAT_MAX_BATCH`.
             dynamic_batch: one library for every batch size (dimension 0 of

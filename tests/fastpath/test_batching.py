@@ -131,3 +131,40 @@ def test_default_export_options():
         "memory_planning": False,
         **fallback,
     }
+
+
+def test_default_export_options_of_the_many_row_qp():
+    """A graph with a ``torch.cond`` (the many-row QP's relaxed problem) gets
+    no memory planning either (its C++ does not compile so); one that calls
+    the compiled active-set loop (an external call) is never asked on the
+    stack."""
+    from torchcbf.fastpath.exported import (
+        REALIZE_OPCOUNT,
+        STACK_ALLOCATION,
+        _default_configs,
+    )
+    from torchcbf.qp import native
+
+    class Cond(torch.nn.Module):
+        def forward(self, x):
+            return torch.cond(x.sum() > 0, lambda x: x * 2, lambda x: x - 1, (x,))
+
+    class Loop(torch.nn.Module):
+        def forward(self, z, A, b, lb, ub, tol, skip):
+            out = torch.ops.torchcbf.active_set(
+                z, A, b, lb, ub, tol, skip, 0.0, 2, 4, 4, 1e-10, 1e-11
+            )
+            return out[0]
+
+    assert native.load() is not None
+    x = torch.ones(3, dtype=F64)
+    cond = torch.export.export(Cond(), (x,))
+    z, A = torch.zeros(1, 2, dtype=F64), torch.ones(1, 1, 2, dtype=F64)
+    box, tol = torch.ones(1, 2, dtype=F64), torch.zeros(1, dtype=F64)
+    args = (z, A, z[:, :1] + 1, -box, box, tol, torch.zeros(1, dtype=torch.bool))
+    loop = torch.export.export(Loop(), args)
+    realize = {"realize_opcount_threshold": REALIZE_OPCOUNT}
+    assert _default_configs(cond, None) == {"memory_planning": False, **realize}
+    assert _default_configs(loop, None) == {"memory_planning": True, **realize}
+    one = _default_configs(loop, 1)
+    assert STACK_ALLOCATION not in one and one["memory_planning"]

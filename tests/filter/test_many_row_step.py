@@ -192,15 +192,20 @@ def test_exported_cell_step_on_infeasible_elements_equals_eager(
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("loop", ["compiled", "torch"])
 def test_exported_cell_step_of_a_compacted_batch_equals_eager(
-    cell_filter, assert_close
+    cell_filter, assert_close, monkeypatch, loop
 ):
-    """At B = COMPACT_MIN_BATCH the exported hard problem's loop comes in two
-    parts (the whole batch, then the elements left, behind a torch.cond), and
-    the infeasible elements take the relaxed problem: the eager answers and
-    verdicts, every call answered by the library."""
+    """At B = COMPACT_MIN_BATCH, with the compiled loop and with the torch
+    loop (where the op cannot be built: its exported hard problem's loop
+    comes in two parts, the whole batch, then the elements left, behind a
+    torch.cond), the infeasible elements taking the relaxed problem: the
+    eager answers and verdicts, every call answered by the library."""
+    from torchcbf.qp import native
     from torchcbf.qp.many_rows import COMPACT_MIN_BATCH
 
+    if loop == "torch":
+        monkeypatch.setattr(native, "active_set_op", lambda like: None)
     x, u_nom = cell_inputs(COMPACT_MIN_BATCH, seed=11)
     x[:16, 7:] *= 10.0  # some of these cannot stop in time: infeasible
     cell_filter.warn_infeasible = False

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchcbf.qp import many_rows
+from torchcbf.errors import FallbackWarning
+from torchcbf.qp import many_rows, native
 from torchcbf.qp.solve import solve_cbf_qp, solve_cbf_qp_with_report
 
 clarabel = pytest.importorskip("clarabel")
@@ -25,6 +26,13 @@ sparse = pytest.importorskip("scipy.sparse")
 f64 = torch.float64
 U = 2.0  # box |u_i| <= U
 RHO = 1e6  # the default slack penalty
+
+
+@pytest.fixture
+def torch_loop(monkeypatch):
+    """The torch loop of many_rows.py instead of the compiled op (the tests
+    of its eager compaction and its traced form)."""
+    monkeypatch.setattr(native, "active_set_op", lambda like: None)
 
 
 def _unit(g, *shape):
@@ -265,14 +273,17 @@ def test_agrees_with_qpth_on_a_subset(assert_close):
     assert_close(ex.u[80:], qp.u[80:], 1e-5)  # qpth on the relaxed problem
 
 
-def test_traced_path_equals_eager(monkeypatch):
+@pytest.mark.parametrize("loop", ["compiled", "torch"])
+def test_traced_path_equals_eager(monkeypatch, loop):
     """What torch.compile / torch.export trace (both problems on every element,
-    the loop as ``torch.while_loop``, the small Cholesky solves elementwise)
-    gives the eager answer: the same verdicts, and the same solution to
+    the loop as the compiled op or as ``torch.while_loop``, the small Cholesky
+    solves elementwise) gives the eager answer: the same verdicts, and the same solution to
     rounding (amplified by the relaxed problem's ρ = 1e6). The multipliers are
     certified on both paths but are compared only where unique: on degenerate
     problems a rounding difference can end the loop on another working set of
     the same optimum."""
+    if loop == "torch":
+        monkeypatch.setattr(native, "active_set_op", lambda like: None)
     parts = [FAMILIES[name](20, 42, 7, seed=k) for k, name in enumerate(FAMILIES, 50)]
     u_nom, A, b = (torch.cat(x) for x in zip(*parts, strict=True))
     lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
@@ -288,15 +299,15 @@ def test_traced_path_equals_eager(monkeypatch):
     unique = slice(0, 20)  # the family "feasible": no degenerate vertex
     assert float((eager.nu - traced.nu)[unique].abs().amax()) <= 1e-10
     assert bool(eager.certified.all()) and int((~eager.feasible).sum()) == 20
-    # a batch the hard problem certifies whole skips the relaxed one (the
-    # other branch of the traced torch.cond): the same answer
+    # a batch the hard problem certifies whole (the relaxed loop skips every
+    # element): the same answer
     feasible = slice(0, 20)
     alone = many_rows.solve_many_rows(
         u_nom[feasible], A[feasible], b[feasible], lb[feasible], ub[feasible], rho=RHO
     )
     assert torch.equal(alone.u, traced.u[feasible]) and bool(alone.certified.all())
     assert not bool(alone.slack.any())
-    # a batch of one (the traced cond runs on two copies of it), both branches
+    # a batch of one, a feasible and an infeasible element
     for k in (0, 60):  # a feasible element, an infeasible one
         one = slice(k, k + 1)
         single = many_rows.solve_many_rows(
@@ -307,7 +318,9 @@ def test_traced_path_equals_eager(monkeypatch):
         assert bool(single.certified.all())
 
 
-def test_eager_loop_dropping_finished_elements_changes_no_answer(monkeypatch):
+def test_eager_loop_dropping_finished_elements_changes_no_answer(
+    monkeypatch, torch_loop
+):
     """The eager loop goes on with the unfinished elements alone once few are
     left: every element takes the iterations it takes in the whole batch, so
     the answers are those of the loop that keeps every element (compaction
@@ -358,12 +371,13 @@ def _counting_while_loop(trips: list):
     return while_loop
 
 
-def test_every_traced_loop_runs_at_least_once(monkeypatch):
+def test_every_traced_loop_runs_at_least_once(monkeypatch, torch_loop):
     """AOTInductor (torch 2.13) returns a wrong carried value from a
     ``while_loop`` that runs zero times, so no traced loop may: the hard
-    problem's parts, the relaxed problem's when a batch needs it (one
-    infeasible element among feasible ones, and a whole infeasible batch),
-    at a batch below and at one above COMPACT_MIN_BATCH."""
+    problem's parts and the relaxed problem's (a feasible batch, whose
+    elements all skip it, one infeasible element among feasible ones, and a
+    whole infeasible batch), at a batch below and at one above
+    COMPACT_MIN_BATCH."""
     trips = []
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     monkeypatch.setattr(torch, "while_loop", _counting_while_loop(trips))
@@ -380,7 +394,7 @@ def test_every_traced_loop_runs_at_least_once(monkeypatch):
             assert trips and min(n for _, n in trips) >= 1, trips
 
 
-def test_traced_loop_in_two_parts_changes_no_answer(monkeypatch):
+def test_traced_loop_in_two_parts_changes_no_answer(monkeypatch, torch_loop):
     """Traced at B >= COMPACT_MIN_BATCH, the hard problem's loop runs on the
     whole batch until at most half is left, then on those alone (a second
     ``while_loop`` of fixed size behind a ``torch.cond``): the answers of the
@@ -544,3 +558,80 @@ def test_iteration_cap_leaves_elements_uncertified_not_wrong():
     assert 0 < int(sol.certified.sum()) < 200 and bool(full.certified.all())
     good = sol.certified
     assert torch.equal(sol.u[good], full.u[good])
+
+
+def test_the_compiled_loop_is_what_runs_on_the_cpu():
+    """On the CPU (with the C++ compiler torch.compile needs) the loop is the
+    compiled op, not silently the torch loop."""
+    u_nom, A, b = feasible_family(8, 42, 7, seed=21)
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    assert native.status() == "compiled"
+    assert native.active_set_op(u_nom) is torch.ops.torchcbf.active_set
+
+
+@pytest.mark.parametrize(("r", "s"), [(42, 7), (8, 3), (64, 12), (4, 2)])
+def test_compiled_loop_equals_the_torch_loop(monkeypatch, r, s):
+    """The op is the torch loop's method step for step: on every family, the
+    same working set where the optimum's is unique (the family "feasible"),
+    the same verdicts and certificates, the same solution to rounding, for
+    the hard and the relaxed problem (the infeasible elements)."""
+    names = [n for n in FAMILIES if r >= 5 or n != "infeasible"]
+    parts = [FAMILIES[n](30, r, s, seed=k) for k, n in enumerate(names, 120)]
+    u_nom, A, b = (torch.cat(x) for x in zip(*parts, strict=True))
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    tol = many_rows.SELECT_TOL * many_rows.C.problem_scale(u_nom, A, b, lb, ub)
+    op_ws = many_rows.active_set(u_nom, A, b, lb, ub, tol=tol)
+    op = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    monkeypatch.setattr(native, "active_set_op", lambda like: None)
+    torch_ws = many_rows.active_set(u_nom, A, b, lb, ub, tol=tol)
+    ref = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    unique = slice(0, 30)  # the family "feasible": no degenerate vertex
+    for name in ("idx", "act", "done", "infeasible", "overflow"):
+        assert torch.equal(
+            getattr(op_ws, name)[unique], getattr(torch_ws, name)[unique]
+        )
+    assert float((op_ws.z - torch_ws.z)[unique].abs().amax()) <= 1e-12 * U
+    assert torch.equal(op.feasible, ref.feasible)
+    assert torch.equal(op.certified, ref.certified) and bool(op.certified.all())
+    assert float((op.u - ref.u).abs().amax()) <= 1e-10 * U
+    assert float((op.slack - ref.slack).abs().amax()) <= 1e-10
+    assert float((op.nu - ref.nu)[unique].abs().amax()) <= 1e-10
+
+
+def test_compiled_loop_in_float32_and_on_skipped_elements():
+    """float32 problems (the op's other dtype) give the float64 answer to
+    float32 rounding; skipped elements come back untouched: the clipped
+    nominal, done, no iteration."""
+    u_nom, A, b = feasible_family(40, 12, 5, seed=23)
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    tol = many_rows.SELECT_TOL * many_rows.C.problem_scale(u_nom, A, b, lb, ub)
+    ws64 = many_rows.active_set(u_nom, A, b, lb, ub, tol=tol)
+    f32 = [t.float() for t in (u_nom, A, b, lb, ub)]
+    ws32 = many_rows.active_set(*f32, tol=tol.float() * 1e6)
+    assert ws32.z.dtype == torch.float32 and bool(ws32.done.all())
+    assert float((ws32.z.double() - ws64.z).abs().amax()) <= 1e-4
+    skip = torch.arange(40) % 2 == 0
+    ws = many_rows.active_set(u_nom, A, b, lb, ub, tol=tol, skip=skip)
+    assert torch.equal(ws.z[skip], u_nom[skip].clamp(-U, U))
+    assert bool(ws.done[skip].all())
+    assert torch.equal(ws.z[~skip], ws64.z[~skip])
+
+
+def test_an_op_that_cannot_be_built_falls_back_visibly(monkeypatch, tmp_path):
+    """No compiler: a FallbackWarning naming the failed build, the torch
+    loop's answers, and status() saying which loop runs."""
+    monkeypatch.setattr(native, "_loaded", {"op": None, "error": None})
+    monkeypatch.setenv("TORCHCBF_NATIVE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    u_nom, A, b = feasible_family(20, 8, 7, seed=25)
+    lb, ub = torch.full_like(u_nom, -U), torch.full_like(u_nom, U)
+    with pytest.warns(FallbackWarning, match="compiled active-set loop"):
+        sol = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    assert native.status().startswith("torch loop (")
+    assert bool(sol.certified.all())
+    monkeypatch.setattr(
+        native, "_loaded", {"op": torch.ops.torchcbf.active_set, "error": None}
+    )
+    again = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
+    assert float((again.u - sol.u).abs().amax()) <= 1e-12 * U

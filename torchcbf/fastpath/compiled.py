@@ -11,6 +11,7 @@ import torch
 
 from torchcbf.errors import FallbackWarning, warn_caller
 from torchcbf.info import step_info
+from torchcbf.qp import native
 from torchcbf.systems.protocols import shared_terms
 
 __all__ = ["CompiledStep", "compile_fn", "tracing_autograd"]
@@ -57,6 +58,7 @@ def compile_fn(fn, options: dict):
         opts["options"] = inner
     import torch._dynamo  # here, not at module level: see tracing_autograd
 
+    native.load()  # before tracing: the many-row QP's loop is this op
     compiled = torch.compile(fn, **opts)
     cfg = torch._dynamo.config
 

@@ -45,6 +45,7 @@ from torchcbf.fastpath.batching import (
 from torchcbf.fastpath.compiled import tracing_autograd
 from torchcbf.fastpath.trace_memo import close_trace, open_trace
 from torchcbf.info import FilterStep, step_info
+from torchcbf.qp import native
 from torchcbf.rows import (
     ConstraintRows,
     NamedRowDiagnostics,
@@ -370,6 +371,12 @@ def _load_package(package_path, writer: str):
             f"`package_path` {str(path)!r} is not a file; export with "
             f"package_path= first"
         )
+    if _calls_active_set(path) and native.load() is None:
+        raise ConfigurationError(
+            f"`package_path` {str(path)!r} calls torchcbf's compiled active-set "
+            f"loop, which is unavailable here ({native.status()}); export "
+            f"again on this machine"
+        )
     runner = torch._inductor.aoti_load_package(str(path))
     meta = runner.get_metadata()
     if "torchcbf_fingerprint" not in meta:
@@ -645,9 +652,9 @@ POINTWISE_CAT_MAX_BATCH = 64
 #: at B = 1024 are a tenth to a third faster, B = 1 the same
 #: (scripts/export_options_ab.py -> benchmarks/export_options_ab.json). In a
 #: probe the cell's rows alone were unchanged at 20 and 2.3 times slower at 10.
-#: Not set for a graph with a ``while_loop`` (the many-row QP): there a probe
-#: gave the cell's step at B = 1024 10 % at two threads and 3 % at one, not
-#: yet in the A/B script.
+#: Not set for a graph with a ``while_loop`` (the many-row QP's torch loop,
+#: where its compiled loop is unavailable): there a probe gave the cell's step
+#: at B = 1024 10 % at two threads and 3 % at one, not in the A/B script.
 REALIZE_OPCOUNT = 20
 
 
@@ -663,10 +670,11 @@ def _default_configs(
 
     Memory planning: the library's buffers come from a few pools made per call
     instead of one allocation each (the Panda controller at B = 1: 129
-    allocations down to 3). Not for a graph with a ``while_loop`` (the
-    many-row QP): inductor's C++ code for the loop's body then does not
-    compile (torch 2.13). Pointwise concatenation up to
-    :data:`POINTWISE_CAT_MAX_BATCH`.
+    allocations down to 3). Not for a graph with subgraphs, a ``torch.cond``
+    (the many-row QP's relaxed problem) or a ``while_loop`` (its torch loop,
+    where the compiled one is unavailable, :mod:`torchcbf.qp.native`):
+    inductor's C++ code for them then does not compile (torch 2.13).
+    Pointwise concatenation up to :data:`POINTWISE_CAT_MAX_BATCH`.
 
     One state (``batch == 1``, a control loop's call; ``stack``): one thread,
     since forking two threads for a kernel of one state costs more than the
@@ -674,21 +682,24 @@ def _default_configs(
     Inductor takes the stack only for a graph without an external (BLAS,
     LAPACK) call, and not together with memory planning; :func:`_aot_package`
     then compiles again with ``stack=False``. The stack is not asked for a
-    graph with a ``while_loop``: the many-row QP's LAPACK and batched
-    products keep the cell's step off it anyway, and its compile takes
-    minutes. Pointwise concatenation stays at one state: without it the
+    graph that calls the many-row QP's compiled loop (an external call) or
+    has its traced torch loop (a ``while_loop``, whose LAPACK and batched
+    products keep the step off it anyway). Pointwise concatenation stays at one state: without it the
     Panda controller's library is a tenth faster, but the Panda filter's step
     and a toy controller (the slow tests of the placement) lose the stack.
     Pointwise results of more than :data:`REALIZE_OPCOUNT` ops are kept in
     buffers (a graph without a ``while_loop``).
     All measured in benchmarks/export_options_ab.json. A library asked on the
     stack is compiled in a child process (:func:`_compile`)."""
-    loops = torch.ops.higher_order.while_loop
-    has_loop = any(node.target is loops for node in program.graph.nodes)
-    if batch == 1 and stack and not has_loop:
+    targets = {node.target for node in program.graph.nodes}
+    has_loop = torch.ops.higher_order.while_loop in targets
+    subgraphs = has_loop or torch.ops.higher_order.cond in targets
+    # the many-row QP's compiled loop is an external call: never on the stack
+    external = has_loop or any(native.is_op(t) for t in targets)
+    if batch == 1 and stack and not external:
         configs = {"memory_planning": False, STACK_ALLOCATION: True}
     else:
-        configs = {"memory_planning": not has_loop}
+        configs = {"memory_planning": not subgraphs}
     if not has_loop:
         configs["realize_opcount_threshold"] = REALIZE_OPCOUNT
     if batch == 1:
@@ -696,6 +707,16 @@ def _default_configs(
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
         configs["force_pointwise_cat"] = True
     return configs
+
+
+def _calls_active_set(package_path) -> bool:
+    """Whether the library calls the many-row QP's compiled loop (named in
+    its external calls' list), which must then be loaded to run it."""
+    with zipfile.ZipFile(package_path) as archive:
+        for name in archive.namelist():
+            if name.endswith(".json") and native.OP_NAME.encode() in archive.read(name):
+                return True
+    return False
 
 
 def buffer_placement(package_path) -> str:
@@ -722,6 +743,7 @@ def _aot_package(
     ``dynamic_batch``: dimension 0 of every input is one symbolic batch (from
     :data:`DYNAMIC_MIN_BATCH` on); the metadata then records the largest
     intermediate per element, which sets the chunk."""
+    native.load()  # before tracing: the many-row QP's loop is this op
     dynamic_shapes = None
     if dynamic_batch:
         batch = torch.export.Dim("batch", min=DYNAMIC_MIN_BATCH)

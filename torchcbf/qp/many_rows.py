@@ -40,6 +40,7 @@ import torch
 
 from torchcbf import _linalg
 from torchcbf.qp import _common as C
+from torchcbf.qp import native
 
 __all__ = ["ManyRowSolution", "solve_many_rows"]
 
@@ -122,6 +123,24 @@ class _State(NamedTuple):
     p: torch.Tensor
     lam_p: torch.Tensor
     has_p: torch.Tensor
+    done: torch.Tensor
+    infeasible: torch.Tensor
+    overflow: torch.Tensor
+    ray: torch.Tensor
+
+
+class WorkingSet(NamedTuple):
+    """What the active-set loop ends with (compiled op or torch loop):
+    ``z`` `N x n`, slot constraints ``idx``, ``act``, multipliers ``lam``
+    `N x K`, the constraint ``p`` `N` being added, flags ``done``,
+    ``infeasible``, ``overflow`` `N` and the dual ``ray`` `N x K` (see
+    :class:`_State`)."""
+
+    z: torch.Tensor
+    idx: torch.Tensor
+    act: torch.Tensor
+    lam: torch.Tensor
+    p: torch.Tensor
     done: torch.Tensor
     infeasible: torch.Tensor
     overflow: torch.Tensor
@@ -300,7 +319,7 @@ def _drop(st: _State, drop, l) -> _State:
 
 
 @torch.no_grad()
-def farkas_rows(st: _State, r: int) -> torch.Tensor:
+def farkas_rows(st: WorkingSet, r: int) -> torch.Tensor:
     """The row part `N x r` of the infeasibility ray ``y = e_p − Σ ray_k e_k``
     (the bounds' parts dropped: :func:`~torchcbf.qp._common.farkas_margin`
     maximises over the box itself); zero where no ray was found."""
@@ -332,14 +351,28 @@ def active_set(
         slots = n if q_rows == 0.0 else n + r
     if iters is None:
         iters = default_iterations(n, r) + (slots - n)
+    rounds = -(-iters // REFRESH_EVERY)
+    op = native.active_set_op(z_nom)
+    if op is not None:
+        if skip is None:
+            skip = torch.zeros(N, dtype=torch.bool, device=z_nom.device)
+        tol = tol.to(z_nom.dtype)
+        out = op(
+            z_nom, A, b, lb, ub, tol, skip, float(q_rows), slots, rounds,
+            REFRESH_EVERY, INDEP_TOL, RATIO_TOL,
+        )  # fmt: skip
+        return WorkingSet(*out)
     cons = _constraints(A, b, lb, ub, q_rows)
     st = _initial_state(z_nom, lb, ub, r, slots)
     if skip is not None:
         st = st._replace(done=st.done | skip)
-    rounds = -(-iters // REFRESH_EVERY)
     if torch.compiler.is_compiling():
-        return _traced_loop(cons, st, z_nom, tol, rounds), cons
-    return _eager_loop(cons, st, z_nom, tol, rounds), cons
+        st = _traced_loop(cons, st, z_nom, tol, rounds)
+    else:
+        st = _eager_loop(cons, st, z_nom, tol, rounds)
+    return WorkingSet(
+        st.z, st.idx, st.act, st.lam, st.p, st.done, st.infeasible, st.overflow, st.ray
+    )
 
 
 def _eager_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _State:
@@ -397,11 +430,11 @@ def _traced_loop(cons: _Constraints, st: _State, z_nom, tol, rounds: int) -> _St
     :func:`_compact_size` elements still iterate, then those (padded with done
     ones, which do not move) alone. No loop may run zero times: AOTInductor
     (torch 2.13) returns a wrong carried value from a ``while_loop`` that
-    does (``scripts/aoti_zero_trip_while_loop.py`` shows it). The first loop
-    runs at least once, since every element starts unfinished (and the
-    relaxed problem, whose skipped elements start done, runs only when one
-    element needs it); the second sits behind a ``torch.cond`` that takes it
-    only when an element is left and rounds remain.
+    does (``scripts/aoti_zero_trip_while_loop.py`` shows it). So every loop's
+    condition takes its first trip (a round on elements that are all done,
+    as the relaxed problem's in a certified batch, changes none of them);
+    the second loop sits behind a ``torch.cond`` that takes it only when an
+    element is left and rounds remain.
     """
     k0 = torch.zeros((), dtype=torch.long, device=z_nom.device)
     size = _compact_size(st.z.shape[0]) if cons.q == 0.0 else None
@@ -443,7 +476,11 @@ def _while(cons, st: _State, z_nom, tol, rounds: int, k0, size: int):
     have run and more than ``size`` elements are not done."""
 
     def cond(k, *fields):
-        return (k < rounds) & ((~_State(*fields).done).sum() > size)
+        # at least one trip, even where every element starts done (the
+        # relaxed problem of a certified batch): AOTInductor returns a wrong
+        # carried value from a loop that runs zero times
+        left = (~_State(*fields).done).sum() > size
+        return (k < rounds) & (left | (k == k0))
 
     def body(k, *fields):
         return (k + 1, *_round(cons, _State(*fields), z_nom, tol))
@@ -620,7 +657,7 @@ def solve_hard(z_nom, A, b, lb, ub, scale, iters=None):
     gradient); ``y`` `N x r` is the loop's infeasibility ray on the rows (zero
     where it found none), which the caller checks as a Farkas certificate.
     """
-    st, _ = active_set(
+    st = active_set(
         z_nom.detach(),
         A.detach(),
         b.detach(),
@@ -635,26 +672,33 @@ def solve_hard(z_nom, A, b, lb, ub, scale, iters=None):
     return z, nu, good, farkas_rows(st, A.shape[1])
 
 
-def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None, skip=None):
-    """The relaxed problem: ``(u, ν, σ, certified)`` with ``σ = ν/ρ``; where
-    ``skip`` `N` is True the loop does not run (the answer is not read).
+def relaxed_working_set(u_nom, A, b, lb, ub, rho: float, scale, iters=None, skip=None):
+    """The relaxed problem's active-set loop (:func:`active_set` with
+    ``q = 1/ρ``); where ``skip`` `N` is True it does not run."""
+    return active_set(
+        u_nom.detach(),
+        A.detach(),
+        b.detach(),
+        lb.detach(),
+        ub.detach(),
+        q_rows=1.0 / rho,
+        iters=iters,
+        tol=SELECT_TOL * scale,
+        skip=skip,
+    )
+
+
+def solve_relaxed(u_nom, A, b, lb, ub, rho: float, scale, iters=None, st=None):
+    """The relaxed problem: ``(u, ν, σ, certified)`` with ``σ = ν/ρ``, on the
+    working set ``st`` of :func:`relaxed_working_set` (run here if None).
 
     Its KKT conditions are those of the hard problem with ``b − σ`` for ``b``
     (``σ`` fixed), which is how it is certified, within ``KKT_TOL`` x scale
     plus the rounding floor of multipliers of size ``ρσ``.
     """
     q = 1.0 / rho
-    st, _ = active_set(
-        u_nom.detach(),
-        A.detach(),
-        b.detach(),
-        lb.detach(),
-        ub.detach(),
-        q_rows=q,
-        iters=iters,
-        tol=SELECT_TOL * scale,
-        skip=skip,
-    )
+    if st is None:
+        st = relaxed_working_set(u_nom, A, b, lb, ub, rho, scale, iters)
     u, nu, ok = closed_form(u_nom, A, b, lb, ub, st.idx, st.act, q)
     sigma = nu * q
     finished = st.done & ~st.overflow
@@ -676,9 +720,9 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     ``u_nom``, ``lb``, ``ub`` `N x s`, ``A`` `N x r x s`, ``b`` `N x r`, float64.
     Differentiable through the closed form on the active set. Under
     ``torch.compile`` / ``torch.export`` the shapes are fixed: the relaxed
-    problem runs on the whole batch when some element needs it (a
-    ``torch.cond``; certified elements skip its loop) and not at all
-    otherwise; eagerly it runs only where the hard one is not certified.
+    problem's loop runs on the whole batch (certified elements skip it), its
+    closed form only when some element needs it (a ``torch.cond``); eagerly
+    it runs only where the hard one is not certified.
     Feasibility: a certified hard solution proves it; a Farkas
     certificate (the active-set loop's dual ray, or the relaxed slacks ``σ``),
     or a row the box cannot meet, proves infeasibility. Elements with neither,
@@ -694,33 +738,51 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
         row_bad = ((b - C.box_max(A, lb, ub)) > feas_tol.unsqueeze(-1)).any(-1)
     z, nu, good, ray = solve_hard(u_nom, A, b, lb, ub, scale, iters)
     good = good & ~row_bad
-    if torch.compiler.is_compiling():
-        # fixed shapes: every element, but the loop skips the certified ones,
-        # and a batch whose elements all are skips the relaxed problem whole
-        def relaxed(u_nom, A, b, lb, ub, scale, good, z, nu):
-            out = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, iters, skip=good)
-            return tuple(t.contiguous() for t in out)  # cond: equal strides
-
-        def not_needed(u_nom, A, b, lb, ub, scale, good, z, nu):
-            return z.clone(), nu.clone(), torch.zeros_like(nu), torch.zeros_like(good)
-
-        operands = (u_nom, A, b, lb, ub, scale, good, z, nu)
-        # torch 2.13 fails to trace this cond (KeyError while faking it) for
-        # a batch of one: it then runs on two copies of the element
-        one = u_nom.shape[0] == 1
-        if one:
-            operands = tuple(torch.cat([t, t]) for t in operands)
-        out = torch.cond((~good).any(), relaxed, not_needed, operands)
-        ur, nur, sigma, good_r = (t[:1] for t in out) if one else out
-    else:
+    hard = (z, nu, good, ray, row_bad, feas_tol)
+    if not torch.compiler.is_compiling():
         # eagerly, only the uncertified elements (few) need the relaxed problem
         rest = torch.nonzero(~good).squeeze(-1)
         i = (rest,)
         sub = solve_relaxed(u_nom[i], A[i], b[i], lb[i], ub[i], rho, scale[i], iters)
-        ur = z.index_put(i, sub[0])
-        nur = nu.index_put(i, sub[1])
-        sigma = torch.zeros_like(nu).index_put(i, sub[2])
-        good_r = torch.zeros_like(good).index_put(i, sub[3])
+        relaxed = (
+            z.index_put(i, sub[0]),
+            nu.index_put(i, sub[1]),
+            torch.zeros_like(nu).index_put(i, sub[2]),
+            torch.zeros_like(good).index_put(i, sub[3]),
+        )
+        return ManyRowSolution(*_verdicts(A, b, lb, ub, *hard, *relaxed))
+    # fixed shapes: the loop on every element (the certified ones skip it),
+    # outside the torch.cond (AOTInductor's code for the op inside one does not
+    # compile); its answer and the verdicts only when some element needs them
+    st = relaxed_working_set(u_nom, A, b, lb, ub, rho, scale, iters, skip=good)
+
+    def needed(u_nom, A, b, lb, ub, scale, z, nu, good, ray, row_bad, feas_tol, *ws):
+        relaxed = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, st=WorkingSet(*ws))
+        hard = (z, nu, good, ray, row_bad, feas_tol)
+        out = _verdicts(A, b, lb, ub, *hard, *relaxed)
+        return tuple(t.contiguous() for t in out)  # cond: equal strides
+
+    def not_needed(
+        u_nom, A, b, lb, ub, scale, z, nu, good, ray, row_bad, feas_tol, *ws
+    ):
+        slack = torch.zeros_like(scale)
+        return z.clone(), torch.ones_like(good), slack, good.clone(), nu.clone()
+
+    operands = (u_nom, A, b, lb, ub, scale, *hard, *st)
+    # torch 2.13 fails to trace this cond (KeyError while faking it) for a
+    # batch of one: it then runs on two copies of the element
+    one = u_nom.shape[0] == 1
+    if one:
+        operands = tuple(torch.cat([t, t]) for t in operands)
+    out = torch.cond((~good).any(), needed, not_needed, operands)
+    return ManyRowSolution(*((t[:1] for t in out) if one else out))
+
+
+def _verdicts(
+    A, b, lb, ub, z, nu, good, ray, row_bad, feas_tol, ur, nur, sigma, good_r
+):
+    """``(u, feasible, slack, certified, ν)`` from the hard problem's answer
+    and the relaxed one's (``ur``, ``nur``, ``σ``, its certificate)."""
     with torch.no_grad():
         # the loop's ray, or the relaxed slacks (close to a ray for a large
         # ρ), proves infeasibility
@@ -736,4 +798,4 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     nu = torch.where(feasible.unsqueeze(-1), nu, nur)
     slack = torch.where(feasible, 0.0, sigma.amax(-1)).to(u.dtype)
     certified = good | proven
-    return ManyRowSolution(u, feasible, slack, certified, nu)
+    return u, feasible, slack, certified, nu
