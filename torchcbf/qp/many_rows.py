@@ -752,8 +752,8 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
         )
         return ManyRowSolution(*_verdicts(A, b, lb, ub, *hard, *relaxed))
     # fixed shapes: the loop on every element (the certified ones skip it),
-    # outside the torch.cond (AOTInductor's code for the op inside one does not
-    # compile); its answer and the verdicts only when some element needs them
+    # before the torch.cond; its answer and the verdicts only when some
+    # element needs them
     st = relaxed_working_set(u_nom, A, b, lb, ub, rho, scale, iters, skip=good)
 
     def needed(u_nom, A, b, lb, ub, scale, z, nu, good, ray, row_bad, feas_tol, *ws):

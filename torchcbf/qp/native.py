@@ -9,10 +9,10 @@ through torch's dispatcher, so this module must have loaded it in the process
 that runs the library: :func:`load` does, and the export and compile entry
 points call it).
 
-It is compiled at the first use on a machine (the C++ compiler that
-``torch.compile`` needs too; about 15 s), into
-``$TORCHCBF_NATIVE_CACHE`` (default ``~/.cache/torchcbf/native``), keyed by
-the source, torch's version and the flags, and loaded from there afterwards.
+It is compiled at its first use on a machine (with the C++ compiler that
+``torch.compile`` needs too; about 12 s on a 2-core AMD EPYC) into a cache
+directory (:func:`_cache_dir`), keyed by the source, torch's version, the
+compiler and the flags, and loaded from there afterwards.
 Where it cannot be built, the torch loop of :mod:`~torchcbf.qp.many_rows`
 answers instead (the same method, slower at large batches) and a
 :class:`~torchcbf.errors.FallbackWarning` says why, once per process;
@@ -48,11 +48,21 @@ _loaded: dict = {"op": None, "error": None}
 
 
 def _cache_dir() -> Path:
+    """``$TORCHCBF_NATIVE_CACHE``, else ``torchcbf_native`` in inductor's
+    cache directory (``$TORCHINDUCTOR_CACHE_DIR``, default
+    ``/tmp/torchinductor_<user>``): next to the compiled code of exports,
+    so that an empty inductor cache is a cold start for both."""
     env = os.environ.get("TORCHCBF_NATIVE_CACHE")
     if env:
         return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "torchcbf" / "native"
+    inductor = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if not inductor:
+        from torch._inductor.runtime.cache_dir_utils import (  # noqa: PLC0415
+            default_cache_dir,
+        )
+
+        inductor = default_cache_dir()
+    return Path(inductor) / "torchcbf_native"
 
 
 def _command(target: Path) -> list[str]:
