@@ -84,3 +84,24 @@ def test_matmul_of_one_row_is_a_broadcast_in_graphs_and_equals_the_product(
     torch.compile(_linalg.matmul, backend=backend, fullgraph=True)(one, b)
     targets = {str(n.target) for n in graphs[0].graph.nodes}
     assert not any("matmul" in t or "mm" in t for t in targets), targets
+
+
+def test_rmatvec_in_graphs_is_padded_and_equals_the_product(monkeypatch):
+    """Inside a graph ``Aᵀ v`` sums over columns padded to the vector width
+    (the compiled code then parallelises over the batch, not per element):
+    the same product, the same gradient, for widths below, at and above it."""
+    g = torch.Generator().manual_seed(4)
+    for s in (1, 7, 8, 12):
+        A = torch.randn(5, 42, s, dtype=F64, generator=g, requires_grad=True)
+        v = torch.randn(5, 42, dtype=F64, generator=g, requires_grad=True)
+        plain = (A.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
+        assert torch.equal(_linalg.rmatvec(A, v), plain)
+        monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+        traced = _linalg.rmatvec(A, v)
+        monkeypatch.undo()
+        assert traced.shape == (5, s)
+        assert torch.allclose(traced, plain, rtol=1e-13, atol=1e-13)
+        grads = torch.autograd.grad(traced.sum(), (A, v))
+        ref = torch.autograd.grad(plain.sum(), (A, v))
+        for got, want in zip(grads, ref, strict=True):
+            assert torch.allclose(got, want, rtol=1e-13, atol=1e-13)

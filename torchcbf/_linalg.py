@@ -11,14 +11,15 @@ of a 7 x 7 matrix. Larger matrices keep LAPACK (an unrolled factorisation is
 
 It also holds :func:`matmul`, the matrix product of a graph traced at one
 state: there a BLAS call is the only thing that keeps AOTInductor from
-placing every buffer of the library on the stack.
+placing every buffer of the library on the stack; and :func:`rmatvec`,
+whose compiled form steers clear of a parallelisation inductor gets wrong.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["ELEMENTWISE_MAX_N", "cholesky", "cholesky_solve", "matmul"]
+__all__ = ["ELEMENTWISE_MAX_N", "cholesky", "cholesky_solve", "matmul", "rmatvec"]
 
 #: Largest matrix the compiled graphs factorise elementwise.
 ELEMENTWISE_MAX_N = 16
@@ -40,6 +41,29 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     if torch.compiler.is_compiling() and a.shape[-2] == 1:
         return (a.unsqueeze(-1) * b).sum(-2)
     return a @ b
+
+
+#: Inductor's CPU vector width in doubles (two AVX2 vectors): see :func:`rmatvec`.
+VECTOR_WIDTH = 8
+
+
+def rmatvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``Aᵀ v`` for ``A`` `(N, r, s)` and ``v`` `(N, r)`: `(N, s)`.
+
+    Inside a compiled graph ``A``'s columns are padded with zeros to a
+    multiple of :data:`VECTOR_WIDTH` first. Inductor (torch 2.13) vectorises
+    the loop over ``s < 8`` columns as one masked step, counts it as zero
+    steps (``max_parallel_depth`` in its C++ code generator), and so runs
+    the sum over the ``r`` rows as a parallel region inside the serial loop
+    over the batch: one region per element. At ``N = 1024``, ``r = 42``,
+    ``s = 7`` (the many-row QP's certificate) that took 2.9 ms at two
+    threads and 0.11 ms at one; padded, 0.14 ms at two (a probe).
+    """
+    s = A.shape[-1]
+    if torch.compiler.is_compiling() and s % VECTOR_WIDTH:
+        padded = torch.nn.functional.pad(A, (0, VECTOR_WIDTH - s % VECTOR_WIDTH))
+        return (padded * v.unsqueeze(-1)).sum(-2)[..., :s]
+    return (A.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
 
 
 def cholesky(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from torchcbf import _linalg
+
 # Tolerances relative to the problem scale (see :func:`problem_scale`).
 KKT_TOL = 1e-9  # certificate of an exact (closed-form) solution
 FEAS_TOL = 1e-10  # Farkas margin above which a problem counts as infeasible
@@ -46,8 +48,8 @@ def matvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 
 def rmatvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``Aᵀ v`` for `N x r x s` and `N x r`."""
-    return (A.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
+    """``Aᵀ v`` for `N x r x s` and `N x r` (:func:`torchcbf._linalg.rmatvec`)."""
+    return _linalg.rmatvec(A, v)
 
 
 def box_max(A: torch.Tensor, lb: torch.Tensor, ub: torch.Tensor) -> torch.Tensor:

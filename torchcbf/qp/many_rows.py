@@ -24,6 +24,12 @@ on with those elements alone (eagerly after any round; traced, the hard
 problem in a second loop of fixed size, see :func:`_traced_loop`). Elements
 never mix, so each takes the iterations it would take in the whole batch.
 
+On the CPU the loop is a compiled op (``active_set.cpp``, loaded by
+:mod:`torchcbf.qp.native`): the same method step for step, each element
+iterating alone until it is done, on its active slots only. The torch loop
+here is the reference it is tested against and the loop on other devices
+or where the op cannot be built.
+
 The answer is then recomputed by the closed form on the final working set
 (a small solve, the only step autograd sees; for the relaxed problem an
 ``n x n`` one, its slacks eliminated), and certified by its KKT residual.
@@ -336,15 +342,18 @@ def farkas_rows(st: WorkingSet, r: int) -> torch.Tensor:
 def active_set(
     z_nom, A, b, lb, ub, *, q_rows=0.0, slots=None, iters=None, tol, skip=None
 ):
-    """Run the active-set loop; the final :class:`_State` (no gradient).
+    """Run the active-set loop (the compiled op where
+    :func:`~torchcbf.qp.native.active_set_op` gives one, else the torch
+    loop); the final :class:`WorkingSet` (no gradient).
 
     ``q_rows`` 0 for the hard problem, ``1/ρ`` for the relaxed one; ``slots``
     defaults to ``n`` (hard) or ``n + r`` (relaxed), enough for any answer;
     ``iters`` to :func:`default_iterations` (rounded up to whole rounds of
     ``REFRESH_EVERY``). ``tol`` `N` is the selection threshold. Elements
     where ``skip`` `N` bool is True start done (no iteration). The loop stops
-    once every element is done (eagerly one host read per round; traced, the
-    condition of a ``torch.while_loop``).
+    once every element is done (the op: each element by itself; the torch
+    loop eagerly one host read per round, traced the condition of a
+    ``torch.while_loop``).
     """
     N, r, n = A.shape
     if slots is None:
@@ -476,11 +485,12 @@ def _while(cons, st: _State, z_nom, tol, rounds: int, k0, size: int):
     have run and more than ``size`` elements are not done."""
 
     def cond(k, *fields):
-        # at least one trip, even where every element starts done (the
+        # round 0 always runs, even where every element starts done (the
         # relaxed problem of a certified batch): AOTInductor returns a wrong
-        # carried value from a loop that runs zero times
+        # carried value from a loop that runs zero times (the second part of
+        # a compacted loop starts later, behind a torch.cond that sees work)
         left = (~_State(*fields).done).sum() > size
-        return (k < rounds) & (left | (k == k0))
+        return (k < rounds) & (left | (k == 0))
 
     def body(k, *fields):
         return (k + 1, *_round(cons, _State(*fields), z_nom, tol))
