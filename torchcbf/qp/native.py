@@ -10,7 +10,7 @@ that runs the library: :func:`load` does, and the export and compile entry
 points call it).
 
 It is compiled at its first use on a machine (with the C++ compiler that
-``torch.compile`` needs too; about 12 s on a 2-core AMD EPYC) into a cache
+``torch.compile`` needs too; about 10 s on a 2-core AMD EPYC) into a cache
 directory (:func:`_cache_dir`), keyed by the source, torch's version, the
 compiler and the flags, and loaded from there afterwards.
 Where it cannot be built, the torch loop of :mod:`~torchcbf.qp.many_rows`
