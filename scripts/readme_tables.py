@@ -55,6 +55,7 @@ REALTIME = Path("benchmarks/realtime.json")
 REALTIME_REPEAT = Path("benchmarks/realtime_repeat.json")
 RL = Path("benchmarks/rl.json")
 CELL = Path("benchmarks/cell.json")
+CELL_REPEAT = Path("benchmarks/cell_repeat.json")
 CLUTTER = Path("results/clutter/evaluation.json")
 CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
@@ -75,6 +76,7 @@ SOURCES = (
     REALTIME_REPEAT,
     RL,
     CELL,
+    CELL_REPEAT,
     CLUTTER,
     CLUTTER_BOUNDED,
     RAY_OVERHEAD,
@@ -851,6 +853,40 @@ def _met(ok: bool) -> str:
     return "met" if ok else "not met"
 
 
+def render_cell_repeat(path: Path, repeat: Path) -> str:
+    """The cell section run again on the same code: its figures beside the
+    table's, and each target's verdict over the two runs."""
+
+    def figures(p: Path) -> dict:
+        c = json.loads(p.read_text())["cell"]
+        ex = c["exported"]
+        ((B, batched),) = ex["batched"].items()
+        ((N, loop),) = c["closed_loop_exported"].items()
+        return {
+            "B": B,
+            "N": N,
+            "b1": ex["B1_command_1_thread"]["median_ms"],
+            "rate": batched["states_per_s"],
+            "loop": loop["env_steps_per_s"],
+        }
+
+    a, b, t = figures(path), figures(repeat), CELL_TARGETS
+    cpu = json.loads(repeat.read_text())["machine"]["cpu"]
+    return (
+        f"- The same section run again on the same code and machine ({cpu}; "
+        f"`benchmarks/cell_repeat.json`): exported B = 1 {_ms(b['b1'])} ms (the "
+        f"table: {_ms(a['b1'])} ms), B = {b['B']} {_rate(b['rate'])} states/s "
+        f"(the table: {_rate(a['rate'])}), closed loop N = {b['N']} "
+        f"{_rate(b['loop'])} env-steps/s (the table: {_rate(a['loop'])}).\n"
+        f"- Issue 17's targets in the two runs: B = 1 ≤ {t['B1_ms']} ms "
+        f"({_met_in(-a['b1'], -b['b1'], -t['B1_ms'])}); B = {b['B']} ≥ "
+        f"{_rate(t['batched_states_per_s'])} states/s "
+        f"({_met_in(a['rate'], b['rate'], t['batched_states_per_s'])}); closed "
+        f"loop ≥ {_rate(t['loop_env_steps'])} env-steps/s "
+        f"({_met_in(a['loop'], b['loop'], t['loop_env_steps'])})."
+    )
+
+
 def render_peer_side_by_side(path: Path) -> str:
     """torchcbf's controller and CBFpy's, on the same states in one run."""
     d = json.loads(path.read_text())
@@ -1017,6 +1053,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         ),
         "clutter": render_clutter([root / CLUTTER, root / CLUTTER_BOUNDED]),
         "perf-cell": render_perf_cell(root / CELL),
+        "perf-cell-repeat": render_cell_repeat(root / CELL, root / CELL_REPEAT),
         "ray-overhead": render_ray_overhead(root / RAY_OVERHEAD),
         "export-options": render_export_options(root / EXPORT_OPTIONS),
     }
