@@ -563,10 +563,8 @@ def render_realtime_repeat(path: Path, repeat: Path) -> str:
         }
 
     a, b = summary(path), summary(repeat)
-    cpu = json.loads(repeat.read_text())["machine"]["cpu"]
     return (
-        f"- The same section run again on the same code and machine ({cpu}; "
-        f"`benchmarks/realtime_repeat.json`): at N = 1 a real-time factor of "
+        f"{_repeat_opening(repeat)}at N = 1 a real-time factor of "
         f"{b['rtf']:.2f} ({b['rtf_1']:.2f} at one thread; the table: "
         f"{a['rtf']:.2f}), the controller's median {_ms(b['ctrl'])} ms (the table: "
         f"{_ms(a['ctrl'])} ms), while MuJoCo alone ran at {b['alone']:.1f} times "
@@ -577,6 +575,15 @@ def render_realtime_repeat(path: Path, repeat: Path) -> str:
         f"({a['rtf']:.2f} and {b['rtf']:.2f}: {_met_in(a['rtf'], b['rtf'], 5.0)}); "
         f"N = 256 at ≥ 60% of MuJoCo alone ({100 * a['share']:.1f}% and "
         f"{100 * b['share']:.1f}%: {_met_in(a['share'], b['share'], 0.6)})."
+    )
+
+
+def _repeat_opening(repeat: Path) -> str:
+    """The first words of a repeat run's line: its machine and its file."""
+    cpu = json.loads(repeat.read_text())["machine"]["cpu"]
+    return (
+        f"- The same section run again on the same code and machine ({cpu}; "
+        f"`benchmarks/{repeat.name}`): "
     )
 
 
@@ -871,10 +878,8 @@ def render_cell_repeat(path: Path, repeat: Path) -> str:
         }
 
     a, b, t = figures(path), figures(repeat), CELL_TARGETS
-    cpu = json.loads(repeat.read_text())["machine"]["cpu"]
     return (
-        f"- The same section run again on the same code and machine ({cpu}; "
-        f"`benchmarks/cell_repeat.json`): exported B = 1 {_ms(b['b1'])} ms (the "
+        f"{_repeat_opening(repeat)}exported B = 1 {_ms(b['b1'])} ms (the "
         f"table: {_ms(a['b1'])} ms), B = {b['B']} {_rate(b['rate'])} states/s "
         f"(the table: {_rate(a['rate'])}), closed loop N = {b['N']} "
         f"{_rate(b['loop'])} env-steps/s (the table: {_rate(a['loop'])}).\n"

@@ -31,14 +31,12 @@ def _plain(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (A * v.unsqueeze(-1)).sum(-2)
 
 
-def _median_ms(fn, args, rounds: int, calls: int) -> float:
-    times = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            fn(*args)
-        times.append((time.perf_counter() - t0) / calls)
-    return 1e3 * statistics.median(times)
+def _mean_ms(fn, args, calls: int) -> float:
+    """Milliseconds per call over ``calls`` calls in a row."""
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn(*args)
+    return 1e3 * (time.perf_counter() - t0) / calls
 
 
 def main(argv=None) -> int:
@@ -69,7 +67,7 @@ def main(argv=None) -> int:
                 res = {name: [] for name in compiled}
                 for _ in range(args.rounds):
                     for name, fn in compiled.items():
-                        res[name].append(_median_ms(fn, (A, v), 1, 20))
+                        res[name].append(_mean_ms(fn, (A, v), 20))
             report["ms"][f"{threads}_threads"] = {
                 name: statistics.median(t) for name, t in res.items()
             }
