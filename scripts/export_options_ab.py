@@ -1,14 +1,16 @@
 """The Panda controller's exported library with the export's default
 inductor options and with each of them turned the other way, timed
 alternately in one process (at one thread and at torch's default threads):
-what the stack, memory planning, pointwise concatenation and the realization
-threshold buy, at B = 1 and B = 256; and the Panda filter's step alone at
-B = 1024 with and without that threshold. Writes
+what the stack, memory planning, pointwise concatenation, the realization
+threshold and the deeper split of loops across threads buy, at B = 1 and
+B = 256; the Panda filter's step alone at B = 1024 with and without that
+threshold; and the cell's many-row step at B = 1024 with and without the
+deeper split. Writes
 ``benchmarks/export_options_ab.json``.
 
     python scripts/export_options_ab.py [--out benchmarks/export_options_ab.json]
 
-Eleven exports (about a minute each on a fast host, several on a slow one). The
+Fourteen exports (about a minute each on a fast host, several on a slow one). The
 host's speed drifts between processes by tens of percent, so the libraries are
 compared only within this one run.
 """
@@ -29,6 +31,13 @@ from torchcbf.fastpath.exported import STACK_ALLOCATION as STACK
 
 #: inductor's own threshold (its CPU default) instead of REALIZE_OPCOUNT
 INDUCTOR_REALIZE = {"realize_opcount_threshold": None}
+#: inductor's split of loops across threads at torch's thread count (its
+#: defaults) instead of PARALLEL_DEPTH_THREADS_FACTOR times it
+INDUCTOR_PARALLEL = {
+    "cpp.threads": -1,
+    "cpp.dynamic_threads": False,
+    "cpp.min_chunk_size": 512,
+}
 
 #: per batch: the variants timed, as inductor options over the defaults
 VARIANTS = {
@@ -53,11 +62,16 @@ VARIANTS = {
         "default": {},
         "with pointwise cat": {"force_pointwise_cat": True},
         "inductor's realization threshold": INDUCTOR_REALIZE,
+        "inductor's parallel depth": INDUCTOR_PARALLEL,
     },
 }
 #: the Panda filter's step alone (SafetyFilter.export, info=False), per batch
 FILTER_VARIANTS = {
     1024: {"default": {}, "inductor's realization threshold": INDUCTOR_REALIZE},
+}
+#: the cell's many-row step (the benchmark's cell section), per batch
+CELL_VARIANTS = {
+    1024: {"default": {}, "inductor's parallel depth": INDUCTOR_PARALLEL},
 }
 
 
@@ -124,11 +138,16 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from torchcbf.apps.benchmark import realtime as rt
+    from torchcbf.apps.benchmark.cell import _draw, cell_filter, cell_robot
     from torchcbf.apps.benchmark.panda import panda_context
     from torchcbf.apps.benchmark.sizes import BenchmarkSizes
     from torchcbf.apps.benchmark.timing import timed
     from torchcbf.experiments.reproduce import machine_info
-    from torchcbf.fastpath.exported import POINTWISE_CAT_MAX_BATCH, REALIZE_OPCOUNT
+    from torchcbf.fastpath.exported import (
+        PARALLEL_DEPTH_THREADS_FACTOR,
+        POINTWISE_CAT_MAX_BATCH,
+        REALIZE_OPCOUNT,
+    )
 
     gen = torch.Generator().manual_seed(0)
     ctx = panda_context(BenchmarkSizes(), gen)
@@ -138,9 +157,11 @@ def main(argv=None) -> int:
         "library call alone (loader.run), at one thread and at torch's default "
         f"threads ({torch.get_num_threads()}); median µs per call in each round, "
         "the variants alternating within a round; filter_B1024: the Panda "
-        "filter's step alone (SafetyFilter.export(info=False)) the same way",
+        "filter's step alone (SafetyFilter.export(info=False)) the same way; "
+        "cell_B1024: the cell section's many-row step the same way",
         "pointwise_cat_max_batch": POINTWISE_CAT_MAX_BATCH,
         "realize_opcount": REALIZE_OPCOUNT,
+        "parallel_depth_threads_factor": PARALLEL_DEPTH_THREADS_FACTOR,
         "host_aten_add_us": {"before": rt.aten_add_us()},
     }
     with tempfile.TemporaryDirectory() as tmp:
@@ -157,6 +178,14 @@ def main(argv=None) -> int:
                 filt, example, variants, args.rounds, tmp, timed
             )
             print(json.dumps(report[f"filter_B{batch}"]["median_us"]), flush=True)
+        robot = cell_robot()
+        cell = cell_filter(robot, ctx["gp"])
+        for batch, variants in CELL_VARIANTS.items():
+            example = list(_draw(robot, batch, gen))
+            report[f"cell_B{batch}"] = _time_variants(
+                cell, example, variants, args.rounds, tmp, timed
+            )
+            print(json.dumps(report[f"cell_B{batch}"]["median_us"]), flush=True)
     report["host_aten_add_us"]["after"] = rt.aten_add_us()
     report["machine"] = machine_info()
     args.out.write_text(json.dumps(report, indent=2) + "\n")

@@ -749,6 +749,11 @@ def render_export_options(path: Path) -> str:
         for k in d
         if k.startswith("filter_B")
     ]
+    parts += [
+        (k, f"{k.split('_B')[1]} (the cell's step)")
+        for k in d
+        if k.startswith("cell_B")
+    ]
     for key, batch in parts:
         part = d[key]
         med, med_all = part["median_us"], part.get("median_us_default_threads")
@@ -775,6 +780,13 @@ def render_export_options(path: Path) -> str:
             f" Pointwise results of more than {d['realize_opcount']} ops are kept "
             "in buffers by default (inductor's own threshold: 50)."
             if "realize_opcount" in d
+            else ""
+        )
+        + (
+            " A batched library's loops are split across threads as if there "
+            f"were {d['parallel_depth_threads_factor']} times torch's threads "
+            "(inductor's parallel depth: at torch's threads)."
+            if "parallel_depth_threads_factor" in d
             else ""
         )
     )
@@ -927,6 +939,17 @@ def render_peer_side_by_side(path: Path) -> str:
         f"`same_problem` {str(ans['same_problem']).lower()}, "
         f"`same_problem_except_cbfpy_wrong` "
         f"{str(ans['same_problem_except_cbfpy_wrong']).lower()}.",
+    ]
+    if "cbfpy_more_iterations" in ans:
+        lines.append(
+            f"- qpax reported convergence on "
+            f"{100 * ans['cbfpy_qpax_converged_fraction']:.0f} % of the states "
+            "(CBFpy passes it no iteration budget: qpax's default, 30). Given "
+            f"{ans['cbfpy_more_iterations']} iterations (untimed), CBFpy's answers "
+            f"differ from torchcbf's on "
+            f"{ans['states_over_tolerance_cbfpy_more_iterations']} states."
+        )
+    lines += [
         f"- The host: a 3-element `a + b` took {host['aten_add_us_before']:.1f} µs "
         f"before and {host['aten_add_us_after']:.1f} µs after (about "
         f"{host['aten_add_normal_us']:g} µs on a quiet machine); "

@@ -71,7 +71,8 @@ def test_default_export_options():
     except a graph with a ``while_loop``, whose C++ inductor cannot build so;
     a small static batch concatenates with pointwise kernels (no views); a
     batch of one runs on one thread with its buffers on the stack; a graph
-    without a loop keeps pointwise results of many ops in buffers."""
+    without a loop keeps pointwise results of many ops in buffers; a batch
+    of more than one is split across threads deeper."""
     from torch._higher_order_ops.while_loop import while_loop
 
     from torchcbf.fastpath.exported import (
@@ -79,6 +80,7 @@ def test_default_export_options():
         REALIZE_OPCOUNT,
         STACK_ALLOCATION,
         _default_configs,
+        _parallel_depth_configs,
     )
 
     class Straight(torch.nn.Module):
@@ -99,16 +101,22 @@ def test_default_export_options():
     straight = torch.export.export(Straight(), (x,))
     loop = torch.export.export(Loop(), (x,))
     realize = {"realize_opcount_threshold": REALIZE_OPCOUNT}  # no loop only
+    deep = _parallel_depth_configs()  # any batch but one
     # a dynamic batch: memory planning alone
-    assert _default_configs(straight, None) == {"memory_planning": True, **realize}
-    assert _default_configs(loop, None) == {"memory_planning": False}
+    assert _default_configs(straight, None) == {
+        "memory_planning": True,
+        **realize,
+        **deep,
+    }
+    assert _default_configs(loop, None) == {"memory_planning": False, **deep}
     # a small static batch: pointwise concatenation too, up to the limit
-    small = {"memory_planning": True, "force_pointwise_cat": True, **realize}
+    small = {"memory_planning": True, "force_pointwise_cat": True, **realize, **deep}
     assert _default_configs(straight, 2) == small
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH) == small
     assert _default_configs(straight, POINTWISE_CAT_MAX_BATCH + 1) == {
         "memory_planning": True,
         **realize,
+        **deep,
     }
     # one state: one thread and the buffers on the stack; where the stack
     # cannot be had (or with a loop), pools (unless a loop) and one thread
@@ -142,6 +150,7 @@ def test_default_export_options_of_the_many_row_qp():
         REALIZE_OPCOUNT,
         STACK_ALLOCATION,
         _default_configs,
+        _parallel_depth_configs,
     )
     from torchcbf.qp import native
 
@@ -163,7 +172,10 @@ def test_default_export_options_of_the_many_row_qp():
     box, tol = torch.ones(1, 2, dtype=F64), torch.zeros(1, dtype=F64)
     args = (z, A, z[:, :1] + 1, -box, box, tol, torch.zeros(1, dtype=torch.bool))
     loop = torch.export.export(Loop(), args)
-    realize = {"realize_opcount_threshold": REALIZE_OPCOUNT}
+    realize = {
+        "realize_opcount_threshold": REALIZE_OPCOUNT,
+        **_parallel_depth_configs(),
+    }
     assert _default_configs(cond, None) == {"memory_planning": False, **realize}
     assert _default_configs(loop, None) == {"memory_planning": True, **realize}
     one = _default_configs(loop, 1)

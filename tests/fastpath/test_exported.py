@@ -12,6 +12,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import warnings
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,7 @@ from torchcbf.errors import (
     NonFiniteError,
     ShapeError,
 )
+from torchcbf.experiments.reproduce import torch_threads
 from torchcbf.systems import DoubleIntegrator
 
 F64 = torch.float64
@@ -75,12 +77,14 @@ def _assert_same_step(assert_close, out, ref, msg=""):
 
 
 @pytest.fixture(scope="module")
-def arm(pick_feasible_infeasible):
-    """A tight box (some QPs infeasible), exported for a batch of 6."""
+def arm(pick_feasible_infeasible, tmp_path_factory):
+    """A tight box (some QPs infeasible), exported for a batch of 6 (its
+    package kept)."""
     x, u = _arm_states(256, seed=3)
     pick = pick_feasible_infeasible(_arm_filter(0.5, warn_infeasible=False), x, u, 3, 3)
     filt = _arm_filter(0.5)
-    exported = filt.export(x[pick], u[pick])
+    package = tmp_path_factory.mktemp("arm") / "step.pt2"
+    exported = filt.export(x[pick], u[pick], package_path=package)
     return filt, exported, x, u, pick
 
 
@@ -109,6 +113,26 @@ def test_exported_step_equals_filter(arm, assert_close):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", InfeasibleQPWarning)
         assert_close(exported(xt, u[pick])[0], u1, "exact")
+
+
+def test_batched_library_runs_on_the_callers_threads(arm, assert_close):
+    """A batched export tells inductor of more threads than torch has (a
+    deeper split of its loops) but pins none in the library's code: it runs
+    on the caller's thread count, with the same answer."""
+    _, exported, x, u, pick = arm
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InfeasibleQPWarning)
+        with torch_threads(1):
+            one = exported(x[pick], u[pick])[0]
+        with torch_threads(2):
+            two = exported(x[pick], u[pick])[0]
+    assert_close(one, two, "exact")
+    with zipfile.ZipFile(exported.package_path) as archive:
+        code = "".join(
+            archive.read(n).decode() for n in archive.namelist() if n.endswith(".cpp")
+        )
+    assert "#pragma omp parallel" in code
+    assert "num_threads(" not in code
 
 
 @pytest.mark.slow

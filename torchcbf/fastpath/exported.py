@@ -661,6 +661,32 @@ REALIZE_OPCOUNT = 20
 #: AOTInductor's option that places a library's buffers on the stack.
 STACK_ALLOCATION = "aot_inductor.allow_stack_allocation"
 
+#: How many times torch's thread count inductor is told it has when it
+#: decides how many outer loops of a kernel to split across threads (a
+#: batched export). Inductor (torch 2.13) stops at the first depth with twice
+#: as many iterations as threads, and counts a loop vectorised as one masked
+#: step (3 coordinates, 7 joints) at its length: the cell's 3 × 3 transposes
+#: over the batch ran as 3 iterations on 2 threads, the batch loop serial.
+#: Told more threads, it splits down into the batch loop; its
+#: ``min_chunk_size`` shrinks by the same factor, so a kernel too small to
+#: split stays serial as before, and ``dynamic_threads`` keeps the library on
+#: the caller's thread count at run time. The cell's step at B = 4096 and the
+#: Panda controller's library at N = 256 (scripts/export_options_ab.py ->
+#: benchmarks/export_options_ab.json).
+PARALLEL_DEPTH_THREADS_FACTOR = 8
+
+
+def _parallel_depth_configs() -> dict:
+    """Inductor options of :data:`PARALLEL_DEPTH_THREADS_FACTOR`."""
+    from torch._inductor import config  # imported at export time only
+
+    factor = PARALLEL_DEPTH_THREADS_FACTOR
+    return {
+        "cpp.threads": factor * torch.get_num_threads(),
+        "cpp.dynamic_threads": True,
+        "cpp.min_chunk_size": max(1, config.cpp.min_chunk_size // factor),
+    }
+
 
 def _default_configs(
     program: torch.export.ExportedProgram, batch: int | None, stack: bool = True
@@ -688,7 +714,8 @@ def _default_configs(
     Panda controller's library is a tenth faster, but the Panda filter's step
     and a toy controller (the slow tests of the placement) lose the stack.
     Pointwise results of more than :data:`REALIZE_OPCOUNT` ops are kept in
-    buffers (a graph without a ``while_loop``).
+    buffers (a graph without a ``while_loop``). A batched graph's kernels are
+    split across threads deeper (:data:`PARALLEL_DEPTH_THREADS_FACTOR`).
     All measured in benchmarks/export_options_ab.json. A library asked on the
     stack is compiled in a child process (:func:`_compile`)."""
     targets = {node.target for node in program.graph.nodes}
@@ -704,6 +731,8 @@ def _default_configs(
         configs["realize_opcount_threshold"] = REALIZE_OPCOUNT
     if batch == 1:
         configs["cpp.threads"] = 1
+    else:
+        configs.update(_parallel_depth_configs())
     if batch is not None and batch <= POINTWISE_CAT_MAX_BATCH:
         configs["force_pointwise_cat"] = True
     return configs
