@@ -19,7 +19,8 @@ CBFpy's convention equals torchcbf's HOCBF here: its ``h_2`` becomes
 >= -alpha(psi_1)``, i.e. ``G u <= h`` with ``G = -Lg psi_1``.
 
 Writes a JSON: the commands ``u`` `(N, 7)` of the B = 1 controller, whether
-qpax converged per state (computed apart from the timing), the batched
+qpax converged per state and the commands with qpax given more iterations
+(``--more-iterations``; both computed apart from the timing), the batched
 commands' largest difference from them, the timings (median, p10, p90 after
 warm-up; B = 1 one state after another, each call blocked until ready), the
 versions and the thread settings. Needs ``JAX_ENABLE_X64=1`` (float64, as
@@ -110,6 +111,19 @@ def converged(cbf, solver_tol: float, x, x_des) -> np.ndarray:
         return qpax.solve_qp(P, q, A, b, G, h, solver_tol=solver_tol)[4]
 
     return np.asarray(jax.jit(jax.vmap(flag))(x, x_des)).astype(bool)
+
+
+def answers_with(cbf, solver_tol: float, max_iter: int, x, x_des) -> np.ndarray:
+    """The controller's commands with qpax run up to ``max_iter`` iterations
+    (CBFpy passes none: qpax's default, 30), solved apart from the timing: a
+    disagreement that more iterations would remove is the solver's budget."""
+
+    def command(z, z_des):
+        P, q, A, b, G, h = cbf.qp_data(z, nominal(z, z_des))
+        x_qp = qpax.solve_qp(P, q, A, b, G, h, solver_tol=solver_tol, max_iter=max_iter)
+        return x_qp[0][: cbf.m]
+
+    return np.asarray(jax.jit(jax.vmap(command))(x, x_des))
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -206,6 +220,10 @@ def run(args) -> dict:
         "states": len(x),
         "u": u.tolist(),
         "converged": converged(cbf, args.solver_tol, x, x_des).tolist(),
+        "more_iterations": args.more_iterations,
+        "u_more_iterations": answers_with(
+            cbf, args.solver_tol, args.more_iterations, x, x_des
+        ).tolist(),
         "timing": {},
         "batched_vs_single_max_abs": {},
     }
@@ -236,6 +254,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--budget-s", type=float, default=1.0)
+    parser.add_argument(
+        "--more-iterations",
+        type=int,
+        default=200,
+        help="qpax's iterations of the untimed answers (CBFpy's: 30)",
+    )
     args = parser.parse_args(argv)
     if args.steps < 1 or args.pool < 1 or args.repeats < 1:
         parser.error("expected --steps, --pool and --repeats >= 1")

@@ -130,6 +130,8 @@ def test_measured_peer_answers_and_speeds_are_compared(tmp_path):
         "settings": {"solver_tol": 1e-8, "relax_qp": False},
         "u": u_peer.tolist(),
         "converged": [False] * 64,
+        "more_iterations": 200,  # as wrong with more iterations
+        "u_more_iterations": u_peer.tolist(),
         "timing": {
             "1": {**timing, "states_per_s": 1000.0},
             "4": {**timing, "states_per_s": 4000.0},
@@ -146,6 +148,10 @@ def test_measured_peer_answers_and_speeds_are_compared(tmp_path):
     (bad,) = a["over_tolerance"]
     assert bad["state"] == 0 and bad["torchcbf_feasible_and_lower"]
     assert bad["cbfpy"]["objective"] > bad["torchcbf"]["objective"]
+    assert a["cbfpy_more_iterations"] == 200
+    assert a["states_over_tolerance_cbfpy_more_iterations"] == 1
+    assert abs(bad["max_abs_diff_cbfpy_more_iterations"] - 0.1) < 1e-12
+    assert "u_more_iterations" not in sbs["cbfpy"]  # per-state arrays dropped
     assert a["same_problem"] is False and a["same_problem_except_cbfpy_wrong"]
     s = sbs["speed"]
     eager = sbs["torchcbf"]["controller_eager"]
@@ -194,6 +200,8 @@ def test_cbfpy_answers_equal_torchcbf_on_the_same_states(tmp_path):
     err = float((u - u_peer).abs().max())
     assert err <= SAME_ANSWER_TOL, f"max |u_torchcbf - u_cbfpy| = {err:.3e}"
     assert peer["batched_vs_single_max_abs"]["16"] <= SAME_ANSWER_TOL
+    more = torch.tensor(peer["u_more_iterations"], dtype=torch.float64)
+    assert float((u - more).abs().max()) <= SAME_ANSWER_TOL  # untimed, 200 iterations
     assert peer["settings"]["relax_qp"] is False
     assert set(peer["timing"]) == {"1", "16"}
     # the nominal alone breaks the constraint somewhere: the filter acted

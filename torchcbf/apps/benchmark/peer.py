@@ -370,10 +370,11 @@ def _judged(filt, x, u_nom, u) -> dict:
     }
 
 
-def _disagreements(filt, x, x_des, u_ours, u_peer) -> list[dict]:
+def _disagreements(filt, x, x_des, u_ours, u_peer, u_more) -> list[dict]:
     """The states where the answers differ by more than :data:`SAME_ANSWER_TOL`
     (the first 20), each side judged on the QP (torchcbf's answer feasible:
-    margin >= 0 and box <= 10, to 1e-9)."""
+    margin >= 0 and box <= 10, to 1e-9), and how far CBFpy's answer with
+    more qpax iterations (``u_more``, untimed; ``None``: not given) is."""
     diff = (u_ours - u_peer).abs().amax(-1)
     out = []
     for i in torch.nonzero(diff > SAME_ANSWER_TOL).flatten()[:20].tolist():
@@ -381,17 +382,21 @@ def _disagreements(filt, x, x_des, u_ours, u_peer) -> list[dict]:
         ours = _judged(filt, x[i], u_nom, u_ours[i])
         theirs = _judged(filt, x[i], u_nom, u_peer[i])
         feasible = ours["row_margin"] >= -1e-9 and ours["box_max"] <= 10 + 1e-9
-        out.append(
-            {
-                "state": i,
-                "max_abs_diff": float(diff[i]),
-                "torchcbf": ours,
-                "cbfpy": theirs,
-                "torchcbf_feasible_and_lower": bool(
-                    feasible and ours["objective"] < theirs["objective"]
-                ),
-            }
-        )
+        row = {
+            "state": i,
+            "max_abs_diff": float(diff[i]),
+            "torchcbf": ours,
+            "cbfpy": theirs,
+            "torchcbf_feasible_and_lower": bool(
+                feasible and ours["objective"] < theirs["objective"]
+            ),
+        }
+        if u_more is not None:
+            row["max_abs_diff_cbfpy_more_iterations"] = float(
+                (u_ours[i] - u_more[i]).abs().max()
+            )
+            row["cbfpy_more_iterations"] = _judged(filt, x[i], u_nom, u_more[i])
+        out.append(row)
     return out
 
 
@@ -399,9 +404,11 @@ def _compare(ours: dict, peer: dict, u_ours, u_exported, filt, x, x_des) -> dict
     """Answers (largest difference, the states that disagree) and speeds
     (ours / CBFpy at B = 1)."""
     u_peer = torch.tensor(peer["u"], dtype=F64)
+    more = peer.get("u_more_iterations")
+    u_more = None if more is None else torch.tensor(more, dtype=F64)
     gap = (u_ours - u_peer).abs().amax(-1)
     diff = float(gap.max())
-    bad = _disagreements(filt, x, x_des, u_ours, u_peer)
+    bad = _disagreements(filt, x, x_des, u_ours, u_peer, u_more)
     agree = gap[gap <= SAME_ANSWER_TOL]
     answers = {
         "max_abs_diff_eager_vs_cbfpy": diff,
@@ -412,6 +419,11 @@ def _compare(ours: dict, peer: dict, u_ours, u_exported, filt, x, x_des) -> dict
         "over_tolerance": bad,
         "cbfpy_qpax_converged_fraction": float(np.mean(peer["converged"])),
     }
+    if u_more is not None:  # CBFpy's answers with more qpax iterations (untimed)
+        answers["cbfpy_more_iterations"] = peer["more_iterations"]
+        answers["states_over_tolerance_cbfpy_more_iterations"] = int(
+            ((u_ours - u_more).abs().amax(-1) > SAME_ANSWER_TOL).sum()
+        )
     if u_exported is not None:
         k = len(u_exported)
         answers["max_abs_diff_exported_vs_eager"] = float(
@@ -455,7 +467,8 @@ def _compare(ours: dict, peer: dict, u_ours, u_exported, filt, x, x_des) -> dict
 
 def _peer_summary(peer: dict) -> dict:
     """The peer's JSON without its per-state arrays."""
-    return {k: v for k, v in peer.items() if k not in ("u", "converged")}
+    per_state = ("u", "converged", "u_more_iterations")
+    return {k: v for k, v in peer.items() if k not in per_state}
 
 
 def _exported_answers(ours: dict, xs, ds):
