@@ -86,6 +86,50 @@ def test_matmul_of_one_row_is_a_broadcast_in_graphs_and_equals_the_product(
     assert not any("matmul" in t or "mm" in t for t in targets), targets
 
 
+def test_batched_small_matmul_is_a_broadcast_in_graphs_and_equals_the_product(
+    monkeypatch,
+):
+    """A batch of small products (inner size up to ELEMENTWISE_MAX_N) is a
+    broadcast and a sum in graphs: the same product and gradient as ``@``, no
+    BLAS node; a larger inner size or an unbatched product keeps ``@``."""
+    g = torch.Generator().manual_seed(5)
+    shapes = [((6, 42, 7), (6, 7, 7)), ((6, 5, 7), (6, 7, 5)), ((6, 4, 3), (3, 2))]
+    for sa, sb in shapes:
+        a = torch.randn(*sa, dtype=F64, generator=g, requires_grad=True)
+        b = torch.randn(*sb, dtype=F64, generator=g, requires_grad=True)
+        plain = a @ b
+        monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+        traced = _linalg.matmul(a, b)
+        monkeypatch.undo()
+        assert torch.allclose(traced, plain, rtol=1e-13, atol=1e-13)
+        grads = torch.autograd.grad(traced.sum(), (a, b))
+        ref = torch.autograd.grad(plain.sum(), (a, b))
+        for got, want in zip(grads, ref, strict=True):
+            assert torch.allclose(got, want, rtol=1e-13, atol=1e-13)
+
+    def targets_of(a, b):
+        graphs = []
+
+        def backend(gm, example):
+            graphs.append(gm)
+            return gm
+
+        torch.compile(_linalg.matmul, backend=backend, fullgraph=True)(a, b)
+        return {str(n.target) for n in graphs[0].graph.nodes}
+
+    k = _linalg.ELEMENTWISE_MAX_N
+    small = targets_of(torch.ones(4, 3, k, dtype=F64), torch.ones(4, k, 3, dtype=F64))
+    assert not any("matmul" in t or "mm" in t for t in small), small
+    torch._dynamo.reset()
+    big = targets_of(
+        torch.ones(4, 3, k + 1, dtype=F64), torch.ones(4, k + 1, 3, dtype=F64)
+    )
+    assert any("matmul" in t or "mm" in t for t in big), big
+    torch._dynamo.reset()
+    flat = targets_of(torch.ones(3, k, dtype=F64), torch.ones(k, 3, dtype=F64))
+    assert any("matmul" in t or "mm" in t for t in flat), flat
+
+
 def test_rmatvec_in_graphs_is_padded_and_equals_the_product(monkeypatch):
     """Inside a graph ``Aᵀ v`` sums over columns padded to the vector width
     (the compiled code then parallelises over the batch, not per element):

@@ -30,16 +30,26 @@ def _elementwise(n: int) -> bool:
 
 
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a @ b`` for ``a`` `(m, k)` and ``b`` `(k, n)`.
+    """``a @ b`` for ``a`` `(..., m, k)` and ``b`` `(..., k, n)`.
 
-    Inside a compiled graph with ``m == 1`` (one state, as a control loop
-    calls it) the product is a broadcast and a sum, which the compiler fuses
-    into its own loops instead of calling BLAS. An exported library of one
-    state without any such external call keeps its buffers on the stack and
-    allocates nothing per call (``fastpath.exported._default_configs``).
+    Inside a compiled graph the product is a broadcast and a sum, which the
+    compiler fuses into its own loops instead of calling BLAS, where
+
+    - ``m == 1`` (one state, as a control loop calls it): an exported library
+      of one state without any such external call keeps its buffers on the
+      stack and allocates nothing per call
+      (``fastpath.exported._default_configs``);
+    - or the product is batched (either operand has a batch dimension) with
+      ``k <= ELEMENTWISE_MAX_N``: MKL's batched product of a thousand 7 x 7
+      matrices costs more than their arithmetic (the cell's library at
+      B = 1024: ``(42 x 7)(7 x 7)`` per element 2.0 ms at two threads as a
+      BLAS call, 0.47 ms fused; a probe).
     """
-    if torch.compiler.is_compiling() and a.shape[-2] == 1:
-        return (a.unsqueeze(-1) * b).sum(-2)
+    if torch.compiler.is_compiling() and (
+        a.shape[-2] == 1
+        or (max(a.dim(), b.dim()) > 2 and a.shape[-1] <= ELEMENTWISE_MAX_N)
+    ):
+        return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
     return a @ b
 
 

@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import torch
 
+from torchcbf import _linalg
 from torchcbf.barriers.protocols import AnalyticBarrier
 from torchcbf.errors import ConfigurationError, RelativeDegreeError
 from torchcbf.systems.protocols import SecondOrderSystem
@@ -360,7 +361,7 @@ def _second_order_result(
         star1,
         torch.cat([a_q, a_qd], -1),
         (a_q * qd).sum(-1) + (a_qd * acc).sum(-1),
-        a_qd @ B if vector else _row_times(a_qd, B),
+        _linalg.matmul(a_qd, B) if vector else _row_times(a_qd, B),
         a_qd if disturbance else None,
     )
 

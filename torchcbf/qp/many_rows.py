@@ -604,7 +604,7 @@ def _hard_closed_form(z_nom, A, b, lb, ub, idx, act):
     af = act.to(A.dtype)
     Wt = Wt * af.unsqueeze(-1)
     c_w = cons.rhs.gather(1, idx) * af
-    M = Wt @ Wt.transpose(-1, -2) + torch.diag_embed(1.0 - af)
+    M = _linalg.matmul(Wt, Wt.transpose(-1, -2)) + torch.diag_embed(1.0 - af)
     L, ok = _linalg.cholesky(M)
     with torch.no_grad():
         dg = L.diagonal(dim1=-2, dim2=-1) ** 2
