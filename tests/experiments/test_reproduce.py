@@ -170,3 +170,23 @@ def test_claim4_rhocbf_loses_feasibility_where_gp_p_hocbf_does_not(result):
     methods = result[1]["methods"]
     assert methods["gp-rhocbf"]["infeasible_steps"] > 0
     assert methods[LAM0]["infeasible_steps"] == 0
+
+
+def test_machine_names_the_cpu_family_and_model(monkeypatch, tmp_path):
+    """A results file's CPU carries /proc/cpuinfo's family and model (hosts
+    of different generations both report "AMD EPYC"), and is the bare name
+    where the file has no such fields."""
+    from torchcbf.experiments import reproduce
+
+    real_read = reproduce.Path.read_text
+    fake = {"text": "model name\t: AMD EPYC\ncpu family\t: 26\nmodel\t\t: 2\n"}
+
+    def read_text(self, *args, **kwargs):
+        if str(self) == "/proc/cpuinfo":
+            return fake["text"]
+        return real_read(self, *args, **kwargs)
+
+    monkeypatch.setattr(reproduce.Path, "read_text", read_text)
+    assert reproduce.machine_info()["cpu"] == "AMD EPYC (family 26, model 2)"
+    fake["text"] = "model name\t: Some CPU\n"
+    assert reproduce.machine_info()["cpu"] == "Some CPU"

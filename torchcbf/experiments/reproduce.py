@@ -40,16 +40,8 @@ BOUNDED = "gp-p-hocbf lam=100 bounded eps_min=0.1"
 
 def machine_info() -> dict:
     """CPU, cores and library versions, for every results file."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
+        "cpu": _cpu_name(),
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "platform": platform.platform(),
@@ -58,6 +50,21 @@ def machine_info() -> dict:
         "mujoco": mujoco.__version__,
         "torchcbf": torchcbf.__version__,
     }
+
+
+def _cpu_name() -> str:
+    """The CPU's model name with its family and model numbers: a virtual
+    machine often reports only "AMD EPYC", a name hosts of different
+    generations (and speeds) share; the numbers tell them apart."""
+    fields: dict[str, str] = {}
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in fields and "model" in fields:
+        return f"{name} (family {fields['cpu family']}, model {fields['model']})"
+    return name
 
 
 def _sweep(metrics: dict, labels) -> list[tuple[str, float, bool]]:
