@@ -61,6 +61,7 @@ CLUTTER_BOUNDED = Path("results/clutter/bounded/evaluation.json")
 SAFE_RL = Path("results/safe_rl/safe_rl.json")
 RAY_OVERHEAD = Path("benchmarks/ray_overhead.json")
 EXPORT_OPTIONS = Path("benchmarks/export_options_ab.json")
+SMALL_PRODUCTS = Path("benchmarks/small_products_ab.json")
 # every committed JSON a README table is rendered from
 SOURCES = (
     METRICS,
@@ -81,6 +82,7 @@ SOURCES = (
     CLUTTER_BOUNDED,
     RAY_OVERHEAD,
     EXPORT_OPTIONS,
+    SMALL_PRODUCTS,
 )
 
 _BLOCK = re.compile(
@@ -792,6 +794,29 @@ def render_export_options(path: Path) -> str:
     )
 
 
+def render_small_products(path: Path) -> str:
+    """The many-row step's small products, as ``torchcbf._linalg`` writes
+    them in graphs and the plain way (scripts/small_products_ab.py)."""
+    d = json.loads(path.read_text())
+    rows = [
+        "| product | variant | ms, one thread | ms, two threads | "
+        "max abs diff vs eager |",
+        "|---|---|---|---|---|",
+    ]
+    for product, part in d["products"].items():
+        one, two = part["ms"]["1_threads"], part["ms"]["2_threads"]
+        for name in one:
+            rows.append(
+                f"| {product} | {name} | {one[name]:.3f} | {two[name]:.3f} | "
+                f"{part['max_abs_diff_vs_eager'][name]:.1e} |"
+            )
+    m = d["machine"]
+    return "\n".join(rows) + (
+        f"\n\n`scripts/small_products_ab.py`: {d['what']}; on {m['cpu']} "
+        f"({m['cores']} cores)."
+    )
+
+
 def render_perf_cell(path: Path) -> str:
     """The cell section: 42 rows of whole-arm safety."""
     d = json.loads(path.read_text())
@@ -1084,6 +1109,7 @@ def render_all(root: Path = ROOT) -> dict[str, str]:
         "perf-cell-repeat": render_cell_repeat(root / CELL, root / CELL_REPEAT),
         "ray-overhead": render_ray_overhead(root / RAY_OVERHEAD),
         "export-options": render_export_options(root / EXPORT_OPTIONS),
+        "small-products": render_small_products(root / SMALL_PRODUCTS),
     }
 
 

@@ -135,7 +135,7 @@ def test_rmatvec_in_graphs_is_padded_and_equals_the_product(monkeypatch):
     (the compiled code then parallelises over the batch, not per element):
     the same product, the same gradient, for widths below, at and above it."""
     g = torch.Generator().manual_seed(4)
-    for s in (1, 7, 8, 12):
+    for s in (1, 7, 8, 12, 16, 20):
         A = torch.randn(5, 42, s, dtype=F64, generator=g, requires_grad=True)
         v = torch.randn(5, 42, dtype=F64, generator=g, requires_grad=True)
         plain = (A.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
@@ -149,3 +149,40 @@ def test_rmatvec_in_graphs_is_padded_and_equals_the_product(monkeypatch):
         ref = torch.autograd.grad(plain.sum(), (A, v))
         for got, want in zip(grads, ref, strict=True):
             assert torch.allclose(got, want, rtol=1e-13, atol=1e-13)
+
+
+def _kernels(code: str) -> list[str]:
+    """The bodies of the C++ kernels in inductor's generated code."""
+    parts = code.split('extern "C"')[1:]
+    return [p for p in parts if "for(int64_t" in p]
+
+
+def test_compiled_rmatvec_parallelises_over_the_batch():
+    """Compiled at two threads, ``Aᵀ v`` of 7 and of 12 columns opens its
+    parallel region outside the loop over the batch, on this machine's vector
+    width (8 with AVX2, 16 with AVX-512): no region per element. The plain
+    sum is the counter-example the test must catch."""
+    from torch._inductor import config
+    from torch._inductor.utils import run_and_get_code
+
+    def plain(A, v):
+        return (A * v.unsqueeze(-1)).sum(-2)
+
+    def nested(fn, s):
+        torch._dynamo.reset()
+        A = torch.ones(256, 42, s, dtype=F64)
+        v = torch.ones(256, 42, dtype=F64)
+        with config.patch({"cpp.threads": 2}):
+            _, codes = run_and_get_code(torch.compile(fn, fullgraph=True), A, v)
+        kernels = _kernels("\n".join(codes))
+        assert kernels, "no C++ kernel generated"
+        return [
+            k
+            for k in kernels
+            if "#pragma omp parallel" in k
+            and k.index("for(int64_t") < k.index("#pragma omp parallel")
+        ]
+
+    assert nested(plain, 7), "the plain sum no longer nests: the test is moot"
+    for s in (7, 12):
+        assert not nested(_linalg.rmatvec, s), s

@@ -41,9 +41,9 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
       (``fastpath.exported._default_configs``);
     - or the product is batched (either operand has a batch dimension) with
       ``k <= ELEMENTWISE_MAX_N``: MKL's batched product of a thousand 7 x 7
-      matrices costs more than their arithmetic (the cell's library at
-      B = 1024: ``(42 x 7)(7 x 7)`` per element 2.0 ms at two threads as a
-      BLAS call, 0.47 ms fused; a probe).
+      matrices costs more than their arithmetic
+      (``benchmarks/small_products_ab.json``, from
+      ``scripts/small_products_ab.py``).
     """
     if torch.compiler.is_compiling() and (
         a.shape[-2] == 1
@@ -53,25 +53,32 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a @ b
 
 
-#: Inductor's CPU vector width in doubles (two AVX2 vectors): see :func:`rmatvec`.
-VECTOR_WIDTH = 8
+@torch._dynamo.assume_constant_result  # run, not traced: inductor's own code
+def vector_width() -> int:
+    """The number of elements inductor's CPU kernels step a vectorised loop
+    by on this machine: its tiling factor, which it takes from the vector
+    ISA in float32 lanes whatever the dtype (8 with AVX2, 16 with AVX-512).
+    Asked only while a graph is compiled, when inductor is loaded anyway."""
+    from torch._inductor import cpu_vec_isa
+
+    return cpu_vec_isa.pick_vec_isa().nelements(torch.float) or 1
 
 
 def rmatvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``Aᵀ v`` for ``A`` `(N, r, s)` and ``v`` `(N, r)`: `(N, s)`.
 
     Inside a compiled graph ``A``'s columns are padded with zeros to a
-    multiple of :data:`VECTOR_WIDTH` first. Inductor (torch 2.13) vectorises
-    the loop over ``s < 8`` columns as one masked step, counts it as zero
-    steps (``max_parallel_depth`` in its C++ code generator), and so runs
-    the sum over the ``r`` rows as a parallel region inside the serial loop
-    over the batch: one region per element. At ``N = 1024``, ``r = 42``,
-    ``s = 7`` (the many-row QP's certificate) that took 2.9 ms at two
-    threads and 0.11 ms at one; padded, 0.14 ms at two (a probe).
+    multiple of :func:`vector_width` first. Inductor (torch 2.13) vectorises
+    the loop over fewer columns than that as one masked step, counts it as
+    zero steps (``max_parallel_depth`` in its C++ code generator), and so
+    runs the sum over the ``r`` rows as a parallel region inside the serial
+    loop over the batch: one region per element. At ``N = 1024``, ``r = 42``,
+    ``s = 7`` (the many-row QP's certificate):
+    ``benchmarks/small_products_ab.json`` (``scripts/small_products_ab.py``).
     """
     s = A.shape[-1]
-    if torch.compiler.is_compiling() and s % VECTOR_WIDTH:
-        padded = torch.nn.functional.pad(A, (0, VECTOR_WIDTH - s % VECTOR_WIDTH))
+    if torch.compiler.is_compiling() and s % (width := vector_width()):
+        padded = torch.nn.functional.pad(A, (0, width - s % width))
         return (padded * v.unsqueeze(-1)).sum(-2)[..., :s]
     return (A.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
 
