@@ -159,9 +159,9 @@ def _kernels(code: str) -> list[str]:
 
 def test_compiled_rmatvec_parallelises_over_the_batch():
     """Compiled at two threads, ``Aᵀ v`` of 7 and of 12 columns opens its
-    parallel region outside the loop over the batch, on this machine's vector
-    width (8 with AVX2, 16 with AVX-512): no region per element. The plain
-    sum is the counter-example the test must catch."""
+    parallel region outside the loop over the batch on this machine's vector
+    ISA (the pad is a multiple of every CPU tiling factor): no region per
+    element. The plain sum is the counter-example the test must catch."""
     from torch._inductor import config
     from torch._inductor.utils import run_and_get_code
 

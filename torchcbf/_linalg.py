@@ -53,23 +53,20 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a @ b
 
 
-@torch._dynamo.assume_constant_result  # run, not traced: inductor's own code
-def vector_width() -> int:
-    """The number of elements inductor's CPU kernels step a vectorised loop
-    by on this machine: its tiling factor, which it takes from the vector
-    ISA in float32 lanes whatever the dtype (8 with AVX2, 16 with AVX-512).
-    Asked only while a graph is compiled, when inductor is loaded anyway."""
-    from torch._inductor import cpu_vec_isa
-
-    return cpu_vec_isa.pick_vec_isa().nelements(torch.float) or 1
+#: The multiple :func:`rmatvec` pads columns to in graphs: inductor's CPU
+#: kernels step a vectorised loop by its tiling factor, counted in float32
+#: lanes whatever the dtype (4 with NEON, 8 with AVX2, 16 with AVX-512), and
+#: 16 is a multiple of each. A constant, not a query of the machine: asking
+#: inductor would import it (and dynamo) with the filter.
+VECTOR_PAD = 16
 
 
 def rmatvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``Aᵀ v`` for ``A`` `(N, r, s)` and ``v`` `(N, r)`: `(N, s)`.
 
     Inside a compiled graph ``A``'s columns are padded with zeros to a
-    multiple of :func:`vector_width` first. Inductor (torch 2.13) vectorises
-    the loop over fewer columns than that as one masked step, counts it as
+    multiple of :data:`VECTOR_PAD` first. Inductor (torch 2.13) vectorises
+    a loop over fewer columns than its tiling factor as one masked step, counts it as
     zero steps (``max_parallel_depth`` in its C++ code generator), and so
     runs the sum over the ``r`` rows as a parallel region inside the serial
     loop over the batch: one region per element. At ``N = 1024``, ``r = 42``,
@@ -77,8 +74,8 @@ def rmatvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     ``benchmarks/small_products_ab.json`` (``scripts/small_products_ab.py``).
     """
     s = A.shape[-1]
-    if torch.compiler.is_compiling() and s % (width := vector_width()):
-        padded = torch.nn.functional.pad(A, (0, width - s % width))
+    if torch.compiler.is_compiling() and s % VECTOR_PAD:
+        padded = torch.nn.functional.pad(A, (0, VECTOR_PAD - s % VECTOR_PAD))
         return (padded * v.unsqueeze(-1)).sum(-2)[..., :s]
     return (A.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
 
