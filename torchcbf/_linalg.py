@@ -66,10 +66,10 @@ def rmatvec(A: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
     Inside a compiled graph ``A``'s columns are padded with zeros to a
     multiple of :data:`VECTOR_PAD` first. Inductor (torch 2.13) vectorises
-    a loop over fewer columns than its tiling factor as one masked step, counts it as
-    zero steps (``max_parallel_depth`` in its C++ code generator), and so
-    runs the sum over the ``r`` rows as a parallel region inside the serial
-    loop over the batch: one region per element. At ``N = 1024``, ``r = 42``,
+    a loop over fewer columns than its tiling factor as one masked step,
+    counts it as zero steps (``max_parallel_depth`` in its C++ code
+    generator), and so runs the sum over the ``r`` rows as a parallel region
+    inside the serial loop over the batch: one region per element. At ``N = 1024``, ``r = 42``,
     ``s = 7`` (the many-row QP's certificate):
     ``benchmarks/small_products_ab.json`` (``scripts/small_products_ab.py``).
     """
