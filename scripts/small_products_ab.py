@@ -21,12 +21,12 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 from torchcbf import _linalg
+from torchcbf.apps.benchmark.timing import timed
 from torchcbf.experiments.reproduce import machine_info, torch_threads
 
 #: the cell's many-row step at a chunk of the benchmark's batch: 42 rows,
@@ -78,14 +78,6 @@ def _cases(g: torch.Generator) -> dict:
     }
 
 
-def _mean_ms(fn, args, calls: int) -> float:
-    """Milliseconds per call over ``calls`` calls in a row."""
-    t0 = time.perf_counter()
-    for _ in range(calls):
-        fn(*args)
-    return 1e3 * (time.perf_counter() - t0) / calls
-
-
 def _time_case(inputs, ref, variants: dict, rounds: int) -> dict:
     """One product's variants compiled, checked against ``ref`` and timed in
     alternating rounds at one and two threads."""
@@ -99,7 +91,8 @@ def _time_case(inputs, ref, variants: dict, rounds: int) -> dict:
             res = {name: [] for name in compiled}
             for _ in range(rounds):
                 for name, fn in compiled.items():
-                    res[name].append(_mean_ms(fn, inputs, 20))
+                    times = timed(lambda fn=fn: fn(*inputs), 20, 0)
+                    res[name].append(1e3 * statistics.mean(times))
         out["ms"][f"{threads}_threads"] = {
             name: statistics.median(t) for name, t in res.items()
         }
