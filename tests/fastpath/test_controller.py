@@ -237,6 +237,37 @@ def test_lean_call_refuses_a_replaced_parameter():
         lean(x, p, k)
 
 
+class _GainNominal(torch.nn.Module):
+    """``_track`` with a learnable gain."""
+
+    def __init__(self):
+        super().__init__()
+        self.gain = torch.nn.Parameter(torch.tensor(2.0, dtype=F64))
+
+    def forward(self, x, p_ref, gain):
+        return self.gain * _track(x, p_ref, gain)
+
+
+def test_lean_call_refuses_a_parameter_edited_through_data():
+    # `.data` edits (an optimiser's or a soft target update's idiom) move no
+    # version counter: the parameters' values are compared instead
+    nominal = _GainNominal()
+    ctrl = tc.Controller(nominal, _filter())
+    x, p, k = _states(4)
+    lean = ExportedController(
+        ctrl, [x.shape, p.shape, k.shape], _FakeLibrary(ctrl), info=False
+    )
+    lean(x, p, k)
+    nominal.gain.data.mul_(1.5)
+    with pytest.raises(ConfigurationError, match="gain`.*modified or replaced"):
+        lean(x, p, k)
+    nominal.gain.data.div_(1.5)  # the exported value again: the library is right
+    lean(x, p, k)
+    nominal.gain.data = torch.tensor(3.0, dtype=F64)  # a new tensor behind it
+    with pytest.raises(ConfigurationError, match="gain`"):
+        lean(x, p, k)
+
+
 @pytest.mark.slow
 def test_exported_controller_loads_from_its_package(tmp_path):
     ctrl = tc.Controller(_track, _filter())

@@ -220,9 +220,12 @@ def _check_shape(value, name: str, shape, batch: int, who: str) -> None:
 class _Snapshot:
     """The parameters and buffers an exported library baked in, with their
     versions: :meth:`stale` says whether one was modified in place or replaced
-    since. Every call runs it: it reads every version and dict entry (52
-    tensors on the Panda controller, ~50 µs on the 6x-slow development host;
-    ``map`` is no faster than a loop there, the reads themselves cost)."""
+    since. Every call runs it: it reads every version and dict entry (54
+    tensors on the Panda controller, ~10 µs on a 2-core AMD EPYC), and
+    compares every ``nn.Parameter``'s values with a copy: an edit through
+    ``.data`` (``p.data.copy_(...)``, an optimiser's or a soft target
+    update's idiom) moves no version counter, and parameters are what such
+    code edits. Buffers and captured tensors are compared by version only."""
 
     def __init__(
         self, module: nn.Module, skip: tuple = (), captured: dict | None = None
@@ -231,33 +234,55 @@ class _Snapshot:
         # captured: the tensors functions captured (captured_tensors), held
         # in a dict of their own (none is replaced there: only versions move)
         skipped = {(id(store), name) for store, name in skip}
-        self.stores, self.names, self.tensors = [], [], []
-        for mod in module.modules():
+        self.stores, self.names, self.tensors, self.labels = [], [], [], []
+        for prefix, mod in module.named_modules():
             for store in (mod._parameters, mod._buffers):
                 for name, t in store.items():
                     if t is not None and (id(store), name) not in skipped:
                         self.stores.append(store)
                         self.names.append(name)
                         self.tensors.append(t)
+                        self.labels.append(
+                            f"`{prefix}.{name}`" if prefix else f"`{name}`"
+                        )
         self.captured = captured = dict(captured or {})
         for name, t in captured.items():
             self.stores.append(captured)
             self.names.append(name)
             self.tensors.append(t)
+            self.labels.append(f"`{name}`{CAPTURED_NOTE}")
         self.versions = list(map(_VERSION, self.tensors))
+        at = [i for i, t in enumerate(self.tensors) if isinstance(t, nn.Parameter)]
+        self.parameters = [self.tensors[i] for i in at]
+        self.parameter_labels = [self.labels[i] for i in at]
+        self.values = [t.detach().clone() for t in self.parameters]
 
     def stale(self) -> str | None:
         """The first tensor modified or replaced, named in backticks (with a
         note for one a function captured), or ``None``."""
-        if list(map(_VERSION, self.tensors)) == self.versions and all(
-            map(operator.is_, map(dict.get, self.stores, self.names), self.tensors)
+        if (
+            list(map(_VERSION, self.tensors)) == self.versions
+            and all(
+                map(operator.is_, map(dict.get, self.stores, self.names), self.tensors)
+            )
+            and all(map(torch.equal, self.parameters, self.values))
         ):
             return None
-        for store, name, t, version in zip(
-            self.stores, self.names, self.tensors, self.versions, strict=True
+        for store, name, t, version, label in zip(
+            self.stores,
+            self.names,
+            self.tensors,
+            self.versions,
+            self.labels,
+            strict=True,
         ):
             if store.get(name) is not t or t._version != version:
-                return f"`{name}`" + (CAPTURED_NOTE if store is self.captured else "")
+                return label
+        for t, value, label in zip(
+            self.parameters, self.values, self.parameter_labels, strict=True
+        ):
+            if not torch.equal(t, value):
+                return label
         return None  # changed back between the two reads: nothing to refuse
 
 
