@@ -51,6 +51,17 @@ def test_control_enters_early_raises(toys):
         m.constraints(_x(5))
 
 
+def test_control_entering_later_than_declared_raises(toys):
+    # one alpha for a position barrier of relative degree 2: the row would be
+    # 0 · u >= b, no constraint at all, so the first call refuses it
+    m = tm.HOCBF(_h, toys.Integrator1D(2), (1.0,))
+    with pytest.raises(RelativeDegreeError, match="does not enter at order 1"):
+        m.constraints(_x(5))
+    # a state where the chain's gradient itself vanishes says nothing
+    crit = tm.HOCBF(lambda x: x[..., 1] ** 2, toys.Integrator1D(2), (1.0,))
+    crit.constraints(torch.zeros(1, 2, dtype=torch.float64))
+
+
 def test_disturbance_enters_early_raises_for_gp_methods_only(toys):
     class PosDisturbed(toys.Integrator1D):
         def D(self, x):  # δ acts on the position: relative degree 1 for δ

@@ -167,6 +167,30 @@ def _check_vanishes(grad, mat, order, m, what, name) -> None:
         )
 
 
+def _check_enters(grad, lie_g, mat, m, name) -> None:
+    """Raise when the control input enters no checked state's top row
+    (``|∂ψ_{m-1}/∂x · g| = 0`` relative to ``‖∂ψ_{m-1}/∂x‖ ‖g‖``): the barrier's
+    relative degree is above the ``m`` declared, and its rows would be
+    ``0 · u >= b``, no constraint on ``u`` at all. States where the gradient
+    itself vanishes (a critical point of the chain) say nothing and are left
+    out; the check raises only when every other state agrees."""
+    with torch.no_grad():
+        prod = lie_g.abs().amax(-1)
+        scale = grad.norm(dim=-1) * mat.flatten(-2).norm(dim=-1)
+        tiny = torch.finfo(grad.dtype).tiny
+        informative = scale > tiny
+        zero = prod <= torch.finfo(grad.dtype).eps ** 0.5 * scale
+    n = int(informative.sum())
+    if n and bool(zero[informative].all()):
+        raise RelativeDegreeError(
+            f"barrier `{name}`: the control input does not enter at order {m} "
+            f"(|∂ψ_{m - 1}/∂x · g| = 0 at all {n} states checked), i.e. the "
+            f"relative degree is above the m = {m} declared (one alpha per "
+            f"order): the rows would not constrain u; declare one alpha per "
+            f"order up to the relative degree"
+        )
+
+
 def fast_chain_applies(h, system, m: int, shrink: ChainShrink | None = None) -> bool:
     """Whether :func:`hocbf_chain` can take the second-order, position-only path.
 
@@ -587,6 +611,8 @@ def _generic_chain(
             lie_f = (a * fx).sum(-1)
             lie_g = _row_times(a, gx)
             grad_D = _row_times(a, system.D(xg).to(xg.dtype)) if disturbance else None
+    if check:
+        _check_enters(a.detach(), lie_g.detach(), gx.detach(), m, name)
     out = ChainResult(
         torch.stack(psis, -1),
         torch.stack(stars, -1),
