@@ -172,12 +172,22 @@ def normalise_rows_flagged(A: torch.Tensor, b: torch.Tensor):
     bad = ~(torch.isfinite(A).all(-1) & torch.isfinite(b))
     A = torch.where(bad.unsqueeze(-1), torch.zeros_like(A), A)
     b = torch.where(bad, torch.ones_like(b), b)
+    finfo = torch.finfo(b.dtype)
+    cap = math.sqrt(finfo.max)
+    norm = torch.linalg.vector_norm(A.detach(), dim=-1)
+    capped = (
+        b.detach() / torch.where(norm > 0, norm, torch.ones_like(norm))
+    ).abs() > cap
+    # a row whose norm squares to 0 (or whose b is capped) would send inf/NaN
+    # back through the quotient rule (d(v/n)/dn = -v/n²) into the whole
+    # batch's gradients: its division runs on detached inputs
+    cut = capped | ((norm > 0) & (norm < math.sqrt(finfo.tiny)))
+    A = torch.where(cut.unsqueeze(-1), A.detach(), A)
+    b = torch.where(cut, b.detach(), b)
     norm = torch.linalg.vector_norm(A, dim=-1)
     safe = torch.where(norm > 0, norm, torch.ones_like(norm))
-    cap = math.sqrt(torch.finfo(b.dtype).max)
-    b = b / safe
-    repaired = bad | (b.abs() > cap)
-    return A / safe.unsqueeze(-1), b.clamp(-cap, cap), repaired
+    repaired = bad | capped
+    return A / safe.unsqueeze(-1), (b / safe).clamp(-cap, cap), repaired
 
 
 def as_constraint_rows(out) -> ConstraintRows:

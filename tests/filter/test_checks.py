@@ -273,6 +273,38 @@ def test_unformable_rows_are_flagged():
     del filt
 
 
+def test_a_capped_row_sends_no_nan_into_the_batch_gradients():
+    # ISSf deep inside the safe set: ε = e^-505 scales the row to a norm whose
+    # square underflows and its |b| is capped; the quotient rule would send
+    # 0·inf = NaN into x's and ε's gradients for the whole batch
+    from torchcbf.systems import DoubleIntegrator
+
+    class ZeroMean:
+        def mean(self, x):
+            return torch.zeros(*x.shape[:-1], 1, dtype=x.dtype)
+
+    h = tc.Barrier(lambda x: 1.0 - x[..., 0])
+    eps = tc.ExpEpsilon(1.0, 5.0, learnable=True)
+    cbf = tc.ISSfHOCBF(
+        h, DoubleIntegrator(), ZeroMean(), alphas=(1.0, 2.0), epsilon=eps
+    )
+    filt = tc.SafetyFilter([cbf], u_min=-5.0, u_max=5.0, warn_infeasible=False)
+    x = torch.tensor([[-100.0, 0.0], [0.5, 1.0]], dtype=f64, requires_grad=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        u, info = filt(x, torch.tensor([[2.0], [1.0]], dtype=f64))
+    assert info.rows_repaired.tolist() == [True, False]
+    (u.sum() + info.slack.sum()).backward()
+    assert torch.isfinite(x.grad).all() and x.grad[0].abs().sum() == 0.0
+    grads = [p.grad for p in filt.parameters()]
+    assert grads and all(bool(torch.isfinite(g).all()) for g in grads)
+    # the other element's gradient is the one it has alone
+    x1 = x.detach()[1:].clone().requires_grad_(True)
+    u1, info1 = filt(x1, torch.tensor([[1.0]], dtype=f64))
+    (u1.sum() + info1.slack.sum()).backward()
+    assert torch.allclose(x.grad[1], x1.grad[0], rtol=1e-12, atol=0.0)
+
+
 def test_repaired_rows_reach_filter_info(toys):
     # a barrier whose value overflows the row: inf in b
     sys = toys.DoubleIntegrator2D()
