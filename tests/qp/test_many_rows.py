@@ -635,3 +635,51 @@ def test_an_op_that_cannot_be_built_falls_back_visibly(monkeypatch, tmp_path):
     )
     again = many_rows.solve_many_rows(u_nom, A, b, lb, ub, rho=RHO)
     assert float((again.u - sol.u).abs().amax()) <= 1e-12 * U
+
+
+def test_qpth_failing_its_first_factorisation_is_polished_not_a_crash():
+    # 70 rows (over the exact backend's 64: qpth's turn) of which 10 are
+    # `a·u >= -3e18`, always met but beyond what qpth's first KKT factorisation
+    # survives: qpth returns no iterate at all, and the elements go to the exact
+    # solver; the answer is Clarabel's on the problem without those rows
+    g = torch.Generator().manual_seed(0)
+    r, s = 70, 6
+    A = _unit(g, 1, r, s)
+    b = -torch.rand(1, r, generator=g, dtype=f64)
+    b[0, :10] = -3e18
+    u_nom = 3.0 * torch.randn(1, s, generator=g, dtype=f64)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U, U)
+    assert rep.backend == "qpth" and bool(rep.fallback.all())
+    assert bool(sol.feasible.all()) and bool(torch.isfinite(sol.u).all())
+    status, u_ref = clarabel_qp(u_nom[0].numpy(), A[0, 10:].numpy(), b[0, 10:].numpy())
+    assert status == "Solved"
+    assert float((sol.u[0] - torch.from_numpy(u_ref)).abs().max()) <= 1e-8
+
+
+def test_qpth_returning_no_iterate_is_polished_not_a_crash(monkeypatch):
+    # qpth returns None when its first KKT factorisation fails (seen on a
+    # whole-arm cell's 120 rows, of which 15 had |b| ~ 1e18): every element
+    # then goes to the exact solver; with no exact solver (polish=None) the
+    # answer is flagged unreliable and finite, never NaN
+    import qpth.qp
+
+    import torchcbf.qp.qpth_backend as qb
+
+    class NoIterate:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, *args):
+            return None
+
+    monkeypatch.setattr(qpth.qp, "QPFunction", NoIterate)
+    u_nom, A, b = feasible_family(3, 70, 6, seed=4)
+    sol, rep = solve_cbf_qp_with_report(u_nom, A, b, -U, U)
+    assert rep.backend == "qpth" and bool(rep.fallback.any())
+    for k in range(3):
+        status, u_ref = clarabel_qp(u_nom[k].numpy(), A[k].numpy(), b[k].numpy())
+        assert status == "Solved"
+        assert float((sol.u[k] - torch.from_numpy(u_ref)).abs().max()) <= 1e-8
+    res = qb.solve_qpth(u_nom, A, b, -U * torch.ones(3, 6, dtype=f64),
+                        U * torch.ones(3, 6, dtype=f64), rho=RHO)  # fmt: skip
+    assert bool(torch.isfinite(res.u).all()) and not bool(res.reliable.any())

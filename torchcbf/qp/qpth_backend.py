@@ -35,7 +35,13 @@ def _qpth(z_nom, A, b, lb, ub) -> torch.Tensor:
     h = torch.cat([-b, ub, -lb], 1)
     empty = torch.empty(0, dtype=A.dtype, device=A.device)
     fn = QPFunction(verbose=-1)
-    return fn(eye.contiguous(), -z_nom, G, h, empty, empty)
+    z = fn(eye.contiguous(), -z_nom, G, h, empty, empty)
+    if z is None:
+        # qpth's first KKT factorisation failed (e.g. rows |b| ~ 1e18 beside
+        # unit ones): it has no iterate to return. NaN fails every element's
+        # check, so each is retried alone and then polished by the exact solver.
+        return z_nom.new_full((N, n), float("nan"))
+    return z
 
 
 @torch.no_grad()
@@ -88,6 +94,10 @@ def _solve_checked(z_nom, A, b, lb, ub, stats, polish, rho=None):
             continue
         z = z.index_put((torch.tensor([j], device=z.device),), zj)
         reliable[j] = True
+    if not bool(torch.isfinite(z).all()):
+        # qpth failed on an element nothing fixed: its answer stays flagged
+        # unreliable, and is the nominal clipped to the box, never NaN
+        z = torch.where(torch.isfinite(z), z, C.clip(z_nom, lb, ub))
     return z, reliable, by_exact
 
 
@@ -150,7 +160,7 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, polish=None):
     if stats["n_unreliable"]:
         warnings.warn(
             f"qpth returned {stats['n_unreliable']} of {N} QP solutions that fail the "
-            "KKT check even after re-solving; they are returned as they are",
+            "KKT check even after re-solving; they are returned as they are (the nominal clipped to the box where qpth gave no finite answer)",
             NumericalWarning,
             stacklevel=3,
         )
