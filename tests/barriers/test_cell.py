@@ -4,6 +4,7 @@ the constraint methods' vector rows."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -492,3 +493,17 @@ def test_row_gradients_equal_scalar_barriers(panda, cell, states, toys, assert_c
             (g,) = torch.autograd.grad(got.sum(), x, retain_graph=True)
             (w,) = torch.autograd.grad(want.sum(), x, retain_graph=True)
             assert_close(g, w, "tight", rel=True, msg=f"row {k}")
+
+
+def test_joint_limit_barriers_skip_infinite_limits():
+    # a joint without a range (q_max = +inf) gives no barrier: its h = inf
+    # would become the repaired row 0·u >= 1, infeasible at every state
+    class Robot:
+        nq = 3
+        q_min = torch.tensor([-1.0, -math.inf, -2.0], dtype=torch.float64)
+        q_max = torch.tensor([1.0, math.inf, math.inf], dtype=torch.float64)
+
+    names = [b.name for b in tb.joint_limit_barriers(Robot(), margin=0.1)]
+    assert names == ["q0_max", "q0_min", "q2_min"]
+    with pytest.raises(ConfigurationError, match="finite `limit`"):
+        tb.JointLimitBarrier(1, math.inf)

@@ -3,6 +3,8 @@ relative degree 2 for a robot with state ``x = [q, q']`` and torque input."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from torchcbf.barriers.barrier import Barrier
@@ -39,6 +41,11 @@ class JointLimitBarrier(Barrier):
             raise ConfigurationError(
                 f"expected `joint` a non-negative int, got {joint!r}"
             )
+        if not math.isfinite(float(limit)):
+            raise ConfigurationError(
+                f"expected a finite `limit`, got {limit!r} (a joint without a "
+                f"limit on this side needs no barrier)"
+            )
         self.joint, self.upper = joint, bool(upper)
         self.register_buffer("limit", torch.tensor(float(limit), dtype=torch.float64))
 
@@ -62,9 +69,13 @@ class JointLimitBarrier(Barrier):
 
 def joint_limit_barriers(robot, *, margin: float = 0.0) -> list[JointLimitBarrier]:
     """Both limits of every joint of ``robot`` (``q_min``, ``q_max`` tensors), shrunk
-    by ``margin``; give each to a constraint method and the list to the filter."""
+    by ``margin``; give each to a constraint method and the list to the filter.
+    An infinite limit (a joint without a range) gives no barrier."""
     out = []
     for i in range(int(robot.nq)):
-        out.append(JointLimitBarrier(i, float(robot.q_max[i]) - margin, upper=True))
-        out.append(JointLimitBarrier(i, float(robot.q_min[i]) + margin, upper=False))
+        upper, lower = float(robot.q_max[i]), float(robot.q_min[i])
+        if math.isfinite(upper):
+            out.append(JointLimitBarrier(i, upper - margin, upper=True))
+        if math.isfinite(lower):
+            out.append(JointLimitBarrier(i, lower + margin, upper=False))
     return out
