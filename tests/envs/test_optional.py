@@ -103,6 +103,14 @@ def test_sb3_adapter_same_step_semantics(gp):
     assert venv.episodes == 2 and venv.collisions == 0 and venv.env_steps == 4
     # two steps of reward exp(-(e/sigma)^2) in (0, 1] each
     assert all(0.0 < r <= 2.0 and s == 4 for s, r, _ in venv.episode_log)
+    # an episode cut short by reset() (SB3's learn() and evaluations reset)
+    # leaves nothing in the next episode's return
+    venv.step(zero)
+    venv.reset()
+    venv.step(zero)
+    venv.step(zero)
+    assert all(0.0 < r <= 2.0 for _, r, _ in venv.episode_log[2:])
+    assert len(venv.episode_log) == 4
 
 
 def test_measure_vector_throughput_runs(gp):

@@ -75,6 +75,7 @@ class SB3VecEnv(VecEnv):
     def reset(self):
         obs, _ = self.envs.reset(seed=self._seed)
         self._seed = None
+        self._returns[:] = 0.0  # an episode cut short by reset is not logged
         return obs
 
     def step_async(self, actions) -> None:
