@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from torchcbf._captured import captured_modules
+from torchcbf._validation import check_finite
 from torchcbf.errors import ConfigurationError
 from torchcbf.filter import SafetyFilter
 from torchcbf.info import FilterStep
@@ -84,6 +85,7 @@ class Controller(nn.Module):
     def forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """``(u, FilterInfo)``: the filter (compiled, when compiled) applied to
         the nominal at ``x``; with ``extras``, ``(u, FilterInfo, extras)``."""
+        _check_inputs_finite(inputs)
         u_nom = self.nominal(x, *inputs)
         u, info = self.filter(x, u_nom)
         if self.extras is None:
@@ -93,6 +95,7 @@ class Controller(nn.Module):
     def eager_forward(self, x: torch.Tensor, *inputs: torch.Tensor):
         """:meth:`forward` with the filter's eager step (the exported
         controller hands it the calls it flags)."""
+        _check_inputs_finite(inputs)
         u_nom = self.nominal(x, *inputs)
         u, info = self.filter.eager_forward(x, u_nom)
         if self.extras is None:
@@ -188,3 +191,12 @@ class Controller(nn.Module):
             live=live,
             reuse=reuse,
         )
+
+
+def _check_inputs_finite(inputs) -> None:
+    """Raise :class:`~torchcbf.errors.NonFiniteError` naming ``inputs[k]`` for
+    a NaN/inf in a floating tensor input: the nominal would turn it into a NaN
+    command that the filter then blames on ``u_nom``."""
+    for k, value in enumerate(inputs):
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            check_finite(value, f"inputs[{k}]")

@@ -237,6 +237,22 @@ def test_lean_call_refuses_a_replaced_parameter():
         lean(x, p, k)
 
 
+def test_a_non_finite_input_is_named_not_blamed_on_u_nom():
+    ctrl = tc.Controller(_track, _filter())
+    x, p, k = _states(4)
+    bad = p.clone()
+    bad[2, 0] = float("inf")
+    for call in (ctrl, ctrl.eager_forward):
+        for _ in range(2):  # every call, not only the first
+            with pytest.raises(NonFiniteError, match=r"`inputs\[0\]`.*inf"):
+                call(x, bad, k)
+    lean = ExportedController(
+        ctrl, [x.shape, p.shape, k.shape], _FakeLibrary(ctrl), info=False
+    )
+    with pytest.raises(NonFiniteError, match=r"`inputs\[0\]`"):  # flagged, redone
+        lean(x, bad, k)
+
+
 class _GainNominal(torch.nn.Module):
     """``_track`` with a learnable gain."""
 
