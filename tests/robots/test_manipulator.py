@@ -463,6 +463,10 @@ BAD_MODELS = {
         _chain(motor_attrs=('ctrlrange="-1 1"', "")),
         r"no torque limit for joints \['j1'\].*torque_limits=",
     ),
+    "one-sided ctrlrange": (
+        _chain(motor_attrs=('ctrlrange="-1 1"', 'ctrlrange="0 5"')),
+        r"zero torque limit for joints \['j1'\].*torque_limits=",
+    ),
 }
 
 
@@ -471,6 +475,25 @@ def test_refused_models_name_the_problem(case):
     xml, match = BAD_MODELS[case]
     with pytest.raises(ModelError, match=match):
         Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
+
+
+def test_terms_under_inference_mode_equal_the_no_grad_ones():
+    # an inference tensor has no version counter, on which the pass's cache
+    # is keyed: the pass runs uncached, and the filter on top of it too
+    arm = Manipulator(
+        mujoco.MjModel.from_xml_string(_chain(motor_attrs=('ctrlrange="-1 1"',) * 2)),
+        ee_site="tip",
+    )
+    x = torch.tensor(
+        [[0.3, -0.2, 0.1, 0.4], [0.0, 0.5, -0.3, 0.0]], dtype=torch.float64
+    )
+    with torch.no_grad():
+        ref = arm.second_order_terms(x)
+    with torch.inference_mode():
+        xi = x.clone()
+        for _ in range(2):
+            out = arm.second_order_terms(xi)
+            assert torch.equal(out.B, ref.B) and torch.equal(out.ee.p, ref.ee.p)
 
 
 def test_a_model_without_actuators_takes_given_torque_limits(assert_close):

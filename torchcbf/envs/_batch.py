@@ -66,8 +66,8 @@ class SharedMean(nn.Module):
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         # the same memory, layout and version: the same states (a view of the
         # state tensor, as the filter's rows take, included)
-        if torch.compiler.is_compiling():  # a traced graph keeps no cache
-            return self.gp.mean(x)
+        if torch.compiler.is_compiling() or x.is_inference():
+            return self.gp.mean(x)  # a traced graph keeps no cache; no version
         key = (x.data_ptr(), tuple(x.shape), x.stride(), x.dtype, x._version)
         last = self._last
         if last is not None and last[0] == key:

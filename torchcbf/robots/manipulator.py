@@ -322,6 +322,14 @@ def _resolve_torque_limits(model: mujoco.MjModel, torque_limits) -> torch.Tensor
                 f"no torque limit for joints {missing}: their actuators set no "
                 "ctrlrange or forcerange; give `torque_limits=` ((nq,) positive)"
             )
+        zero = [model.joint(j).name or str(j) for j in np.flatnonzero(limits <= 0)]
+        if zero:
+            # the symmetric box |u_i| <= limit pins such a joint's torque at 0
+            raise ModelError(
+                f"a zero torque limit for joints {zero}: a range with 0 at one end "
+                '(e.g. ctrlrange="0 5") leaves no symmetric box around 0; give '
+                "`torque_limits=` ((nq,) positive)"
+            )
         return torch.as_tensor(limits, dtype=torch.float64)
     limits = torch.as_tensor(torque_limits, dtype=torch.float64).detach().clone()
     if tuple(limits.shape) != (nv,):
@@ -725,7 +733,9 @@ class Manipulator(ControlAffineSystem):
         else:
             out = self._second_order_pass(x, check)
         if not compiling:
-            self._terms_cache = None if x.requires_grad else (x, x._version, out)
+            # an inference tensor keeps no version counter: nothing to key on
+            keep = not (x.requires_grad or x.is_inference())
+            self._terms_cache = (x, x._version, out) if keep else None
         return out
 
     def compile(self, **options) -> Manipulator:
