@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -118,3 +119,15 @@ def test_check_finite_of_a_function_without_parameters():
     a = ClassK.from_functions(lambda s: s**3, _cbrt)
     a.check_finite()
     assert bool(a.all_finite())
+
+
+def test_tensor_and_numpy_gains():
+    # a 0-d tensor or a numpy scalar is a fixed gain; its sign is checked
+    # naming the argument; a tensor asking for grad is refused, not frozen
+    assert as_class_k(torch.tensor(2.0)).k.item() == pytest.approx(2.0)
+    assert as_class_k(np.float32(1.5)).k.item() == pytest.approx(1.5)
+    with pytest.raises(ConfigurationError, match="`alphas\\[0\\]` > 0"):
+        as_class_k(torch.tensor(-1.0), "alphas[0]")
+    k = torch.nn.Parameter(torch.tensor(2.0, dtype=torch.float64))
+    with pytest.raises(ConfigurationError, match="requires grad.*learnable=True"):
+        as_class_k(k, "alphas[1]")

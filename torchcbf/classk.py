@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -303,9 +304,22 @@ def as_class_k(alpha, name: str = "alpha") -> ClassK:
     if isinstance(alpha, ClassK):
         alpha.check(name)
         return alpha
+    if isinstance(alpha, torch.Tensor) and alpha.requires_grad:
+        # float(alpha) would freeze it silently; Linear keeps k > 0 by its own
+        # parameter (k = exp(log_k)), which an optimiser cannot drive to <= 0
+        raise ConfigurationError(
+            f"`{name}` is a tensor that requires grad, which torchcbf would "
+            f"freeze; for a learnable gain pass tc.Linear({float(alpha):g}, "
+            f"learnable=True) (it learns log k, so k stays > 0)"
+        )
+    if isinstance(alpha, (np.floating, np.integer)):
+        alpha = float(alpha)
     if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
         if isinstance(alpha, torch.Tensor) and alpha.numel() == 1:
-            return Linear(float(alpha), learnable=False)
+            alpha = float(alpha)
+            if not alpha > 0 or not math.isfinite(alpha):
+                raise ConfigurationError(f"expected `{name}` > 0, got {alpha}")
+            return Linear(alpha, learnable=False)
         raise TypeError(
             f"expected `{name}` to be a positive number or a torchcbf.ClassK, "
             f"got {type(alpha).__name__}"
