@@ -48,3 +48,21 @@ def test_double_integrator_robust_rows(di, assert_close, toys):
         ),
     }
     unshrunk_rows_case(cases, di, assert_close)
+
+
+def test_per_element_eta_bar_must_match_the_batch(toys):
+    # one η̄ per element broadcasts over the batch; a shape that would grow
+    # the batch (the filter's u would take it) or does not broadcast is refused
+    import torch
+
+    from torchcbf.errors import ShapeError
+
+    sys = toys.DoubleIntegrator2D()
+    x = torch.randn(4, 4, generator=torch.Generator().manual_seed(0), dtype=F64)
+    for eta in (torch.full((4,), 0.3, dtype=F64), torch.full((1,), 0.3, dtype=F64)):
+        rows = tm.GPRHOCBF(disc, sys, PlanarGP(F64), (1.0, 2.0), eta).constraints(x)
+        assert rows.A.shape[0] == 4 and rows.b.shape[0] == 4
+    for shape in ((7, 4), (5,)):
+        m = tm.GPRHOCBF(disc, sys, PlanarGP(F64), (1.0, 2.0), torch.full(shape, 0.3))
+        with pytest.raises(ShapeError, match=r"`eta_bar`.*\(4,\)"):
+            m.constraints(x)

@@ -55,6 +55,20 @@ def check_eta_bar(eta_bar) -> torch.Tensor:
     return t
 
 
+def _check_eta_bar_batch(eta_bar: torch.Tensor, batch: torch.Size) -> None:
+    """A per-element η̄ must broadcast to the states' batch without growing it
+    (the rows, and so ``u``, would take its shape instead)."""
+    try:
+        ok = torch.broadcast_shapes(eta_bar.shape, batch) == batch
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ShapeError(
+            f"expected `eta_bar` of one η̄ per batch element, broadcastable to the "
+            f"states' batch {tuple(batch)}, got shape {tuple(eta_bar.shape)}"
+        )
+
+
 def _checks_per_element(checks: RowChecks) -> RowChecks:
     """A vector barrier's per-row checks `(..., K)` reduced to `(...,)`."""
     repaired, bad, slope = checks
@@ -235,6 +249,9 @@ class ConstraintMethod(nn.Module):
             check_finite(p, f"{type(self).__name__}.{name}")
 
     def _chain(self, x, graph, check, shrink=None, terms=None):
+        eta_bar = getattr(self, "eta_bar", None)
+        if isinstance(eta_bar, torch.Tensor) and eta_bar.dim():
+            _check_eta_bar_batch(eta_bar, x.shape[:-1])
         return hocbf_chain(
             self.h,
             self.system,
