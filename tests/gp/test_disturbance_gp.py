@@ -346,3 +346,10 @@ def test_fit_hyperparameters(assert_close):
     assert_close(
         gp.mean(xq), torch.cat([torch.sin(4 * xq), torch.cos(4 * xq)], -1), 0.05
     )
+    # the fitted lengthscale travels with the state_dict: a GP built with
+    # another one and loaded from it answers as the fitted GP does
+    fresh = DisturbanceGP(x, y, lengthscale=1.0, noise_bound=2 * SIGMA)
+    fresh.load_state_dict(gp.state_dict())
+    assert fresh.lengthscale == ls and fresh.noise_bound == gp.noise_bound
+    assert torch.equal(fresh.mean(xq), gp.mean(xq))
+    assert torch.equal(fresh.variance(xq), gp.variance(xq))

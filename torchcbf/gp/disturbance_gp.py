@@ -719,6 +719,21 @@ class DisturbanceGP(nn.Module):
         self._refresh()
         return self._lengthscale
 
+    def get_extra_state(self) -> dict:
+        """The hyperparameters held as Python floats (the mean and the bound
+        divide by them), so that ``state_dict`` / ``load_state_dict`` carry
+        them with the buffers computed from them."""
+        return {
+            "lengthscale": self._lengthscale,
+            "noise_bound": self._noise_bound,
+            "jitter": self._jitter,
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        self._lengthscale = float(state["lengthscale"])
+        self._noise_bound = float(state["noise_bound"])
+        self._jitter = float(state["jitter"])
+
     def extra_repr(self) -> str:
         return (
             f"M={self.M}, d={self.input_dim}, p={self.output_dim}, "
