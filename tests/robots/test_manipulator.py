@@ -532,6 +532,22 @@ PASSIVE_MODELS = {  # (joint j0's attributes, an edit of the XML, the warning)
         ),
         "tendon stiffness",
     ),
+    **{
+        name: (
+            "",
+            (
+                "</worldbody>",
+                f"</worldbody><tendon><fixed {attr}><joint "
+                'joint="j0" coef="1"/><joint joint="j1" coef="-1"/></fixed></tendon>',
+            ),
+            match,
+        )
+        for name, attr, match in (
+            ("tendon friction", 'frictionloss="2"', "tendon friction loss"),
+            ("tendon armature", 'armature="0.3"', "tendon armature"),
+            ("tendon limits", 'limited="true" range="-1 1"', "tendon limits"),
+        )
+    },
     "fluid": ("", (_TOP, '<mujoco><option density="1.2"/><worldbody>'), "fluid"),
     "equality": (
         "",

@@ -195,8 +195,9 @@ def _actuator_name(model: mujoco.MjModel, a: int) -> str:
 
 def _warn_passive_forces(model: mujoco.MjModel) -> None:
     """Warn, naming the joints, when MuJoCo would apply passive joint forces
-    (damping, stiffness, friction loss, gravity compensation, tendon springs
-    and dampers, fluid drag) or equality constraints that ``f`` leaves out:
+    (damping, stiffness, friction loss, gravity compensation, tendon springs,
+    dampers, friction and armature, fluid drag) or constraints (equality,
+    tendon limits) that ``f`` leaves out:
     the filter's model then differs from the simulated arm by them, and only
     a disturbance model (the GP) can account for them."""
     terms = {
@@ -211,9 +212,19 @@ def _warn_passive_forces(model: mujoco.MjModel) -> None:
             found.append(f"{what} on {joints}")
     if np.any(np.asarray(model.body_gravcomp) != 0):
         found.append("gravity compensation (body gravcomp)")
-    tendon_terms = (model.tendon_stiffness, model.tendon_damping)
-    if model.ntendon and any(np.any(np.asarray(t) != 0) for t in tendon_terms):
-        found.append("tendon stiffness or damping")
+    tendon_terms = {
+        "tendon stiffness": model.tendon_stiffness,
+        "tendon damping": model.tendon_damping,
+        "tendon friction loss": model.tendon_frictionloss,
+        # tendon armature adds to MuJoCo's mass matrix, which M leaves out
+        "tendon armature (in MuJoCo's mass matrix)": getattr(
+            model, "tendon_armature", np.zeros(model.ntendon)
+        ),
+        "tendon limits": model.tendon_limited,
+    }
+    for what, values in tendon_terms.items():
+        if model.ntendon and np.any(np.asarray(values) != 0):
+            found.append(what)
     if model.opt.density > 0 or model.opt.viscosity > 0:
         found.append("fluid forces (option density or viscosity)")
     if model.neq:
