@@ -360,10 +360,17 @@ def test_link_points_lie_between_joint_origins(assert_close):
       <actuator><motor joint="j0" ctrlrange="-1 1"/><motor joint="j1" ctrlrange="-1 1"/>
       <motor joint="j2" ctrlrange="-1 1"/></actuator></mujoco>"""
     arm = Manipulator(mujoco.MjModel.from_xml_string(xml), ee_site="tip")
-    with pytest.warns(ModelWarning, match=r"links \['a', 'c'\] have no capsule"):
-        pts = arm.collision_points(per_link=2)  # no geoms: the link points
-    same = arm.link_points(per_link=2)
-    assert pts.names == same.names and pts.points == same.points
+    match = r"links \['a', 'b', 'c'\] have no capsule"
+    with pytest.warns(ModelWarning, match=match):
+        collision = arm.collision_points(per_link=2)  # no geoms: the link points
+    pts = arm.link_points(per_link=2)
+    # the zero-length link is named too, and collision_points gives it its
+    # joint's anchor (link_points gives it none)
+    assert collision.names == (*pts.names, "link1/0")
+    assert collision.points[:-1] == pts.points and collision.points[-1] == (
+        "b",
+        (0.0, 0.0, 0.0),
+    )
     # link 0: world origin -> joint 1 at z = 0.4; link 1: zero length; link 2: -> tip
     assert pts.names == ("link0/0", "link0/1", "link2/0", "link2/1")
     arm.set_points(pts)

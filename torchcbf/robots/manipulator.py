@@ -533,8 +533,8 @@ class Manipulator(ControlAffineSystem):
         geom ``group`` only, if given), with each geom's radius: ``per_link``
         points evenly along a capsule's or cylinder's segment, ends included
         (1: its centre), a sphere's centre. A link with none of these geoms
-        gets :meth:`link_points` (radius 0), with a ``ModelWarning`` naming
-        it. Geoms welded to the world are skipped. Spheres of the geom radius
+        gets :meth:`link_points` (radius 0; a zero-length link, its joint's
+        anchor), with a ``ModelWarning`` naming it. Geoms welded to the world are skipped. Spheres of the geom radius
         at the points lie inside the capsule; between two points ``s`` apart
         they miss at most ``r − sqrt(r² − s²/4)`` of its surface.
 
@@ -556,13 +556,18 @@ class Manipulator(ControlAffineSystem):
                 names.append(f"{label}/{i}")
                 specs.append((self._body_label(body), offset))
                 radii.append(r)
-        bare = set()
+        bare = set(range(self.nq)) - covered
         for k, name, spec in self._segment_points(per_link):
-            if k not in covered:  # no geometry: points between the joints
+            if k in bare:  # no geometry: points between the joints
                 names.append(name)
                 specs.append(spec)
                 radii.append(0.0)
-                bare.add(k)
+        for k in sorted(bare - {k for k, _, _ in self._segment_points(1)}):
+            # the next joint sits at this one's anchor: the link is that point
+            names.append(f"link{k}/0")
+            anchor = tuple(float(v) for v in data["anchor"][k])
+            specs.append((self._body_label(int(data["joint_body"][k])), anchor))
+            radii.append(0.0)
         if bare:
             links = [self._body_label(int(data["joint_body"][k])) for k in sorted(bare)]
             warn_caller(
