@@ -95,6 +95,10 @@ def test_bad_arguments():
         loop.run(lambda x: [0.0, 0.0], 2)
     with pytest.raises(ConfigurationError, match="n_steps"):
         loop.run(_pd, 0)
+    with pytest.raises(ShapeError, match=r"`q0` of shape \(2,\) or \(2, 2\)"):
+        loop.run(_pd, 2, q0=np.zeros(3))
+    with pytest.raises(NonFiniteError, match="`qd0`"):
+        loop.run(_pd, 2, qd0=[0.0, float("nan")])
     with pytest.raises(ConfigurationError, match="n_envs"):
         RealTimeLoop(model, 0)
     with pytest.raises(ConfigurationError, match="disturbance_scale"):

@@ -474,6 +474,30 @@ def _ctrl_range(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def initial_state(value, name: str, n_envs: int, nq: int, default) -> np.ndarray:
+    """``value`` (``q0`` or ``qd0``: `(nq,)` or `(N, nq)`, a tensor or array;
+    ``None``: ``default``) as a fresh `(N, nq)` float64 array, checked.
+
+    Raises:
+        ShapeError: another shape. NonFiniteError: NaN/inf entries.
+    """
+    if value is None:
+        return np.broadcast_to(default, (n_envs, nq)).copy()
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().to(torch.float64).numpy()
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape == (nq,):
+        arr = np.broadcast_to(arr, (n_envs, nq))
+    if arr.shape != (n_envs, nq):
+        raise ShapeError(
+            f"expected `{name}` of shape ({nq},) or ({n_envs}, {nq}), got "
+            f"{tuple(arr.shape)}"
+        )
+    if not np.isfinite(arr).all():
+        raise NonFiniteError(f"`{name}` holds NaN/inf entries")
+    return arr.copy()
+
+
 def check_command(u, n_envs: int, nu: int) -> None:
     """Refuse a controller's command ``u`` unless a tensor `(n_envs, nu)`
     (the loops' one check of what a controller returned)."""
@@ -651,21 +675,7 @@ class MujocoLoop:
 
     # ------------------------------------------------------------------ helpers
     def _initial(self, value, name: str, default: np.ndarray) -> np.ndarray:
-        if value is None:
-            return np.broadcast_to(default, (self.n_envs, self.nq)).copy()
-        if isinstance(value, torch.Tensor):
-            value = value.detach().cpu().to(torch.float64).numpy()
-        arr = np.asarray(value, dtype=np.float64)
-        if arr.shape == (self.nq,):
-            arr = np.broadcast_to(arr, (self.n_envs, self.nq))
-        if arr.shape != (self.n_envs, self.nq):
-            raise ShapeError(
-                f"expected `{name}` of shape ({self.nq},) or ({self.n_envs}, "
-                f"{self.nq}), got {tuple(arr.shape)}"
-            )
-        if not np.isfinite(arr).all():
-            raise NonFiniteError(f"`{name}` holds NaN/inf entries")
-        return arr.copy()
+        return initial_state(value, name, self.n_envs, self.nq, default)
 
     def _default_q0(self) -> np.ndarray:
         """A keyframe named "home", else keyframe 0, else the model's ``qpos0``."""

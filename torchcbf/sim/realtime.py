@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from torchcbf.errors import ConfigurationError, ModelError, NonFiniteError, ShapeError
-from torchcbf.sim.mujoco_loop import check_command
+from torchcbf.sim.mujoco_loop import check_command, initial_state
 
 __all__ = ["RealTimeLog", "RealTimeLoop"]
 
@@ -204,10 +204,8 @@ class RealTimeLoop:
         if q0 is None:  # as MujocoLoop: keyframe "home", else keyframe 0, else qpos0
             key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "home")
             q0 = m.key_qpos[max(key, 0)] if m.nkey > 0 else m.qpos0
-        q0 = np.broadcast_to(np.asarray(q0, dtype=np.float64), (N, nq))
-        qd0 = np.broadcast_to(np.asarray(0.0 if qd0 is None else qd0), (N, nq))
-        if not (np.isfinite(q0).all() and np.isfinite(qd0).all()):
-            raise NonFiniteError("`q0` or `qd0` holds NaN/inf entries")
+        q0 = initial_state(q0, "q0", N, nq, None)
+        qd0 = initial_state(qd0, "qd0", N, nq, np.zeros(nq))
         for i, d in enumerate(self.data):
             mujoco.mj_resetData(m, d)
             d.qpos[:] = q0[i]
