@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
@@ -56,6 +57,22 @@ def check_positive(value: float, name: str) -> float:
     v = float(value)
     if not (v > 0.0 and v < float("inf")):
         raise ConfigurationError(f"expected `{name}` > 0 and finite, got {value}")
+    return v
+
+
+def check_positive_int(value, name: str) -> int:
+    """Raise :class:`ConfigurationError` unless ``value`` is an int >= 1 (not a
+    bool, not a float that would be truncated)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ConfigurationError(f"expected `{name}` a positive int, got {value!r}")
+    return int(value)
+
+
+def check_non_negative(value: float, name: str) -> float:
+    """Raise :class:`ConfigurationError` unless ``value`` is a finite number >= 0."""
+    v = float(value)
+    if not (v >= 0.0 and v < float("inf")):
+        raise ConfigurationError(f"expected `{name}` >= 0 and finite, got {value}")
     return v
 
 

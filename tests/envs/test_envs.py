@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 from torchcbf.envs import PandaObstacleEnv, PandaObstacleVectorEnv, SafetyFilterWrapper
-from torchcbf.errors import NonFiniteError
+from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
 from torchcbf.experiments.config import FrankaScenario
 from torchcbf.robots import Panda
 
@@ -85,6 +85,39 @@ def test_nan_action_is_an_error_and_mujoco_is_not_stepped(gp):
     with pytest.raises(NonFiniteError, match="not passed to MuJoCo"):
         env.step(bad)
     assert np.array_equal(env.unwrapped.batch.S, state)
+
+
+BAD_OPTIONS = {
+    "reward_sigma": 0.0,
+    "residual_scale": float("nan"),
+    "collision_penalty": float("nan"),
+    "horizon": -1.0,
+    "frame_skip": 2.7,
+}
+
+
+@pytest.mark.parametrize("option", list(BAD_OPTIONS))
+def test_bad_options_are_refused_naming_them(gp, option):
+    with pytest.raises(ConfigurationError, match=f"`{option}`"):
+        PandaObstacleEnv(gp=gp, **{option: BAD_OPTIONS[option]})
+
+
+def test_actions_of_another_shape_are_refused(gp):
+    env = PandaObstacleEnv(gp=gp, frame_skip=1)
+    env.reset(seed=0)
+    assert env.unwrapped.last_command is None  # no step yet
+    for bad in (np.zeros(3), np.zeros((7, 1)), np.zeros(14)):
+        with pytest.raises(ShapeError, match=r"action of shape \(7,\)"):
+            env.step(bad)
+    env.step(np.zeros(7))
+    assert env.unwrapped.last_command.shape == (1, 7)
+    vec = PandaObstacleVectorEnv(3, gp=gp, frame_skip=1)
+    vec.reset(seed=0)
+    for bad in (np.zeros(21), np.zeros((2, 7))):
+        with pytest.raises(ShapeError, match=r"action of shape \(3, 7\)"):
+            vec.step(bad)
+    with pytest.raises(ConfigurationError, match="`num_envs`"):
+        PandaObstacleVectorEnv(2.5, gp=gp)
 
 
 def test_vector_reset_step_and_seeding(gp):

@@ -21,8 +21,9 @@ import torch
 from mujoco import rollout as mj_rollout
 from torch import nn
 
+from torchcbf._validation import check_non_negative, check_positive, check_positive_int
 from torchcbf.controller import Controller
-from torchcbf.errors import ConfigurationError, NonFiniteError
+from torchcbf.errors import ConfigurationError, NonFiniteError, ShapeError
 from torchcbf.experiments.config import FrankaScenario
 from torchcbf.experiments.franka import reference
 from torchcbf.experiments.randomisation import GPModel, Randomisation
@@ -81,6 +82,21 @@ class SharedMean(nn.Module):
         return self.mean(x)
 
 
+def action_array(action, n: int) -> np.ndarray:
+    """``action`` as a fresh `(n, 7)` float64 array; `(7,)` is taken for one
+    environment. Raises :class:`ShapeError` for any other shape."""
+    try:
+        a = np.array(action, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as e:
+        raise TypeError(
+            f"expected the action an array of numbers, got {action!r}"
+        ) from e
+    shapes = ((n, 7), (7,)) if n == 1 else ((n, 7),)
+    if a.shape not in shapes:
+        raise ShapeError(f"expected the action of shape {shapes[-1]}, got {a.shape}")
+    return a.reshape(n, 7)
+
+
 @dataclass
 class StepRecord:
     """What one control period of the batch produced (`(N,)` arrays)."""
@@ -118,18 +134,20 @@ class PandaBatch:
             raise ConfigurationError(
                 f"expected `action_mode` one of {ACTION_MODES}, got {action_mode!r}"
             )
-        if int(frame_skip) < 1 or int(n_envs) < 1:
-            raise ConfigurationError("expected `frame_skip` >= 1 and `n_envs` >= 1")
         self.config = FrankaScenario() if config is None else config
         self.randomisation = Randomisation() if randomisation is None else randomisation
-        self.n = int(n_envs)
+        self.n = check_positive_int(n_envs, "n_envs")
         self.gp_model = gp
         self.action_mode = action_mode
-        self.residual_scale = float(residual_scale)
-        self.frame_skip = int(frame_skip)
+        self.residual_scale = check_non_negative(residual_scale, "residual_scale")
+        self.frame_skip = check_positive_int(frame_skip, "frame_skip")
         self.randomise = bool(randomise)
-        self.reward_sigma = float(reward_sigma)
-        self.collision_penalty = float(collision_penalty)
+        self.reward_sigma = check_positive(reward_sigma, "reward_sigma")
+        self.collision_penalty = check_non_negative(
+            collision_penalty, "collision_penalty"
+        )
+        if horizon is not None:
+            check_positive(horizon, "horizon")
         self.panda = Panda(validate_inputs=False)
         self.model = self.panda.model
         self.dt = float(self.model.opt.timestep)
@@ -154,6 +172,7 @@ class PandaBatch:
         self._end: tuple | None = None  # (x, q_d, q'_d, TCP) after a step
         self._end_terms_fn = self._end_terms  # compiled with the substep
         self._last_reference: tuple | None = None  # (t, (q_d, q'_d, q''_d))
+        self.last_command: torch.Tensor | None = None  # None before the first step
         self._init_mujoco(threads)
 
     def _init_mujoco(self, threads: int | None) -> None:
@@ -226,7 +245,7 @@ class PandaBatch:
 
     def check_action(self, action) -> torch.Tensor:
         """`(N, 7)` float64 action clipped to ``[−1, 1]``; NaN/inf raises."""
-        a = np.asarray(action, dtype=np.float64).reshape(self.n, 7)
+        a = action_array(action, self.n)
         if not np.isfinite(a).all():
             bad = np.flatnonzero(~np.isfinite(a).all(axis=1)).tolist()
             raise NonFiniteError(

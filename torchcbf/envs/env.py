@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from torchcbf._validation import check_positive_int
 from torchcbf.envs._batch import OBS_SIZE, PandaBatch, StepRecord
 from torchcbf.envs.gp import scenario_gp
 
@@ -113,7 +114,8 @@ class PandaObstacleEnv(gym.Env):
 
     @property
     def last_command(self):
-        """`(1, 7)` float64 torque of the last MuJoCo step."""
+        """`(1, 7)` float64 torque of the last MuJoCo step (``None`` before
+        the first step)."""
         return self.batch.last_command
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -197,8 +199,8 @@ class PandaObstacleVectorEnv(gym.vector.VectorEnv):
             collision_penalty=collision_penalty,
             threads=threads,
         )
+        self.num_envs = check_positive_int(num_envs, "num_envs")
         self.batch = _make_batch(num_envs, config, randomisation, gp, options)
-        self.num_envs = int(num_envs)
         self.single_observation_space, self.single_action_space = _spaces()
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)

@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from torchcbf.envs._batch import action_array
 from torchcbf.errors import ConfigurationError
 from torchcbf.experiments.evaluation_methods import EVALUATION_METHODS
 from torchcbf.experiments.franka import build_filter
@@ -87,7 +88,7 @@ class _CommandFilter:
     def sanitise(self, action) -> np.ndarray:
         """``action`` with each NaN/inf row replaced by 0 (the nominal in the
         residual mode), flagged for this step's info."""
-        a = np.array(action, dtype=np.float64, copy=True).reshape(self.batch.n, 7)
+        a = action_array(action, self.batch.n)
         bad = ~np.isfinite(a).all(axis=1)
         a[bad] = 0.0
         self.nonfinite = bad
