@@ -147,3 +147,19 @@ def test_evaluate_method_needs_a_good_params_file(tmp_path):
     good = save_parameters(tmp_path / "tuned.pt", TunedParameters(), fingerprint=None)
     (spec,) = _method_specs("gp-p-hocbf-tuned", good)
     assert isinstance(spec, TunedMethodSpec) and spec.params == str(good)
+
+
+def test_a_malformed_configuration_or_state_is_refused(tmp_path):
+    path = save_parameters(
+        tmp_path / "t.pt", TunedParameters("sigmoid"), fingerprint=None
+    )
+    blob = torch.load(path, weights_only=True)
+    bad = {**blob, "config": {**blob["config"], "foo": 1}}
+    torch.save(bad, path)
+    with pytest.raises(ConfigurationError, match="does not fit TunedParameters"):
+        load_parameters(path)
+    key = next(iter(blob["state_dict"]))
+    bad = {**blob, "state_dict": {**blob["state_dict"], key: [1.0, 2.0]}}
+    torch.save(bad, path)
+    with pytest.raises(ConfigurationError, match="not a dict of tensors"):
+        load_parameters(path)

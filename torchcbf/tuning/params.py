@@ -278,8 +278,20 @@ def load_parameters(
             f"`params` file {str(path)!r}: epsilon kind {kind!r}; expected one of "
             f"{EPSILON_KINDS}"
         )
-    params = TunedParameters(kind, **cfg)
+    try:
+        params = TunedParameters(kind, **cfg)
+    except TypeError as e:  # a configuration key TunedParameters does not take
+        raise ConfigurationError(
+            f"`params` file {str(path)!r}: its configuration {sorted(cfg)} does not "
+            f"fit TunedParameters ({e})"
+        ) from e
     state = blob.get("state_dict") or {}
+    if not isinstance(state, dict) or not all(
+        isinstance(v, torch.Tensor) for v in state.values()
+    ):
+        raise ConfigurationError(
+            f"`params` file {str(path)!r}: its state_dict is not a dict of tensors"
+        )
     own = params.state_dict()
     missing = sorted(set(own) - set(state))
     extra = sorted(set(state) - set(own))
