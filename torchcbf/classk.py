@@ -309,7 +309,7 @@ def as_class_k(alpha, name: str = "alpha") -> ClassK:
         # parameter (k = exp(log_k)), which an optimiser cannot drive to <= 0
         raise ConfigurationError(
             f"`{name}` is a tensor that requires grad, which torchcbf would "
-            f"freeze; for a learnable gain pass tc.Linear({float(alpha):g}, "
+            f"freeze; for a learnable gain pass tc.Linear({float(alpha.detach()):g}, "
             f"learnable=True) (it learns log k, so k stays > 0)"
         )
     if isinstance(alpha, (np.floating, np.integer)):
