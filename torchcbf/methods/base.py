@@ -391,7 +391,8 @@ class ConstraintMethod(nn.Module):
         Raises:
             ShapeError: ``x`` is not `(..., n)`.
             NonFiniteError: NaN or inf in ``x`` or a parameter the rows use.
-            RelativeDegreeError: control or disturbance enters below order ``m``.
+            RelativeDegreeError: control or disturbance enters below order ``m``,
+                or the control enters at no checked state's order ``m``.
             ConfigurationError: (GP-P-HOCBF) ``∂γ/∂ψ ≥ 1`` at some state.
         """
         check_tensor(x, "x")
