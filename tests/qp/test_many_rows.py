@@ -683,3 +683,31 @@ def test_qpth_returning_no_iterate_is_polished_not_a_crash(monkeypatch):
     res = qb.solve_qpth(u_nom, A, b, -U * torch.ones(3, 6, dtype=f64),
                         U * torch.ones(3, 6, dtype=f64), rho=RHO)  # fmt: skip
     assert bool(torch.isfinite(res.u).all()) and not bool(res.reliable.any())
+
+
+@pytest.mark.slow
+def test_compiled_step_with_the_box_in_the_graph_equals_eager():
+    # the rows of a 3-joint arm's whole-arm cell (2 spheres, a floor, joint
+    # limits: 24 rows) at 8 states, element 3 infeasible. With the box
+    # expanded inside the graph (as the filter's compiled and exported steps
+    # do), torch 2.13 compiled the closed form's torch.cond wrong: element 3
+    # came back 37 N·m off, certified
+    from pathlib import Path
+
+    from torchcbf.fastpath.compiled import compile_fn
+    from torchcbf.qp.solve import make_box, solve_step
+
+    data = torch.load(Path(__file__).with_name("data") / "cell_rows_infeasible.pt")
+    A, b, u_nom = data["A"], data["b"], data["u"]
+    box = make_box(data["u_min"], data["u_max"], u_nom.shape[-1], A.device)
+
+    def step(u_nom, A, b):
+        sol = solve_step(u_nom, A, b, box, RHO)
+        return sol.u, sol.feasible, sol.certified
+
+    with torch.no_grad():
+        ref = step(u_nom, A, b)
+        out = compile_fn(step, {})(u_nom, A, b)
+    assert not bool(ref[1].all())  # an infeasible element among them
+    assert float((out[0] - ref[0]).abs().max()) <= 1e-10
+    assert torch.equal(out[1], ref[1]) and torch.equal(out[2], ref[2])

@@ -730,9 +730,9 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
     ``u_nom``, ``lb``, ``ub`` `N x s`, ``A`` `N x r x s`, ``b`` `N x r`, float64.
     Differentiable through the closed form on the active set. Under
     ``torch.compile`` / ``torch.export`` the shapes are fixed: the relaxed
-    problem's loop runs on the whole batch (certified elements skip it), its
-    closed form only when some element needs it (a ``torch.cond``); eagerly
-    it runs only where the hard one is not certified.
+    problem's loop and closed form run on the whole batch (certified elements
+    skip the loop); eagerly they run only where the hard one is not
+    certified.
     Feasibility: a certified hard solution proves it; a Farkas
     certificate (the active-set loop's dual ray, or the relaxed slacks ``σ``),
     or a row the box cannot meet, proves infeasibility. Elements with neither,
@@ -761,31 +761,16 @@ def solve_many_rows(u_nom, A, b, lb, ub, *, rho: float, iters=None):
             torch.zeros_like(good).index_put(i, sub[3]),
         )
         return ManyRowSolution(*_verdicts(A, b, lb, ub, *hard, *relaxed))
-    # fixed shapes: the loop on every element (the certified ones skip it),
-    # before the torch.cond; its answer and the verdicts only when some
-    # element needs them
+    # fixed shapes: the loop and the closed form on every element (the
+    # certified ones skip the loop). Not behind a torch.cond skipping the
+    # closed form when every element is certified: torch 2.13's inductor
+    # compiled that cond wrong when the bounds were computed in the graph
+    # (the filter's box expanded to the batch), returning a wrong relaxed
+    # answer, certified, for an infeasible element after the first two
+    # (tests/qp/test_many_rows.py); the closed form costs ~20 % of the solve
     st = relaxed_working_set(u_nom, A, b, lb, ub, rho, scale, iters, skip=good)
-
-    def needed(u_nom, A, b, lb, ub, scale, z, nu, good, ray, row_bad, feas_tol, *ws):
-        relaxed = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, st=WorkingSet(*ws))
-        hard = (z, nu, good, ray, row_bad, feas_tol)
-        out = _verdicts(A, b, lb, ub, *hard, *relaxed)
-        return tuple(t.contiguous() for t in out)  # cond: equal strides
-
-    def not_needed(
-        u_nom, A, b, lb, ub, scale, z, nu, good, ray, row_bad, feas_tol, *ws
-    ):
-        slack = torch.zeros_like(scale)
-        return z.clone(), torch.ones_like(good), slack, good.clone(), nu.clone()
-
-    operands = (u_nom, A, b, lb, ub, scale, *hard, *st)
-    # torch 2.13 fails to trace this cond (KeyError while faking it) for a
-    # batch of one: it then runs on two copies of the element
-    one = u_nom.shape[0] == 1
-    if one:
-        operands = tuple(torch.cat([t, t]) for t in operands)
-    out = torch.cond((~good).any(), needed, not_needed, operands)
-    return ManyRowSolution(*((t[:1] for t in out) if one else out))
+    relaxed = solve_relaxed(u_nom, A, b, lb, ub, rho, scale, st=st)
+    return ManyRowSolution(*_verdicts(A, b, lb, ub, *hard, *relaxed))
 
 
 def _verdicts(
