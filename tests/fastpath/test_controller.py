@@ -176,11 +176,15 @@ class _FakeLibrary:
         self.ctrl = ctrl
         self.calls = 0
 
-    def run(self, args):
+    def run(self, args, n_live=0):
         self.calls += 1
-        with torch.no_grad():
-            u, _ = self.ctrl.eager_forward(*args)
+        given = args[: len(args) - n_live]  # the live tensors are read in place
         finite = all(bool(torch.isfinite(a).all()) for a in args)
+        with torch.no_grad():
+            try:
+                u, _ = self.ctrl.eager_forward(*given)
+            except NonFiniteError:  # a library flags what the eager step raises
+                u = torch.full((given[0].shape[0], 1), float("nan"), dtype=F64)
         stats = torch.tensor([0.0 if finite else 1.0, 0.0, 0.0, 0.0, 0.0], dtype=F64)
         return [u, stats]
 
@@ -251,6 +255,35 @@ def test_a_non_finite_input_is_named_not_blamed_on_u_nom():
     )
     with pytest.raises(NonFiniteError, match=r"`inputs\[0\]`"):  # flagged, redone
         lean(x, bad, k)
+
+
+def test_lean_call_refuses_a_replaced_submodule_or_setting():
+    lean, _, ctrl, (x, p, k) = _lean()
+    lean(x, p, k)
+    ctrl.filter.slack_penalty = 1.0  # the library solved with the old ρ
+    with pytest.raises(ConfigurationError, match="slack_penalty"):
+        lean(x, p, k)
+    lean, _, ctrl, (x, p, k) = _lean()
+    lean(x, p, k)
+    ctrl.filter.constraint_modules[0] = _filter().constraint_modules[0]  # new tensors
+    with pytest.raises(ConfigurationError, match="constraint_modules.0"):
+        lean(x, p, k)
+
+
+def test_lean_call_names_a_non_finite_live_tensor():
+    import functools
+
+    ctrl = tc.Controller(_track, _filter())
+    x, p, k = _states(4)
+    library = _FakeLibrary(ctrl)
+    library.run = functools.partial(library.run, n_live=1)
+    shapes = [x.shape, p.shape, k.shape]
+    lean = ExportedController(ctrl, shapes, library, info=False, live=("filter.u_max",))
+    lean(x, p, k)
+    with torch.no_grad():
+        ctrl.filter.u_max.fill_(float("nan"))  # live: read at the call, not refused
+    with pytest.raises(NonFiniteError, match="live `filter.u_max`"):
+        lean(x, p, k)
 
 
 class _GainNominal(torch.nn.Module):

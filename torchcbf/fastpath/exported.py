@@ -28,7 +28,7 @@ from torch import nn
 
 from torchcbf import __version__ as torchcbf_version
 from torchcbf._captured import is_library_tensor
-from torchcbf._validation import check_tensor
+from torchcbf._validation import check_finite, check_tensor
 from torchcbf.errors import (
     ConfigurationError,
     FallbackWarning,
@@ -181,7 +181,7 @@ def _trailing_signature(a: torch.Tensor) -> tuple:
 def _signature(shapes) -> list:
     """What :data:`_SIGNATURE` (or, for shapes with a dynamic batch ``None``,
     :func:`_trailing_signature`) reads from inputs that need no checking."""
-    dims = [s if s[0] is not None else s[1:] for s in shapes]
+    dims = [s if not s or s[0] is not None else s[1:] for s in shapes]
     return [(torch.Tensor, torch.Size(d), torch.float64, True, False) for d in dims]
 
 
@@ -252,6 +252,21 @@ class _Snapshot:
             self.tensors.append(t)
             self.labels.append(f"`{name}`{CAPTURED_NOTE}")
         self.versions = list(map(_VERSION, self.tensors))
+        # the module tree: a submodule replaced (a new barrier, a new
+        # constraint method) brings tensors the library never saw
+        self.module_stores, self.module_names, self.children = [], [], []
+        self.module_labels = []
+        for prefix, mod in module.named_modules():
+            for name, child in mod._modules.items():
+                self.module_stores.append(mod._modules)
+                self.module_names.append(name)
+                self.children.append(child)
+                self.module_labels.append(
+                    f"`{prefix}.{name}`" if prefix else f"`{name}`"
+                )
+        # the settings the library bakes in besides tensors
+        self.filters = [m for m in module.modules() if hasattr(m, "slack_penalty")]
+        self.settings = [_settings(m) for m in self.filters]
         at = [i for i, t in enumerate(self.tensors) if isinstance(t, nn.Parameter)]
         self.parameters = [self.tensors[i] for i in at]
         self.parameter_labels = [self.labels[i] for i in at]
@@ -266,8 +281,29 @@ class _Snapshot:
                 map(operator.is_, map(dict.get, self.stores, self.names), self.tensors)
             )
             and all(map(torch.equal, self.parameters, self.values))
+            and all(
+                map(
+                    operator.is_,
+                    map(dict.get, self.module_stores, self.module_names),
+                    self.children,
+                )
+            )
+            and list(map(_settings, self.filters)) == self.settings
         ):
             return None
+        for store, name, child, label in zip(
+            self.module_stores,
+            self.module_names,
+            self.children,
+            self.module_labels,
+            strict=True,
+        ):
+            if store.get(name) is not child:
+                return f"{label} (a submodule)"
+        for filt, before in zip(self.filters, self.settings, strict=True):
+            if _settings(filt) != before:
+                return "`slack_penalty` or `backend` (a setting of the filter)"
+
         for store, name, t, version, label in zip(
             self.stores,
             self.names,
@@ -284,6 +320,11 @@ class _Snapshot:
             if not torch.equal(t, value):
                 return label
         return None  # changed back between the two reads: nothing to refuse
+
+
+def _settings(filt) -> tuple:
+    """The filter's settings an exported library bakes in (not tensors)."""
+    return (getattr(filt, "backend", None), float(filt.slack_penalty))
 
 
 def _answer(out, stats, filt, info: bool, rerun):
@@ -1212,6 +1253,10 @@ class ExportedController:
         extras = list(out[k:])
 
         def rerun():
+            # a live tensor (e.g. an obstacle moved at reset) is the library's
+            # input: NaN/inf there is named, as NaN in x is
+            for (store, key), name in zip(self._live, self.live, strict=True):
+                check_finite(store[key], f"live `{name}`")
             u, info, *rest = ctrl.eager_forward(*given)
             extras[:] = _as_tuple(rest[0]) if rest else []
             return u, info
