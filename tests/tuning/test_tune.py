@@ -53,6 +53,12 @@ def test_quick_tune_interrupt_resume_and_outputs(tmp_path):
     # wall time is recorded, not asserted (a shared machine makes it noisy)
     assert first > 0
 
+    # resuming the finished run is refused, its files kept as they are
+    before = {n: (tmp_path / n).read_bytes() for n in ("tuned.pt", "tune.json")}
+    with pytest.raises(ConfigurationError, match="nothing to resume"):
+        run_tuning(tmp_path, QUICK, progress=False, resume=True)
+    assert {n: (tmp_path / n).read_bytes() for n in before} == before
+
     # a checkpoint made on other GP data is refused on resume
     save_parameters(tmp_path / "checkpoint.pt", params, fingerprint="0123456789abcdef")
     with pytest.raises(ConfigurationError, match="fingerprint '0123456789abcdef'"):

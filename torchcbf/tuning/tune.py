@@ -372,6 +372,8 @@ def run_tuning(
         "timings": {},
         "versions_and_machine": machine_info(),
     }
+    if resume:
+        _check_something_to_resume(out, settings)
     torch.manual_seed(seed)
     with recorded_run(out / "tune.json", result, start):
         panda = Panda(validate_inputs=False)
@@ -398,6 +400,26 @@ def run_tuning(
         _finish(params, template, best, problem.fingerprint, seed, log, out, result)
         result["start"] = start_summary
     return result
+
+
+def _check_something_to_resume(out: Path, settings: TuneSettings) -> None:
+    """Refuse to resume a run that has done all its iterations: this session
+    would have no best iteration of its own and replace the finished run's
+    ``tuned.pt`` and ``tune.json`` with the last step's parameters."""
+    ckpt = out / "checkpoint.pt"
+    if not ckpt.exists():
+        return
+    try:
+        blob = torch.load(ckpt, weights_only=True)
+        done = len((blob.get("meta") or {}).get("log", []))
+    except Exception:  # an unreadable checkpoint: _start says why
+        return
+    if done >= settings.iterations:
+        raise ConfigurationError(
+            f"the run in {str(out)!r} has done all {settings.iterations} "
+            f"iterations; nothing to resume (its tuned.pt and tune.json stand; "
+            f"tune again without --resume, or with more iterations)"
+        )
 
 
 def _finish(params, template, best, fingerprint, seed, log, out, result) -> None:
