@@ -24,11 +24,20 @@ def test_unwritable_output_directory(tmp_path, capsys):
     assert "Traceback" not in "\n".join(err)
 
 
-def test_bad_torque_scale(tmp_path, capsys):
+@pytest.mark.parametrize("value", ["-1", "inf", "nan"])
+def test_bad_torque_scale(tmp_path, capsys, value):
     with pytest.raises(SystemExit) as exc:
-        main(["reproduce", "--out", str(tmp_path), "--torque-scale", "-1"])
+        main(["reproduce", "--out", str(tmp_path), "--torque-scale", value])
     assert exc.value.code == 2
     assert "torque-scale" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["reproduce", "evaluate", "sweep", "tune"])
+def test_negative_seed_is_refused(command, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--out", str(tmp_path), "--seed", "-1"])
+    assert exc.value.code == 2
+    assert "--seed" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("flag", ["--episodes", "--workers"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import re
 import sys
@@ -32,8 +33,15 @@ def _writable_dir(value: str) -> Path:
 
 def _positive_float(value: str) -> float:
     v = float(value)
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a value > 0, got {value}")
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a finite value > 0, got {value}")
+    return v
+
+
+def _seed(value: str) -> int:
+    v = int(value)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a seed >= 0, got {value}")
     return v
 
 
@@ -123,7 +131,7 @@ def _add_reproduce(sub) -> None:
     )
     rep.add_argument(
         "--seed",
-        type=int,
+        type=_seed,
         default=0,
         help="seed of the GP data (reference perturbations, noise); default 0",
     )
@@ -239,7 +247,7 @@ def _add_evaluate_running(ev: argparse.ArgumentParser) -> None:
         default=None,
         help="the tuned.pt of `torchcbf tune`, needed by the method gp-p-hocbf-tuned",
     )
-    ev.add_argument("--seed", type=int, default=0, help="seed of the randomisation")
+    ev.add_argument("--seed", type=_seed, default=0, help="seed of the randomisation")
     _add_no_progress(ev)
 
 
@@ -321,7 +329,7 @@ def _add_sweep(sub) -> None:
         default=None,
         help="local run: processes per cell (default one per core)",
     )
-    sw.add_argument("--seed", type=int, default=0, help="seed of every cell")
+    sw.add_argument("--seed", type=_seed, default=0, help="seed of every cell")
     _add_ray(sw)
     _add_no_progress(sw)
 
@@ -355,7 +363,7 @@ def _add_tune(sub) -> None:
     )
     tune.add_argument(
         "--seed",
-        type=int,
+        type=_seed,
         default=1000,
         help="seed of the GP data (GP g: seed+g) and the scenarios; default 1000, "
         "clear of evaluate's defaults",
