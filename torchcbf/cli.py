@@ -298,7 +298,8 @@ def _add_sweep(sub) -> None:
         "from the GP-P-HOCBF filter parameters (lam, eps_min, epsilon, "
         "shrink_order), the randomisation (center_std, q0_std, scale_mode) and "
         "the scalar scenario settings (torque_scale, eps0, kp, kd, "
-        "obstacle_radius, ...).",
+        "obstacle_radius, ...; not disturbance_scale or horizon, which the "
+        "evaluation sets itself).",
     )
     _add_out(sw)
     sw.add_argument(

@@ -177,7 +177,9 @@ def test_grid_syntax_and_cells():
         ("lam", "expected name=v1"),
         ("lam=a", "not a float"),
         ("lam=1;lam=2", "twice"),
-        ("seed=1", "unknown name"),
+        ("seed=1", "cannot be swept.*--seed"),
+        ("disturbance_scale=0.1,0.3", "cannot be swept.*would be the same"),
+        ("horizon=1,2", "cannot be swept.*--horizon"),
     ):
         with pytest.raises(ConfigurationError, match=match):
             parse_grid(bad)

@@ -5,7 +5,7 @@ field: ``lam``, ``eps_min``, ``epsilon``, ``shrink_order``; applied to every
 ``gp-p-hocbf`` method of the sweep), a randomisation setting
 (``center_std``, ``q0_std``, ``scale_mode``) or a scalar scenario setting (a
 :class:`FrankaScenario` field: ``torque_scale``, ``eps0``, ``kp``, ``kd``,
-``obstacle_radius``, ...). Values take the field's type (``none`` for an
+``obstacle_radius``, ...; not those of :data:`NOT_SWEPT`). Values take the field's type (``none`` for an
 optional field). A scenario setting changes the GP data collection too (it is
 part of the collection's cache key); a filter parameter does not, so cells
 that differ only in filter parameters share their GPs.
@@ -35,13 +35,25 @@ def _field_types(cls, names=None) -> dict[str, str]:
     }
 
 
+#: Scenario fields an evaluation sets itself (see :func:`_kinds`).
+NOT_SWEPT = {
+    "seed": "the sweep's --seed",
+    "disturbance_scale": "each GP group draws its own (the randomisation's scale range)",
+    "horizon": "the episodes' length is the sweep's --horizon",
+}
+
+
 def _kinds() -> dict[str, tuple[str, str]]:
     """Each settable name: ``(where, type)``; ``where`` one of ``"method"``,
     ``"randomisation"``, ``"scenario"``."""
     from torchcbf.experiments.randomisation import Randomisation
 
     out = {n: ("scenario", t) for n, t in _field_types(FrankaScenario).items()}
-    out.pop("seed", None)  # the sweep's --seed
+    # set elsewhere in an evaluation, so a grid over them would change nothing:
+    # the sweep's --seed, each GP group's own disturbance scale (the
+    # randomisation's), the episodes' --horizon
+    for name in NOT_SWEPT:
+        out.pop(name, None)
     r = _field_types(Randomisation, RANDOMISATION_FIELDS)
     out.update({n: ("randomisation", t) for n, t in r.items()})
     m = _field_types(MethodSpec, METHOD_FIELDS)
@@ -82,6 +94,11 @@ def parse_grid(text: str) -> dict[str, list]:
         name = name.strip()
         if not sep or not values.strip():
             raise ConfigurationError(f"grid: expected name=v1,v2,..., got {part!r}")
+        if name in NOT_SWEPT:
+            raise ConfigurationError(
+                f"grid: {name!r} cannot be swept ({NOT_SWEPT[name]}): its cells "
+                f"would be the same"
+            )
         if name not in kinds:
             raise ConfigurationError(
                 f"grid: unknown name {name!r}; expected one of {', '.join(sorted(kinds))}"
