@@ -190,3 +190,22 @@ def test_machine_names_the_cpu_family_and_model(monkeypatch, tmp_path):
     assert reproduce.machine_info()["cpu"] == "AMD EPYC (family 26, model 2)"
     fake["text"] = "model name\t: Some CPU\n"
     assert reproduce.machine_info()["cpu"] == "Some CPU"
+
+
+def test_recorded_run_marks_a_failed_run(tmp_path):
+    import json
+    import time
+
+    from torchcbf.experiments.records import recorded_run
+
+    path = tmp_path / "run.json"
+    result = {"status": "running", "timings": {}}
+    with pytest.raises(ValueError, match="boom"):
+        with recorded_run(path, result, time.perf_counter()):
+            raise ValueError("boom")
+    written = json.loads(path.read_text())
+    assert written["status"] == "failed" and written["error"] == "ValueError: boom"
+    with pytest.raises(KeyboardInterrupt):
+        with recorded_run(path, {"timings": {}}, time.perf_counter()):
+            raise KeyboardInterrupt
+    assert json.loads(path.read_text())["status"] == "interrupted"

@@ -23,15 +23,20 @@ def write_json(path: Path, result: dict) -> None:
 
 @contextmanager
 def recorded_run(path: Path, result: dict, start: float) -> Iterator[dict]:
-    """Run the body; ``result["status"]`` becomes ``"complete"``, or
-    ``"interrupted"`` on Ctrl-C (re-raised), and ``result`` is written to
-    ``path`` with ``result["timings"]["total_seconds"]`` since ``start`` in
-    every case, so an interrupted run keeps what it finished."""
+    """Run the body; ``result["status"]`` becomes ``"complete"``,
+    ``"interrupted"`` on Ctrl-C or ``"failed"`` (with ``result["error"]``) on
+    an error (both re-raised), and ``result`` is written to ``path`` with
+    ``result["timings"]["total_seconds"]`` since ``start`` in every case, so
+    a run that stopped keeps what it finished."""
     try:
         yield result
         result["status"] = "complete"
     except KeyboardInterrupt:
         result["status"] = "interrupted"
+        raise
+    except Exception as e:
+        result["status"] = "failed"
+        result["error"] = f"{type(e).__name__}: {e}"
         raise
     finally:
         result["timings"]["total_seconds"] = time.perf_counter() - start
