@@ -107,3 +107,12 @@ def test_evaluation_method_table_is_the_evaluations():
 
     assert evaluate.EVALUATION_METHODS == evaluation_methods.EVALUATION_METHODS
     assert evaluate.DEFAULT_METHODS == evaluation_methods.DEFAULT_METHODS
+
+
+def test_benchmark_out_is_checked_before_the_run(tmp_path, capsys):
+    # a directory, or a file in a directory nobody may write: refused at once
+    # (main returns 2 with one line; it raises SystemExit only for argparse)
+    assert main(["benchmark", "--quick", "--only", "gp", "--out", str(tmp_path)]) == 2
+    assert "is a directory" in capsys.readouterr().err
+    assert main(["benchmark", "--quick", "--only", "gp", "--out", "/proc/b.json"]) == 2
+    assert "cannot write" in capsys.readouterr().err

@@ -635,6 +635,19 @@ def _benchmark(args) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigurationError(f"cannot write `--out` {str(args.out)!r}: {e}") from e
+    # checked now, not after the run: a benchmark takes minutes
+    if args.out.is_dir():
+        raise ConfigurationError(
+            f"`--out` {str(args.out)!r} is a directory; give a file"
+        )
+    existed = args.out.exists()
+    try:
+        with open(args.out, "a"):
+            pass
+    except OSError as e:
+        raise ConfigurationError(f"cannot write `--out` {str(args.out)!r}: {e}") from e
+    if not existed:
+        args.out.unlink()
     only = None if args.only is None else [n.strip() for n in args.only.split(",")]
     results = run_benchmark(
         args.out, quick=args.quick, progress=not args.no_progress, only=only
