@@ -305,3 +305,12 @@ def test_small_reproduction_and_evaluation_write_their_files(tmp_path):
     m = ev["methods"]["gp-p-hocbf-lam0"]
     assert m["episodes"] == 5 and m["gp_states_checked"] == 5 * 10
     assert (tmp_path / "closest_distance_hist.png").stat().st_size > 0
+
+
+def test_clutter_names_the_methods_it_takes():
+    from torchcbf.experiments.clutter import ClutterScenario
+
+    with pytest.raises(
+        ConfigurationError, match=r"from nominal.*\(gp-p-hocbf-tuned is"
+    ):
+        ClutterScenario(methods=("gp-p-hocbf-tuned",))

@@ -242,11 +242,14 @@ class ClutterScenario:
                 "expected `gp_points` >= 1, `collection_envs` >= 1 and "
                 "`explore_episodes` >= 0"
             )
-        bad = [m for m in self.methods if m not in EVALUATION_METHODS]
-        if bad or not self.methods or "gp-p-hocbf-tuned" in self.methods:
+        # the tuned parameters are the Panda scenario's, not the clutter's
+        allowed = [m for m in EVALUATION_METHODS if m != "gp-p-hocbf-tuned"]
+        bad = [m for m in self.methods if m not in allowed]
+        if bad or not self.methods:
             raise ConfigurationError(
-                f"expected `methods` from {', '.join(EVALUATION_METHODS)} (not "
-                f"gp-p-hocbf-tuned), got {', '.join(self.methods) or 'none'}"
+                f"expected `methods` from {', '.join(allowed)} (gp-p-hocbf-tuned "
+                f"is tuned for the paper's scene only), got "
+                f"{', '.join(self.methods) or 'none'}"
             )
 
     @property
