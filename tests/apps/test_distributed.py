@@ -213,6 +213,18 @@ def test_command_line_checks_before_running(tmp_path, capsys):
     )
 
 
+def test_no_cluster_at_the_address_is_a_configuration_error():
+    ray = pytest.importorskip("ray")
+    from torchcbf.apps.distributed.cluster import cluster
+
+    if ray.is_initialized():
+        pytest.skip("this process already holds a Ray connection")
+    with pytest.raises(ConfigurationError, match="cannot connect to the Ray cluster"):
+        with cluster("auto"):
+            pass
+    assert not ray.is_initialized()
+
+
 # -------------------------------------------------------------- Ray cluster
 @pytest.fixture(scope="module")
 def ray_cluster():

@@ -66,8 +66,8 @@ def cluster(
             dependencies but not this version of the package.
 
     Raises:
-        ConfigurationError: ray missing, or ``address=None`` without a
-            connection.
+        ConfigurationError: ray missing, ``address=None`` without a
+            connection, or no cluster at ``address``.
 
     Example:
         >>> from torchcbf.apps.distributed import cluster
@@ -93,7 +93,13 @@ def cluster(
             runtime_env=env,
         )
     else:
-        ray.init(address=address, runtime_env=env)
+        try:
+            ray.init(address=address, runtime_env=env)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise ConfigurationError(
+                f"cannot connect to the Ray cluster at `--ray` {address!r} "
+                f"(start one with `ray start --head`, or use --ray local): {e}"
+            ) from e
     try:
         yield ray
     finally:
