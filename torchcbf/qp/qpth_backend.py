@@ -160,7 +160,8 @@ def solve_qpth(u_nom, A, b, lb, ub, *, rho: float, polish=None):
     if stats["n_unreliable"]:
         warnings.warn(
             f"qpth returned {stats['n_unreliable']} of {N} QP solutions that fail the "
-            "KKT check even after re-solving; they are returned as they are (the nominal clipped to the box where qpth gave no finite answer)",
+            "KKT check even after re-solving; they are returned as they are (the "
+            "nominal clipped to the box where qpth gave no finite answer)",
             NumericalWarning,
             stacklevel=3,
         )
