@@ -549,3 +549,22 @@ def test_an_export_trace_computes_the_gp_mean_once():
         and tuple(node.meta["val"].shape) == (3, 20)
     ]
     assert len(kernels) == 1
+
+
+def test_fingerprint_tells_nominal_functions_apart():
+    # a plain-function nominal bakes its constants into the library: a package
+    # of another PD law must not load for this controller (reuse=, load)
+    from torchcbf.fastpath import fingerprint
+
+    def pd(gain):
+        return lambda x, p, k: gain * (p - x[..., :1])
+
+    def fp(ctrl):
+        return fingerprint(ctrl.filter, ctrl)
+
+    filt = _filter()
+    same = tc.Controller(lambda x, p, k: 4.0 * (p - x[..., :1]), filt)
+    again = tc.Controller(lambda x, p, k: 4.0 * (p - x[..., :1]), filt)
+    other = tc.Controller(lambda x, p, k: 3.0 * (p - x[..., :1]), filt)
+    assert fp(same) == fp(again) and fp(same) != fp(other)
+    assert fp(tc.Controller(pd(2.0), filt)) != fp(tc.Controller(pd(3.0), filt))

@@ -13,12 +13,14 @@ after a parameter or buffer was changed or replaced raises.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import operator
 import subprocess
 import sys
 import tempfile
+import types
 import warnings
 import zipfile
 from pathlib import Path
@@ -367,6 +369,12 @@ def fingerprint(filt, owner: nn.Module | None = None, live: tuple = ()) -> str:
         repr(float(filt.slack_penalty)),
         *(type(m).__qualname__ for m in owner.modules()),
     ]
+    # the functions the modules hold (a nominal, a barrier's h): their code,
+    # constants and scalar defaults and closures, so that another function
+    # (other gains in a PD law) is another controller
+    for m in owner.modules():
+        for value in vars(m).values():
+            parts.extend(_function_parts(value))
     for part in parts:
         digest.update(part.encode() + b"\0")
     named = [*owner.named_parameters(), *owner.named_buffers()]
@@ -378,6 +386,58 @@ def fingerprint(filt, owner: nn.Module | None = None, live: tuple = ()) -> str:
             continue
         digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return digest.hexdigest()
+
+
+_SCALARS = (bool, int, float, str, type(None))
+
+
+def _function_parts(fn, depth: int = 3) -> list[str]:
+    """What identifies a Python function for :func:`fingerprint`: its name,
+    bytecode, constants (nested code objects by their own bytecode, not their
+    address), scalar defaults and scalar closure values; a bound method's
+    function and its owner's class; a ``functools.partial``'s function and
+    scalar arguments. Empty for anything else (modules are hashed by their
+    tensors)."""
+    if depth == 0 or isinstance(fn, nn.Module):
+        return []
+    if isinstance(fn, functools.partial):
+        args = [
+            repr(a)
+            for a in (*fn.args, *fn.keywords.values())
+            if isinstance(a, _SCALARS)
+        ]
+        return ["partial", *args, *_function_parts(fn.func, depth - 1)]
+    if isinstance(fn, types.MethodType):
+        return [type(fn.__self__).__qualname__, *_function_parts(fn.__func__, depth)]
+    if not isinstance(fn, types.FunctionType):
+        return []
+    cells = [c.cell_contents for c in fn.__closure__ or () if _filled(c)]
+    return [
+        fn.__qualname__,
+        *_code_parts(fn.__code__),
+        repr([d for d in fn.__defaults__ or () if isinstance(d, _SCALARS)]),
+        repr([c for c in cells if isinstance(c, _SCALARS)]),
+        *(p for c in cells for p in _function_parts(c, depth - 1)),
+    ]
+
+
+def _code_parts(code: types.CodeType) -> list[str]:
+    consts = [c for c in code.co_consts if not isinstance(c, types.CodeType)]
+    nested = [
+        p
+        for c in code.co_consts
+        if isinstance(c, types.CodeType)
+        for p in _code_parts(c)
+    ]
+    return [code.co_code.hex(), repr(consts), *nested]
+
+
+def _filled(cell) -> bool:
+    try:
+        _ = cell.cell_contents
+    except ValueError:  # an empty cell (a name bound later)
+        return False
+    return True
 
 
 def _require_float64_cpu(value, name: str, who: str) -> None:
