@@ -244,9 +244,7 @@ class _Snapshot:
                         self.stores.append(store)
                         self.names.append(name)
                         self.tensors.append(t)
-                        self.labels.append(
-                            f"`{prefix}.{name}`" if prefix else f"`{name}`"
-                        )
+                        self.labels.append(_dotted(prefix, name))
         self.captured = captured = dict(captured or {})
         for name, t in captured.items():
             self.stores.append(captured)
@@ -263,9 +261,7 @@ class _Snapshot:
                 self.module_stores.append(mod._modules)
                 self.module_names.append(name)
                 self.children.append(child)
-                self.module_labels.append(
-                    f"`{prefix}.{name}`" if prefix else f"`{name}`"
-                )
+                self.module_labels.append(_dotted(prefix, name))
         # the settings the library bakes in besides tensors
         self.filters = [m for m in module.modules() if hasattr(m, "slack_penalty")]
         self.settings = [_settings(m) for m in self.filters]
@@ -305,7 +301,6 @@ class _Snapshot:
         for filt, before in zip(self.filters, self.settings, strict=True):
             if _settings(filt) != before:
                 return "`slack_penalty` or `backend` (a setting of the filter)"
-
         for store, name, t, version, label in zip(
             self.stores,
             self.names,
@@ -322,6 +317,11 @@ class _Snapshot:
             if not torch.equal(t, value):
                 return label
         return None  # changed back between the two reads: nothing to refuse
+
+
+def _dotted(prefix: str, name: str) -> str:
+    """A tensor's or submodule's full name in backticks (``prefix.name``)."""
+    return f"`{prefix}.{name}`" if prefix else f"`{name}`"
 
 
 def _settings(filt) -> tuple:
