@@ -110,9 +110,12 @@ def test_evaluation_method_table_is_the_evaluations():
 
 
 def test_benchmark_out_is_checked_before_the_run(tmp_path, capsys):
-    # a directory, or a file in a directory nobody may write: refused at once
-    # (main returns 2 with one line; it raises SystemExit only for argparse)
+    # a directory, or a file below a plain file (no directory can hold it):
+    # refused at once (main returns 2 with one line; SystemExit is argparse's)
     assert main(["benchmark", "--quick", "--only", "gp", "--out", str(tmp_path)]) == 2
     assert "is a directory" in capsys.readouterr().err
-    assert main(["benchmark", "--quick", "--only", "gp", "--out", "/proc/b.json"]) == 2
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    out = str(blocker / "b.json")
+    assert main(["benchmark", "--quick", "--only", "gp", "--out", out]) == 2
     assert "cannot write" in capsys.readouterr().err

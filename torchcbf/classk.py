@@ -316,10 +316,7 @@ def as_class_k(alpha, name: str = "alpha") -> ClassK:
         alpha = float(alpha)
     if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
         if isinstance(alpha, torch.Tensor) and alpha.numel() == 1:
-            alpha = float(alpha)
-            if not alpha > 0 or not math.isfinite(alpha):
-                raise ConfigurationError(f"expected `{name}` > 0, got {alpha}")
-            return Linear(alpha, learnable=False)
+            return Linear(check_positive(float(alpha), name), learnable=False)
         raise TypeError(
             f"expected `{name}` to be a positive number or a torchcbf.ClassK, "
             f"got {type(alpha).__name__}"
